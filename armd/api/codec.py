@@ -1,0 +1,59 @@
+"""msgpack on the wire: maps with string keys, SI units, lists of floats.
+
+Decoding is where untrusted bytes enter the daemon, so it is bounded and every
+failure becomes a :class:`RequestError` naming what was wrong.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+
+from armd.errors import RequestError
+
+#: MIME type of every armd payload.
+ENCODING = "application/msgpack"
+#: Largest request accepted [bytes]; a goal is a few hundred.
+MAX_REQUEST_BYTES = 1 << 20
+
+
+def encode(message: Any) -> bytes:
+    """Pack a message (maps, lists, str, numbers, None) into msgpack bytes."""
+    return msgpack.packb(message, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+def decode(payload: bytes) -> Any:
+    """Unpack a request.
+
+    Raises:
+        RequestError: ``malformed`` when the bytes are not (exactly one) msgpack object,
+            or the payload is larger than :data:`MAX_REQUEST_BYTES`.
+    """
+    if len(payload) > MAX_REQUEST_BYTES:
+        raise RequestError(
+            "malformed", f"payload is {len(payload)} bytes; the limit is {MAX_REQUEST_BYTES}"
+        )
+    if not payload:
+        raise RequestError("malformed", "payload is empty; expected a msgpack map")
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+        raise RequestError("malformed", f"payload is not valid msgpack ({exc})") from exc
+
+
+def decode_map(payload: bytes, what: str) -> dict[str, Any]:
+    """Unpack a request that must be a map with string keys.
+
+    Raises:
+        RequestError: ``malformed`` or ``invalid`` (not a map, non-string keys).
+    """
+    message = decode(payload)
+    if not isinstance(message, dict):
+        raise RequestError(
+            "invalid", f"{what} must be a msgpack map, got {type(message).__name__}"
+        )
+    bad_keys = [k for k in message if not isinstance(k, str)]
+    if bad_keys:
+        raise RequestError("invalid", f"{what} keys must be strings, got {bad_keys[0]!r}")
+    return message

@@ -1,0 +1,182 @@
+"""The daemon's zenoh side: declares the arm's keys and bridges them to the loop.
+
+zenoh runs callbacks on its own threads.  Each callback does one thing: hand
+the query or sample to the asyncio loop with ``call_soon_threadsafe``.  All
+decoding, validation, loop calls and replies then happen on the loop's thread,
+between ticks, so the control loop needs no locks.  Publishing uses
+``CongestionControl.DROP``: a slow subscriber loses samples, it never blocks a
+tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from armd import __version__
+from armd.api.codec import ENCODING, decode_map, encode
+from armd.api.keys import PROTOCOL, Keys
+from armd.api.validate import parse_goal
+from armd.errors import RequestError
+from armd.kinematics import Kinematics
+from armd.loop import ControlLoop, StateSample
+from armd.robot import Robot
+
+log = logging.getLogger(__name__)
+
+
+def state_to_wire(sample: StateSample) -> dict[str, Any]:
+    """The state map of DESIGN.md (lists of floats, SI units, µs for timing)."""
+    loop = sample.loop
+    return {
+        "t": sample.t,
+        "seq": sample.seq,
+        "mode": sample.mode.value,
+        "q": sample.q.tolist(),
+        "dq": sample.dq.tolist(),
+        "q_cmd": sample.q_cmd.tolist(),
+        "dq_cmd": sample.dq_cmd.tolist(),
+        "ddq_cmd": sample.ddq_cmd.tolist(),
+        "ee": {"p": sample.ee.p.tolist(), "quat_xyzw": sample.ee.quat_xyzw.tolist()},
+        "goal": None if sample.goal is None else {"id": sample.goal.id,
+                                                  "status": sample.goal.status},
+        "faults": list(sample.faults),
+        "loop": {
+            "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
+            "overruns": loop.overruns,
+            "lateness_us": loop.lateness_us._asdict(), "compute_us": loop.compute_us._asdict(),
+        },
+    }
+
+
+def info_to_wire(
+    keys: Keys, robot: Robot, kinematics: Kinematics, backend: str, rate: float,
+    state_rate: float,
+) -> dict[str, Any]:
+    """The info map of DESIGN.md."""
+    return {
+        "protocol": PROTOCOL,
+        "version": __version__,
+        "arm": keys.arm,
+        "robot": robot.name,
+        "backend": backend,
+        "rate": rate,
+        "state_rate": state_rate,
+        "joints": [
+            {"name": j.name, "position": list(j.position), "velocity": j.velocity,
+             "acceleration": j.acceleration, "jerk": j.jerk}
+            for j in robot.joints
+        ],
+        "home": list(robot.home),
+        "tool_frame": robot.tool_frame,
+        "frames": kinematics.frames,
+        "goal_tolerance": robot.goal_tolerance,
+        "goal_types": ["joint", "home", "stop", "hold"],
+    }
+
+
+class ApiServer:
+    """Declares ``armd/<arm>/*`` on a session and serves them from the loop.
+
+    Implements the loop's sink (``state`` and ``event``).
+
+    Args:
+        session: an open zenoh session.
+        keys: the arm's key expressions.
+        info: the ``info`` reply.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, info: dict[str, Any]) -> None:
+        self.session = session
+        self.keys = keys
+        self._info = encode(info)
+        self._robot: Robot | None = None
+        self._control: ControlLoop | None = None
+        self._aio: asyncio.AbstractEventLoop | None = None
+        self._declared: list[Any] = []
+        self._state_pub = session.declare_publisher(
+            keys.state, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
+        self._event_pub = session.declare_publisher(
+            keys.event, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
+        self.requests = 0  # requests handled (goal, info, stop)
+        self.rejected = 0  # requests answered with an error
+
+    # -- the loop's sink ---------------------------------------------------------
+
+    def state(self, sample: StateSample) -> None:  # noqa: D102
+        self._state_pub.put(encode(state_to_wire(sample)))
+
+    def event(self, event: dict[str, Any]) -> None:  # noqa: D102
+        self._event_pub.put(encode(event))
+
+    # -- serving ---------------------------------------------------------------
+
+    def serve(self, control: ControlLoop, robot: Robot) -> None:
+        """Declare the queryables, the stop subscriber and the liveliness token.
+
+        Call on the event loop's thread once the control loop is running.
+        """
+        self._control = control
+        self._robot = robot
+        self._aio = asyncio.get_running_loop()
+        keys, session = self.keys, self.session
+        self._declared += [
+            session.declare_queryable(keys.info, self._handoff(self._on_info)),
+            session.declare_queryable(keys.goal, self._handoff(self._on_goal)),
+            session.declare_subscriber(keys.stop, self._handoff(self._on_stop)),
+            session.liveliness().declare_token(keys.alive),
+        ]
+
+    def close(self) -> None:
+        """Undeclare everything; call before the event loop closes."""
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # closing never raises
+                log.exception("undeclare failed")
+        self._declared.clear()
+        for publisher in (self._state_pub, self._event_pub):
+            publisher.undeclare()
+
+    def _handoff(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
+        """A zenoh callback that only passes its argument to the event loop."""
+        aio = self._aio
+        assert aio is not None
+
+        def callback(item: Any) -> None:
+            try:
+                aio.call_soon_threadsafe(handler, item)
+            except RuntimeError:  # the event loop is closing; the request is dropped
+                pass
+
+        return callback
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        self.requests += 1
+        query.reply(self.keys.info, self._info, encoding=ENCODING)
+        query.drop()
+
+    def _on_goal(self, query: zenoh.Query) -> None:
+        self.requests += 1
+        assert self._control is not None and self._robot is not None
+        try:
+            payload = b"" if query.payload is None else query.payload.to_bytes()
+            goal = parse_goal(decode_map(payload, "goal"), self._robot)
+            goal_id = self._control.submit(goal)
+        except RequestError as exc:
+            self.rejected += 1
+            query.reply_err(encode(exc.to_wire()), encoding=ENCODING)
+        else:
+            reply = {"id": goal_id, "status": "accepted", "type": goal.type}
+            query.reply(self.keys.goal, encode(reply), encoding=ENCODING)
+        finally:
+            query.drop()
+
+    def _on_stop(self, sample: zenoh.Sample) -> None:
+        self.requests += 1
+        assert self._control is not None
+        self._control.request_stop()

@@ -1,0 +1,66 @@
+"""The one interface every backend implements.
+
+The control loop talks to a backend only through :class:`Backend`, so it never
+knows whether a simulation, a test double or a servo bus is underneath.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import NamedTuple
+
+from armd.robot import FloatArray
+
+
+class JointState(NamedTuple):
+    """Measured joint state.
+
+    Attributes:
+        q: positions [rad], in the robot's joint order.
+        dq: velocities [rad/s].
+    """
+
+    q: FloatArray
+    dq: FloatArray
+
+
+class Backend(ABC):
+    """An arm the loop can drive: connect, read, write setpoints, stop, close.
+
+    ``read`` and ``write`` are called once per tick and must not block the
+    event loop for longer than the tick allows.
+    """
+
+    #: short name reported in ``info`` (``sim``, ``mock``, ``serial``)
+    kind: str = "?"
+
+    @abstractmethod
+    async def connect(self) -> JointState:
+        """Open the arm and return its measured state, before any command is sent."""
+
+    @abstractmethod
+    async def read(self, t: float) -> JointState:
+        """Measured state at loop time ``t`` [s, monotonic].
+
+        Raises:
+            BackendError: the arm could not be read.
+        """
+
+    @abstractmethod
+    async def write(self, q: FloatArray, dq: FloatArray) -> None:
+        """Command joint positions ``q`` [rad] with feed-forward velocities ``dq`` [rad/s].
+
+        Raises:
+            BackendError: the command could not be sent.
+        """
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Hold the arm where it is now, as directly as the backend can.
+
+        The last-resort path when the loop itself fails; must never raise.
+        """
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the arm and its resources; idempotent."""

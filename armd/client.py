@@ -1,0 +1,331 @@
+"""The Python client: drive an arm over zenoh from any program.
+
+    from armd.client import Arm
+
+    with Arm("desk6") as arm:                  # tcp/127.0.0.1:7447 by default
+        print(arm.info()["joints"])
+        arm.move_joints([0, 1.0, -1.2, 1.8, 1.57, 0], speed=0.5)   # waits
+        print(arm.state().q)
+        goal = arm.home(wait=False)
+        goal.wait(timeout=10)
+
+The client is synchronous and thread-safe; zenoh's callbacks only update the
+latest state and goal statuses under a lock.  A rejected goal raises
+:class:`RequestError` with the daemon's code and message; a goal that ends in
+anything but ``succeeded`` raises :class:`GoalFailed` from ``wait``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from armd.api.codec import ENCODING, decode, encode
+from armd.api.keys import Keys
+from armd.api.transport import DEFAULT_ENDPOINT, open_session, zenoh_config
+from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
+from armd.robot import FloatArray
+
+TERMINAL = frozenset({"succeeded", "aborted", "preempted", "canceled"})
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One state sample, vectors as numpy arrays (SI units).
+
+    Attributes:
+        t: daemon loop time [s, monotonic on the daemon's machine].
+        seq: sample counter.
+        mode: ``idle``, ``moving``, ``holding``, ``streaming``, ``stopping`` or ``fault``.
+        q, dq: measured positions [rad] and velocities [rad/s].
+        q_cmd, dq_cmd: commanded positions [rad] and velocities [rad/s].
+        ee_p: tool position [m]; ee_quat_xyzw: tool orientation.
+        goal: latest goal ``{"id", "status"}`` or None.
+        faults: active faults.
+        loop: loop timing (rate, ticks, missed, lateness and compute percentiles [µs]).
+        raw: the whole message as received.
+    """
+
+    t: float
+    seq: int
+    mode: str
+    q: FloatArray
+    dq: FloatArray
+    q_cmd: FloatArray
+    dq_cmd: FloatArray
+    ee_p: FloatArray
+    ee_quat_xyzw: FloatArray
+    goal: dict[str, Any] | None
+    faults: list[str]
+    loop: dict[str, Any]
+    raw: dict[str, Any] = field(repr=False)
+
+    @classmethod
+    def from_wire(cls, m: dict[str, Any]) -> ArmState:
+        """Parse a state message."""
+        return cls(
+            t=m["t"], seq=m["seq"], mode=m["mode"], q=np.array(m["q"]), dq=np.array(m["dq"]),
+            q_cmd=np.array(m["q_cmd"]), dq_cmd=np.array(m["dq_cmd"]),
+            ee_p=np.array(m["ee"]["p"]), ee_quat_xyzw=np.array(m["ee"]["quat_xyzw"]),
+            goal=m["goal"], faults=m["faults"], loop=m["loop"], raw=m,
+        )
+
+
+class GoalHandle:
+    """A goal the daemon accepted; :meth:`wait` for its outcome."""
+
+    def __init__(self, arm: Arm, goal_id: int, goal_type: str) -> None:
+        self.arm = arm
+        self.id = goal_id
+        self.type = goal_type
+
+    @property
+    def status(self) -> str:
+        """Latest known status (``accepted``, ``active`` or a terminal one)."""
+        return self.arm._goal_status(self.id)[0]
+
+    def wait(self, timeout: float | None = 30.0) -> str:
+        """Block until the goal ends.
+
+        Returns:
+            ``succeeded``.
+
+        Raises:
+            GoalFailed: it ended ``aborted``, ``preempted`` or ``canceled``.
+            ArmdTimeout: it did not end within ``timeout`` [s].
+        """
+        status, reason = self.arm._wait_goal(self.id, timeout)
+        if status != "succeeded":
+            raise GoalFailed(self.id, status, reason)
+        return status
+
+    def __repr__(self) -> str:
+        return f"GoalHandle(id={self.id}, type={self.type!r}, status={self.status!r})"
+
+
+class Arm:
+    """A connection to one arm's daemon.
+
+    Args:
+        name: the arm's name (its key prefix ``armd/<name>/``).
+        connect: zenoh endpoint(s) of the daemon (or of a router).
+        zenoh_config: a zenoh JSON5 config file instead of the defaults.
+        timeout: how long to wait for the daemon to answer [s].
+
+    Raises:
+        NotConnected: no daemon answers for ``name``.
+    """
+
+    def __init__(
+        self, name: str = "desk6", connect: str | Sequence[str] = DEFAULT_ENDPOINT,
+        *, zenoh_config: str | Path | None = None, timeout: float = 5.0,
+    ) -> None:
+        endpoints = [connect] if isinstance(connect, str) else list(connect)
+        self.keys = Keys(name)
+        self.timeout = timeout
+        self._lock = threading.Condition()
+        self._state: ArmState | None = None
+        self._goals: dict[int, tuple[str, str]] = {}
+        self._listeners: list[Callable[[ArmState], None]] = []
+        config = _client_config(endpoints, zenoh_config)
+        self.session = open_session(config, f"client of arm {name!r}")
+        try:
+            self._subs = [
+                self.session.declare_subscriber(self.keys.state, self._on_state),
+                self.session.declare_subscriber(self.keys.event, self._on_event),
+            ]
+            self._info = self._wait_for_daemon(endpoints)
+        except BaseException:
+            self.session.close()
+            raise
+
+    # -- queries -----------------------------------------------------------------
+
+    def info(self) -> dict[str, Any]:
+        """The daemon's description: robot, backend, rate, joints and limits, home, frames."""
+        return self._query(self.keys.info, None)
+
+    def state(self, timeout: float | None = None, fresh: bool = True) -> ArmState:
+        """The latest state sample.
+
+        Args:
+            timeout: how long to wait for one [s] (default: the client's timeout).
+            fresh: wait for a sample newer than the one already held.
+
+        Raises:
+            ArmdTimeout: no state arrived in time.
+        """
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        with self._lock:
+            seen = self._state.seq if (fresh and self._state is not None) else -1
+            while self._state is None or self._state.seq == seen:
+                if not self._lock.wait(max(0.0, deadline - time.monotonic())):
+                    raise ArmdTimeout(f"no state from arm {self.keys.arm!r} in time")
+            return self._state
+
+    def subscribe(self, callback: Callable[[ArmState], None]) -> Callable[[], None]:
+        """Call ``callback(state)`` for every state sample (on a zenoh thread; keep it short).
+
+        Returns:
+            A function that unsubscribes.
+        """
+        with self._lock:
+            self._listeners.append(callback)
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if callback in self._listeners:
+                    self._listeners.remove(callback)
+
+        return unsubscribe
+
+    # -- goals ---------------------------------------------------------------
+
+    def move_joints(
+        self, q: Sequence[float] | FloatArray, speed: float = 1.0, wait: bool = True,
+        timeout: float | None = 30.0,
+    ) -> GoalHandle:
+        """Move to joint positions ``q`` [rad] at ``speed`` in (0, 1] of the limits.
+
+        Raises:
+            RequestError: the daemon rejected the goal (the message says why).
+            GoalFailed: with ``wait``, the goal did not succeed.
+        """
+        q_list = [float(x) for x in np.asarray(q, dtype=float).ravel()]
+        return self.send_goal({"type": "joint", "q": q_list, "speed": float(speed)}, wait, timeout)
+
+    def home(self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0) -> GoalHandle:
+        """Move to the robot's home pose."""
+        return self.send_goal({"type": "home", "speed": float(speed)}, wait, timeout)
+
+    def hold(self, wait: bool = True, timeout: float | None = 10.0) -> GoalHandle:
+        """Keep the present pose (decelerating first if moving)."""
+        return self.send_goal({"type": "hold"}, wait, timeout)
+
+    def stop(self, wait: bool = False, timeout: float = 10.0) -> None:
+        """Stop now (jerk-limited). A plain put on ``stop``: works whatever else is going on.
+
+        Args:
+            wait: block until the arm reports it is at rest.
+            timeout: how long to wait [s].
+        """
+        self.session.put(self.keys.stop, b"", encoding=ENCODING)
+        if not wait:
+            return
+        deadline = time.monotonic() + timeout
+        while self.state(timeout=max(0.0, deadline - time.monotonic())).mode in ("moving",
+                                                                                "stopping"):
+            pass
+
+    def send_goal(
+        self, goal: dict[str, Any], wait: bool = True, timeout: float | None = 30.0
+    ) -> GoalHandle:
+        """Submit any goal map; see :meth:`move_joints` for errors."""
+        reply = self._query(self.keys.goal, goal)
+        handle = GoalHandle(self, int(reply["id"]), str(reply.get("type", goal.get("type"))))
+        with self._lock:
+            self._goals.setdefault(handle.id, ("accepted", ""))
+        if wait:
+            handle.wait(timeout)
+        return handle
+
+    # -- life cycle ------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare and close the session."""
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Arm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals -------------------------------------------------------------
+
+    def _query(self, key: str, message: Any) -> dict[str, Any]:
+        payload = None if message is None else encode(message)
+        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=self.timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return decode(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+            error = _decode_error(reply.err.payload.to_bytes())
+            raise RequestError(error.get("error", "error"), error.get("message", repr(error)))
+        raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {self.timeout} s")
+
+    def _wait_for_daemon(self, endpoints: list[str]) -> dict[str, Any]:
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                return self.info()
+            except ArmdTimeout:
+                pass
+            if time.monotonic() > deadline:
+                raise NotConnected(
+                    f"no armd for arm {self.keys.arm!r} answers on {', '.join(endpoints)}; "
+                    f"is the daemon running (armd --name {self.keys.arm})?"
+                )
+            time.sleep(0.05)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        state = ArmState.from_wire(decode(sample.payload.to_bytes()))
+        with self._lock:
+            self._state = state
+            goal = state.goal
+            if goal is not None and goal["status"] in TERMINAL:
+                self._goals[goal["id"]] = (goal["status"], self._goals.get(goal["id"], ("", ""))[1])
+            self._lock.notify_all()
+            listeners = list(self._listeners)
+        for listener in listeners:
+            listener(state)
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        event = decode(sample.payload.to_bytes())
+        if event.get("kind") != "goal":
+            return
+        with self._lock:
+            known = self._goals.get(event["id"], ("", ""))[0]
+            if known not in TERMINAL:
+                self._goals[event["id"]] = (event["status"], event.get("reason", ""))
+            elif event["status"] == known and event.get("reason"):
+                self._goals[event["id"]] = (known, event["reason"])
+            self._lock.notify_all()
+
+    def _goal_status(self, goal_id: int) -> tuple[str, str]:
+        with self._lock:
+            return self._goals.get(goal_id, ("accepted", ""))
+
+    def _wait_goal(self, goal_id: int, timeout: float | None) -> tuple[str, str]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._lock:
+            while True:
+                status, reason = self._goals.get(goal_id, ("accepted", ""))
+                if status in TERMINAL:
+                    return status, reason
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    raise ArmdTimeout(f"goal {goal_id} still {status} after {timeout} s")
+                self._lock.wait(remaining)
+
+
+def _client_config(endpoints: list[str], config_file: str | Path | None) -> zenoh.Config:
+    if config_file is not None:
+        return zenoh_config(connect=endpoints or None, config_file=config_file)
+    return zenoh_config(listen=[], connect=endpoints)
+
+
+def _decode_error(payload: bytes) -> dict[str, Any]:
+    try:
+        error = decode(payload)
+    except RequestError:
+        return {"error": "error", "message": payload.decode(errors="replace")}
+    return error if isinstance(error, dict) else {"error": "error", "message": repr(error)}

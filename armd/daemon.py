@@ -1,0 +1,129 @@
+"""Run one arm: robot + backend + control loop + zenoh API, until a signal.
+
+Start-up order matters: the backend is connected and the loop ticking before
+any key is declared, so a client that sees the liveliness token can use the
+arm at once.  Shutdown is the reverse: stop the arm (jerk-limited), release
+the backend, undeclare, close the session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from armd.api.keys import Keys
+from armd.api.server import ApiServer, info_to_wire
+from armd.api.transport import DEFAULT_ENDPOINT, is_loopback, open_session, zenoh_config
+from armd.backends import make_backend
+from armd.errors import ConfigError
+from armd.kinematics import Kinematics
+from armd.loop import ControlLoop, LoopConfig
+from armd.robot import load_robot
+
+log = logging.getLogger("armd")
+
+
+@dataclass(frozen=True)
+class DaemonOptions:
+    """Everything the ``armd`` command line sets (see ``armd --help``)."""
+
+    robot: str = "desk6"
+    backend: str = "sim"
+    port: str | None = None
+    rate: float | None = None
+    name: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] = ()
+    zenoh_config: Path | None = None
+    state_decimation: int = 1
+    viewer: bool = False
+    initial_q: tuple[float, ...] | None = None
+    clock: str = "timerfd"
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+async def run_daemon(options: DaemonOptions) -> int:
+    """Run until SIGINT/SIGTERM; return the process exit code."""
+    robot = load_robot(options.robot)
+    keys = Keys(options.name or robot.name)
+    rate = options.rate or robot.rate
+    if not (0 < rate <= 5000):
+        raise ConfigError(f"--rate {rate} Hz is outside (0, 5000] Hz")
+    if options.state_decimation < 1:
+        raise ConfigError("--state-decimation must be >= 1")
+    kinematics = Kinematics(robot)
+    backend = make_backend(options.backend, robot, options.initial_q, options.viewer)
+    session = _open(options, keys)
+    try:
+        _refuse_duplicate(session, keys)
+        info = info_to_wire(keys, robot, kinematics, backend.kind, rate,
+                            rate / options.state_decimation)
+        server = ApiServer(session, keys, info)
+        config = LoopConfig(rate=rate, state_decimation=options.state_decimation,
+                            clock=options.clock)
+        control = ControlLoop(robot, backend, kinematics, config, server)
+        _on_signals(control)
+        runner = asyncio.create_task(control.run())
+        await _started(control, runner)
+        server.serve(control, robot)
+        log.info("armd: arm %r (%s, %s backend) at %g Hz on %s", keys.arm, robot.name,
+                 backend.kind, rate, ", ".join(_endpoints(options)) or "configured endpoints")
+        try:
+            await runner
+        finally:
+            server.close()
+    finally:
+        session.close()
+    log.info("armd: stopped cleanly")
+    return 0
+
+
+def _open(options: DaemonOptions, keys: Keys) -> zenoh.Session:
+    listen = options.listen
+    if listen is None and options.zenoh_config is None:
+        listen = (DEFAULT_ENDPOINT,)
+    for endpoint in listen or ():
+        if not is_loopback(endpoint):
+            log.warning("armd: listening beyond this machine on %s: anyone who reaches it "
+                        "can command the arm", endpoint)
+    config = zenoh_config(listen, options.connect or None, options.zenoh_config)
+    return open_session(config, f"armd {keys.arm}")
+
+
+def _refuse_duplicate(session: zenoh.Session, keys: Keys) -> None:
+    """Two daemons for one arm name would fight over it: refuse to start the second."""
+    replies = session.liveliness().get(keys.alive, timeout=0.5)
+    for reply in replies:
+        if reply.ok is not None:
+            raise ConfigError(
+                f"an armd for arm {keys.arm!r} is already running on this zenoh network; "
+                f"stop it or give this one another --name"
+            )
+
+
+def _on_signals(control: ControlLoop) -> None:
+    aio = asyncio.get_running_loop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        aio.add_signal_handler(signum, control.request_shutdown)
+
+
+async def _started(control: ControlLoop, runner: asyncio.Task[None]) -> None:
+    """Wait for the loop's first tick, or re-raise why it could not start."""
+    waiter = asyncio.create_task(control.started.wait())
+    await asyncio.wait({waiter, runner}, return_when=asyncio.FIRST_COMPLETED)
+    if runner.done():
+        waiter.cancel()
+        runner.result()  # raises the start-up error
+        raise ConfigError("the control loop ended before it started")
+
+
+def _endpoints(options: DaemonOptions) -> Sequence[str]:
+    if options.listen is not None:
+        return options.listen
+    return () if options.zenoh_config is not None else (DEFAULT_ENDPOINT,)

@@ -1,0 +1,72 @@
+"""The one exception tree of armd.
+
+Every error armd raises derives from :class:`ArmdError` and, where a builtin
+fits, from that builtin too, so callers can catch either.  Errors that travel
+over the API carry a short machine-readable ``code`` next to a message that
+names the offending field and the allowed values.
+"""
+
+from __future__ import annotations
+
+
+class ArmdError(Exception):
+    """Base of every error armd raises."""
+
+
+class ConfigError(ArmdError, ValueError):
+    """A robot definition, a config file or a command-line option is wrong."""
+
+
+class BackendError(ArmdError, RuntimeError):
+    """The backend (simulation or hardware) failed to read or write."""
+
+
+class RequestError(ArmdError, ValueError):
+    """A request to the daemon was refused.
+
+    Attributes:
+        code: machine-readable reason, one of :data:`ERROR_CODES`.
+        message: human-readable text naming the field and the allowed range.
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+    def to_wire(self) -> dict[str, str]:
+        """The ``{"error", "message"}`` map sent in a ``reply_err``."""
+        return {"error": self.code, "message": self.message}
+
+
+ERROR_CODES = (
+    "malformed",  # the payload is not msgpack
+    "invalid",  # wrong shape or type of a field
+    "unknown_type",  # a goal type the daemon does not know
+    "out_of_range",  # a number outside its allowed range (joint limits, speed)
+    "unavailable",  # the arm cannot take goals now (fault, shutting down)
+)
+
+
+class GoalFailed(ArmdError):
+    """A goal ended in a status other than ``succeeded``.
+
+    Attributes:
+        goal_id: id the daemon gave the goal.
+        status: its final status (``aborted``, ``preempted`` or ``canceled``).
+        reason: why, as the daemon reported it.
+    """
+
+    def __init__(self, goal_id: int, status: str, reason: str) -> None:
+        super().__init__(f"goal {goal_id} {status}: {reason}")
+        self.goal_id = goal_id
+        self.status = status
+        self.reason = reason
+
+
+class ArmdTimeout(ArmdError, TimeoutError):
+    """The daemon did not answer, or a goal did not finish, in time."""
+
+
+class NotConnected(ArmdError, ConnectionError):
+    """No daemon answers for this arm on the configured endpoints."""

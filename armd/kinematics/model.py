@@ -1,0 +1,80 @@
+"""Forward kinematics of a robot's frames with Pinocchio.
+
+Pinocchio reads the same MJCF that MuJoCo simulates, sites becoming frames, so
+the kinematics the daemon reports and the physics it drives cannot disagree.
+Vectors in armd follow the joint order of ``robot.toml``; this module maps
+them onto Pinocchio's configuration order once, at load.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from armd.errors import ConfigError
+from armd.robot import FloatArray, Robot
+
+
+class Pose(NamedTuple):
+    """A frame's placement in the base frame.
+
+    Attributes:
+        p: position [m], shape (3,).
+        quat_xyzw: orientation as a unit quaternion (x, y, z, w), shape (4,).
+    """
+
+    p: FloatArray
+    quat_xyzw: FloatArray
+
+
+class Kinematics:
+    """FK of the robot's frames.
+
+    Args:
+        robot: the robot definition; its model file is loaded with Pinocchio.
+
+    Raises:
+        ConfigError: the model lacks a joint of ``robot.toml`` or the tool frame.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.model = pin.buildModelFromMJCF(str(robot.model_path))
+        self.data = self.model.createData()
+        self._q_index = np.array([self._q_index_of(name) for name in robot.joint_names])
+        self._q = pin.neutral(self.model)
+        self.tool_frame = robot.tool_frame
+        self._tool_id = self.frame_id(robot.tool_frame)
+
+    @property
+    def frames(self) -> list[str]:
+        """Names of the model's frames, minus the universe."""
+        return [f.name for f in self.model.frames if f.name != "universe"]
+
+    def frame_id(self, name: str) -> int:
+        """Pinocchio id of a frame.
+
+        Raises:
+            ConfigError: no such frame; the message lists the known ones.
+        """
+        if not self.model.existFrame(name):
+            raise ConfigError(f"frame {name!r} is not in the model; frames: {self.frames}")
+        return int(self.model.getFrameId(name))
+
+    def fk(self, q: FloatArray, frame: str | None = None) -> Pose:
+        """Pose of ``frame`` (default: the tool frame) at joint positions ``q`` [rad]."""
+        frame_id = self._tool_id if frame is None else self.frame_id(frame)
+        self._q[self._q_index] = q
+        pin.forwardKinematics(self.model, self.data, self._q)
+        placement = pin.updateFramePlacement(self.model, self.data, frame_id)
+        quat = pin.Quaternion(placement.rotation).coeffs()  # (x, y, z, w)
+        return Pose(placement.translation.copy(), np.array(quat))
+
+    def _q_index_of(self, joint_name: str) -> int:
+        if not self.model.existJointName(joint_name):
+            raise ConfigError(f"joint {joint_name!r} of robot.toml is not in the Pinocchio model")
+        joint = self.model.joints[self.model.getJointId(joint_name)]
+        if joint.nq != 1:
+            raise ConfigError(f"joint {joint_name!r} has {joint.nq} coordinates; armd drives 1-DoF joints")
+        return int(joint.idx_q)

@@ -1,0 +1,74 @@
+"""What the control loop can be asked to do, and what it reports.
+
+Commands are frozen dataclasses in SI units, already validated by the API
+layer; the loop trusts their shape and checks only what depends on its state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class Mode(str, Enum):
+    """The loop's state machine.
+
+    idle: at rest, no goal; holding: at rest, asked to hold; moving: following a
+    joint motion (and settling after it); streaming: following a target stream;
+    stopping: decelerating to rest; fault: the backend failed, commands refused.
+    """
+
+    IDLE = "idle"
+    MOVING = "moving"
+    HOLDING = "holding"
+    STREAMING = "streaming"
+    STOPPING = "stopping"
+    FAULT = "fault"
+
+
+class GoalStatus(str, Enum):
+    """Goal life cycle: accepted -> active -> one of the terminal states."""
+
+    ACCEPTED = "accepted"
+    ACTIVE = "active"
+    SUCCEEDED = "succeeded"
+    ABORTED = "aborted"
+    PREEMPTED = "preempted"
+    CANCELED = "canceled"
+
+    @property
+    def terminal(self) -> bool:
+        """True for the statuses a goal never leaves."""
+        return self not in (GoalStatus.ACCEPTED, GoalStatus.ACTIVE)
+
+
+@dataclass(frozen=True)
+class JointGoal:
+    """Move to joint positions with a jerk-limited, time-synchronised motion.
+
+    Attributes:
+        q: target positions [rad], in joint order, inside the limits.
+        speed: fraction of the joint limits to use, in (0, 1].
+        type: wire name of the request (``joint`` or ``home``).
+    """
+
+    q: tuple[float, ...]
+    speed: float = 1.0
+    type: str = "joint"
+
+
+@dataclass(frozen=True)
+class StopGoal:
+    """Decelerate to rest (jerk-limited, at full limits), then stay idle."""
+
+    type: str = "stop"
+
+
+@dataclass(frozen=True)
+class HoldGoal:
+    """Keep the present pose: decelerate to rest if moving, then hold there."""
+
+    type: str = "hold"
+
+
+Goal = JointGoal | StopGoal | HoldGoal

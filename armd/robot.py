@@ -1,0 +1,262 @@
+"""Robot definitions: ``robots/<name>/robot.toml`` plus one model file.
+
+The model file (MJCF) is the single source of kinematics and position limits
+for both MuJoCo and Pinocchio; ``robot.toml`` adds what a model cannot say:
+velocity, acceleration and jerk limits, the home pose, the tool frame and the
+loop rate.  Everything is checked on load so a typo fails at start-up with a
+message naming the key, not mid-motion.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from armd.errors import ConfigError
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Directories searched for robot names, after ``$ARMD_ROBOT_PATH`` (colon-separated).
+BUILTIN_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One actuated joint and its limits.
+
+    Attributes:
+        name: joint name, as in the model file.
+        position: (min, max) [rad], from the model file.
+        velocity: max speed [rad/s].
+        acceleration: max acceleration [rad/s^2].
+        jerk: max jerk [rad/s^3].
+    """
+
+    name: str
+    position: tuple[float, float]
+    velocity: float
+    acceleration: float
+    jerk: float
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A checked robot definition.
+
+    Attributes:
+        name: robot name (default key prefix of its daemon).
+        root: directory of ``robot.toml``.
+        model_path: the model file (MJCF).
+        tool_frame: frame reported as ``ee`` in state (an MJCF site).
+        rate: default control-loop rate [Hz].
+        home: home pose [rad], in joint order.
+        joints: the actuated joints, in the order every vector uses.
+        goal_tolerance: joint error under which a goal counts as reached [rad].
+        settle_time: time allowed after a motion ends to get there [s].
+    """
+
+    name: str
+    root: Path
+    model_path: Path
+    tool_frame: str
+    rate: float
+    home: tuple[float, ...]
+    joints: tuple[Joint, ...]
+    goal_tolerance: float = 0.02
+    settle_time: float = 1.0
+
+    @property
+    def dof(self) -> int:
+        """Number of actuated joints."""
+        return len(self.joints)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """Joint names in vector order."""
+        return tuple(j.name for j in self.joints)
+
+    @cached_property
+    def lower(self) -> FloatArray:
+        """Lower position limits [rad]."""
+        return np.array([j.position[0] for j in self.joints])
+
+    @cached_property
+    def upper(self) -> FloatArray:
+        """Upper position limits [rad]."""
+        return np.array([j.position[1] for j in self.joints])
+
+    @cached_property
+    def max_velocity(self) -> FloatArray:
+        """Velocity limits [rad/s]."""
+        return np.array([j.velocity for j in self.joints])
+
+    @cached_property
+    def max_acceleration(self) -> FloatArray:
+        """Acceleration limits [rad/s^2]."""
+        return np.array([j.acceleration for j in self.joints])
+
+    @cached_property
+    def max_jerk(self) -> FloatArray:
+        """Jerk limits [rad/s^3]."""
+        return np.array([j.jerk for j in self.joints])
+
+
+def find_robot(name_or_path: str) -> Path:
+    """Resolve ``--robot``: a path to a robot.toml (or its folder) or a robot name.
+
+    Raises:
+        ConfigError: nothing matches; the message lists the known robot names.
+    """
+    candidate = Path(name_or_path).expanduser()
+    if candidate.is_dir():
+        candidate = candidate / "robot.toml"
+    if candidate.suffix == ".toml" or os.sep in name_or_path:
+        if candidate.is_file():
+            return candidate
+        raise ConfigError(f"robot file {str(candidate)!r} does not exist")
+    for folder in robot_search_path():
+        path = folder / name_or_path / "robot.toml"
+        if path.is_file():
+            return path
+    known = ", ".join(known_robots()) or "none"
+    raise ConfigError(f"unknown robot {name_or_path!r}; known robots: {known}")
+
+
+def robot_search_path() -> list[Path]:
+    """Folders searched for robot names: ``$ARMD_ROBOT_PATH`` then the built-in ``robots/``."""
+    extra = [Path(p) for p in os.environ.get("ARMD_ROBOT_PATH", "").split(":") if p]
+    return [*extra, BUILTIN_ROBOTS]
+
+
+def known_robots() -> list[str]:
+    """Names of the robots found on the search path."""
+    names = {
+        p.parent.name for folder in robot_search_path() if folder.is_dir()
+        for p in folder.glob("*/robot.toml")
+    }
+    return sorted(names)
+
+
+def load_robot(name_or_path: str) -> Robot:
+    """Load and check a robot definition.
+
+    Args:
+        name_or_path: a robot name under ``robots/`` (or ``$ARMD_ROBOT_PATH``), or
+            a path to a ``robot.toml`` or its folder.
+
+    Raises:
+        ConfigError: the file is missing or invalid; the message names the key.
+    """
+    toml_path = find_robot(name_or_path)
+    try:
+        raw = tomllib.loads(toml_path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{toml_path}: not valid TOML: {exc}") from exc
+    return _parse_robot(raw, toml_path)
+
+
+def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
+    where = str(toml_path)
+    root = toml_path.parent
+    model_path = root / _get(raw, "model", str, where)
+    if not model_path.is_file():
+        raise ConfigError(f"{where}: model file {str(model_path)!r} does not exist")
+    limits = _model_position_limits(model_path)
+    joint_tables = _get(raw, "joints", list, where)
+    joints = tuple(_parse_joint(t, i, limits, where) for i, t in enumerate(joint_tables))
+    if not joints:
+        raise ConfigError(f"{where}: 'joints' is empty")
+    names = [j.name for j in joints]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{where}: joint names repeat: {names}")
+    robot = Robot(
+        name=_get(raw, "name", str, where),
+        root=root,
+        model_path=model_path,
+        tool_frame=_get(raw, "tool_frame", str, where),
+        rate=_positive(raw, "rate", where),
+        home=tuple(float(x) for x in _get(raw, "home", list, where)),
+        joints=joints,
+        goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
+        settle_time=_positive(raw, "settle_time", where, default=1.0),
+    )
+    _check_home(robot, where)
+    return robot
+
+
+def _parse_joint(
+    table: Any, index: int, limits: dict[str, tuple[float, float]], where: str
+) -> Joint:
+    here = f"{where}: joints[{index}]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    name = _get(table, "name", str, here)
+    if name not in limits:
+        raise ConfigError(
+            f"{here}: joint {name!r} is not a limited hinge joint of the model; "
+            f"model joints: {sorted(limits)}"
+        )
+    return Joint(
+        name=name,
+        position=limits[name],
+        velocity=_positive(table, "velocity", here),
+        acceleration=_positive(table, "acceleration", here),
+        jerk=_positive(table, "jerk", here),
+    )
+
+
+def _check_home(robot: Robot, where: str) -> None:
+    if len(robot.home) != robot.dof:
+        raise ConfigError(f"{where}: 'home' has {len(robot.home)} values, expected {robot.dof}")
+    for joint, q in zip(robot.joints, robot.home, strict=True):
+        low, high = joint.position
+        if not low <= q <= high:
+            raise ConfigError(
+                f"{where}: home of {joint.name} = {q} rad is outside [{low}, {high}] rad"
+            )
+
+
+def _model_position_limits(model_path: Path) -> dict[str, tuple[float, float]]:
+    """Position limits of the model's limited 1-DoF joints [rad], by name."""
+    import mujoco  # deferred: only robot loading needs it here
+
+    try:
+        model = mujoco.MjModel.from_xml_path(str(model_path))
+    except ValueError as exc:
+        raise ConfigError(f"{model_path}: MuJoCo cannot load it: {exc}") from exc
+    limits: dict[str, tuple[float, float]] = {}
+    one_dof = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    for j in range(model.njnt):
+        if int(model.jnt_type[j]) in one_dof and model.jnt_limited[j]:
+            low, high = model.jnt_range[j]
+            limits[model.joint(j).name] = (float(low), float(high))
+    return limits
+
+
+def _get(table: dict[str, Any], key: str, kind: type, where: str) -> Any:
+    if key not in table:
+        raise ConfigError(f"{where}: missing key {key!r}")
+    value = table[key]
+    if not isinstance(value, kind):
+        raise ConfigError(f"{where}: {key!r} must be a {kind.__name__}, got {value!r}")
+    return value
+
+
+def _positive(table: dict[str, Any], key: str, where: str, default: float | None = None) -> float:
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"{where}: missing key {key!r}")
+        return default
+    value = table[key]
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if not number or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{where}: {key!r} must be a finite number > 0, got {value!r}")
+    return float(value)
