@@ -134,6 +134,7 @@ class Arm:
         self._state: ArmState | None = None
         self._goals: dict[int, tuple[str, str]] = {}
         self._listeners: list[Callable[[ArmState], None]] = []
+        self._event_listeners: list[Callable[[dict[str, Any]], None]] = []
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
         try:
@@ -176,13 +177,27 @@ class Arm:
         Returns:
             A function that unsubscribes.
         """
+        return self._add_listener(self._listeners, callback)
+
+    def on_event(self, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
+        """Call ``callback(event)`` for every event: goal status, mode change, fault.
+
+        Events are maps with ``kind`` (``goal``, ``mode``, ``fault``, ``fault_cleared``)
+        and ``t``; see the README for their fields.
+
+        Returns:
+            A function that unsubscribes.
+        """
+        return self._add_listener(self._event_listeners, callback)
+
+    def _add_listener(self, listeners: list[Any], callback: Any) -> Callable[[], None]:
         with self._lock:
-            self._listeners.append(callback)
+            listeners.append(callback)
 
         def unsubscribe() -> None:
             with self._lock:
-                if callback in self._listeners:
-                    self._listeners.remove(callback)
+                if callback in listeners:
+                    listeners.remove(callback)
 
         return unsubscribe
 
@@ -201,7 +216,9 @@ class Arm:
         q_list = [float(x) for x in np.asarray(q, dtype=float).ravel()]
         return self.send_goal({"type": "joint", "q": q_list, "speed": float(speed)}, wait, timeout)
 
-    def home(self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0) -> GoalHandle:
+    def home(
+        self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0
+    ) -> GoalHandle:
         """Move to the robot's home pose."""
         return self.send_goal({"type": "home", "speed": float(speed)}, wait, timeout)
 
@@ -258,7 +275,8 @@ class Arm:
         for reply in replies:
             if reply.ok is not None:
                 return decode(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
-            error = _decode_error(reply.err.payload.to_bytes())
+            err = reply.err
+            error = _decode_error(b"" if err is None else err.payload.to_bytes())
             raise RequestError(error.get("error", "error"), error.get("message", repr(error)))
         raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {self.timeout} s")
 
@@ -290,15 +308,17 @@ class Arm:
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         event = decode(sample.payload.to_bytes())
-        if event.get("kind") != "goal":
-            return
         with self._lock:
-            known = self._goals.get(event["id"], ("", ""))[0]
-            if known not in TERMINAL:
-                self._goals[event["id"]] = (event["status"], event.get("reason", ""))
-            elif event["status"] == known and event.get("reason"):
-                self._goals[event["id"]] = (known, event["reason"])
-            self._lock.notify_all()
+            if event.get("kind") == "goal":
+                known = self._goals.get(event["id"], ("", ""))[0]
+                if known not in TERMINAL:
+                    self._goals[event["id"]] = (event["status"], event.get("reason", ""))
+                elif event["status"] == known and event.get("reason"):
+                    self._goals[event["id"]] = (known, event["reason"])
+                self._lock.notify_all()
+            listeners = list(self._event_listeners)
+        for listener in listeners:
+            listener(event)
 
     def _goal_status(self, goal_id: int) -> tuple[str, str]:
         with self._lock:

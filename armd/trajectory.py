@@ -175,9 +175,10 @@ class TrajectoryPlanner:
         """
         self._check_inside(target, "target")
         limits = self.limits.scaled(speed)
-        direct = self._plan(start, target, limits)
-        if self._inside_limits(direct):
-            return Motion([Segment(t, direct)])
+        if _within(start, limits):
+            direct = self._plan(start, target, limits)
+            if self._inside_limits(direct):
+                return Motion([Segment(t, direct)])
         brake = self._plan_rest(start, self.limits)  # brake at full limits, then go
         rest = _end_state(brake)
         onward = self._plan(rest, target, limits)
@@ -187,7 +188,9 @@ class TrajectoryPlanner:
         """A jerk-limited stop from ``start``, beginning at loop time ``t`` [s]."""
         return Motion([Segment(t, self._plan_rest(start, self.limits.scaled(speed)))])
 
-    def _plan(self, start: Setpoint, target: FloatArray, limits: KinematicLimits) -> ruckig.Trajectory:
+    def _plan(
+        self, start: Setpoint, target: FloatArray, limits: KinematicLimits
+    ) -> ruckig.Trajectory:
         inp = self._input(start, limits)
         inp.control_interface = ruckig.ControlInterface.Position
         inp.target_position = list(target)
@@ -217,7 +220,9 @@ class TrajectoryPlanner:
         trajectory = ruckig.Trajectory(self.dof)
         try:
             result = self._ruckig.calculate(inp, trajectory)
-        except RuntimeError as exc:  # Ruckig raises on invalid input
+        except (ruckig.RuckigError, RuntimeError, ValueError) as exc:
+            # RuckigError on invalid input; ValueError for result codes the binding
+            # does not name (e.g. -101, trajectory duration too long).
             raise PlanningError(f"Ruckig rejected the motion: {exc}") from exc
         if result not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise PlanningError(f"Ruckig could not plan the motion: {result}")
@@ -231,13 +236,30 @@ class TrajectoryPlanner:
         return True
 
     def _check_inside(self, q: FloatArray, what: str) -> None:
-        outside = (q < self.limits.lower - POSITION_SLACK) | (q > self.limits.upper + POSITION_SLACK)
+        low, high = self.limits.lower - POSITION_SLACK, self.limits.upper + POSITION_SLACK
+        outside = (q < low) | (q > high)
         if np.any(outside):
             i = int(np.argmax(outside))
             raise PlanningError(
                 f"{what}[{i}] = {q[i]:.6g} rad is outside "
                 f"[{self.limits.lower[i]:.6g}, {self.limits.upper[i]:.6g}] rad"
             )
+
+
+def _within(state: Setpoint, limits: KinematicLimits) -> bool:
+    """Tell whether ``state`` is inside ``limits``, so that Ruckig needs no brake phase.
+
+    A state faster than the limits (a preemption at a lower speed) would make
+    Ruckig brake at the slowed-down jerk: far past the robot's own velocity and
+    position limits, or no plan at all.  Such a state brakes at full limits first.
+    """
+    slack = 1.0 + 1e-9
+    dq_at_zero_ddq = state.dq + state.ddq * np.abs(state.ddq) / (2.0 * limits.jerk)
+    return bool(
+        np.all(np.abs(state.ddq) <= limits.acceleration * slack)
+        and np.all(np.abs(state.dq) <= limits.velocity * slack)
+        and np.all(np.abs(dq_at_zero_ddq) <= limits.velocity * slack)
+    )
 
 
 def _end_state(trajectory: ruckig.Trajectory) -> Setpoint:

@@ -85,7 +85,7 @@ async def _stall_run(clock: TimerfdClock | SleepClock) -> tuple[list[Tick], floa
     clock.start()
     ticks = [await clock.wait() for _ in range(10)]
     blocked_from = time.monotonic()
-    time.sleep(0.05)  # noqa: ASYNC251  # the point: stall the event loop
+    time.sleep(0.05)  # the point: stall the event loop
     blocked = time.monotonic() - blocked_from
     ticks += [await clock.wait() for _ in range(10)]
     return ticks, blocked
@@ -177,7 +177,7 @@ def test_make_clock_rejects_bad_rate(rate: float) -> None:
 
 def test_make_clock_rejects_unknown_kind() -> None:
     """The error names the bad kind and the valid ones."""
-    with pytest.raises(ValueError, match="'bogus'.*'timerfd', 'sleep'"):
+    with pytest.raises(ValueError, match=r"'bogus'.*'timerfd', 'sleep'"):
         make_clock(100.0, "bogus")
 
 

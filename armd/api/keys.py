@@ -22,7 +22,8 @@ class Keys:
     def __post_init__(self) -> None:
         if not _ARM_NAME.match(self.arm):
             raise ConfigError(
-                f"arm name {self.arm!r} is not a valid key chunk; use letters, digits, '_', '.', '-'"
+                f"arm name {self.arm!r} is not a valid key chunk; "
+                "use letters, digits, '_', '.', '-'"
             )
 
     def _key(self, leaf: str) -> str:

@@ -11,6 +11,7 @@ tick.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -148,10 +149,8 @@ class ApiServer:
         assert aio is not None
 
         def callback(item: Any) -> None:
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop is closing: drop it
                 aio.call_soon_threadsafe(handler, item)
-            except RuntimeError:  # the event loop is closing; the request is dropped
-                pass
 
         return callback
 

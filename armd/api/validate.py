@@ -34,7 +34,9 @@ def parse_goal(message: dict[str, Any], robot: Robot) -> Goal:
 def _joint_goal(message: dict[str, Any], robot: Robot) -> Goal:
     _only_fields(message, "joint", {"type", "q", "speed"})
     if "q" not in message:
-        raise RequestError("invalid", f"joint goal needs 'q': a list of {robot.dof} positions [rad]")
+        raise RequestError(
+            "invalid", f"joint goal needs 'q': a list of {robot.dof} positions [rad]"
+        )
     q = joint_vector(message["q"], "q", robot)
     return JointGoal(q=q, speed=_speed(message))
 

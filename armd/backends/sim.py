@@ -88,7 +88,7 @@ class SimBackend(Backend):
     def stop(self) -> None:  # noqa: D102
         try:
             self.data.ctrl[self._ctrl] = self.data.qpos[self._qpos]
-        except Exception:  # noqa: BLE001 - the stop path never raises
+        except Exception:
             log.exception("sim stop failed")
 
     def close(self) -> None:  # noqa: D102
@@ -128,7 +128,9 @@ class SimBackend(Backend):
 
 def _open_viewer(model: mujoco.MjModel, data: mujoco.MjData) -> Any:
     if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-        raise ConfigError("--viewer needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set")
+        raise ConfigError(
+            "--viewer needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set"
+        )
     import mujoco.viewer
 
     return mujoco.viewer.launch_passive(model, data, show_left_ui=False, show_right_ui=False)

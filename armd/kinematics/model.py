@@ -76,5 +76,7 @@ class Kinematics:
             raise ConfigError(f"joint {joint_name!r} of robot.toml is not in the Pinocchio model")
         joint = self.model.joints[self.model.getJointId(joint_name)]
         if joint.nq != 1:
-            raise ConfigError(f"joint {joint_name!r} has {joint.nq} coordinates; armd drives 1-DoF joints")
+            raise ConfigError(
+                f"joint {joint_name!r} has {joint.nq} coordinates; armd drives 1-DoF joints"
+            )
         return int(joint.idx_q)

@@ -7,10 +7,10 @@ layer; the loop trusts their shape and checks only what depends on its state.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 
-class Mode(str, Enum):
+class Mode(StrEnum):
     """The loop's state machine.
 
     idle: at rest, no goal; holding: at rest, asked to hold; moving: following a
@@ -26,7 +26,7 @@ class Mode(str, Enum):
     FAULT = "fault"
 
 
-class GoalStatus(str, Enum):
+class GoalStatus(StrEnum):
     """Goal life cycle: accepted -> active -> one of the terminal states."""
 
     ACCEPTED = "accepted"

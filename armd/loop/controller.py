@@ -1,4 +1,4 @@
-"""The fixed-rate control loop: clock -> read -> requests -> trajectory -> safety -> write -> publish.
+"""The fixed-rate control loop: clock, read, requests, trajectory, check, write, publish.
 
 One tick, on the clock's grid:
 
@@ -355,9 +355,9 @@ class ControlLoop:
     def _come_to_rest(self, t: float) -> None:
         record = self._goal
         holding = record is not None and isinstance(record.goal, HoldGoal)
-        if record is not None and isinstance(record.goal, StopGoal | HoldGoal):
-            if not record.status.terminal:
-                self._finish_goal(record, GoalStatus.SUCCEEDED)
+        stopping = record is not None and isinstance(record.goal, StopGoal | HoldGoal)
+        if stopping and record is not None and not record.status.terminal:
+            self._finish_goal(record, GoalStatus.SUCCEEDED)
         self._set_mode(t, Mode.HOLDING if holding else Mode.IDLE)
 
     def _current(self, t: float) -> Setpoint:

@@ -63,7 +63,7 @@ class LoopStats:
         self._report = LoopReport(rate, 0, 0, 0, _EMPTY, _EMPTY)
 
     def record(self, lateness: float, compute: float, missed: int) -> None:
-        """Account one tick: ``lateness`` and ``compute`` [s], ``missed`` ticks skipped before it."""
+        """Account one tick: ``lateness``, ``compute`` [s] and ``missed`` ticks before it."""
         slot = self.ticks % len(self._lateness)
         self._lateness[slot] = lateness
         self._compute[slot] = compute

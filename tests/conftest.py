@@ -1,0 +1,100 @@
+"""Shared fixtures: free loopback ports and real daemons in subprocesses.
+
+Every zenoh session in the tests uses explicit ``tcp/127.0.0.1:<free port>``
+endpoints with multicast and gossip scouting off (armd's defaults), so test
+sessions never find each other.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from armd.client import Arm
+from armd.errors import NotConnected
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Daemon:
+    """A running ``armd`` subprocess."""
+
+    process: subprocess.Popen[str]
+    endpoint: str
+    name: str
+
+    def arm(self, timeout: float = 5.0) -> Arm:
+        """A client connected to this daemon."""
+        return Arm(self.name, self.endpoint, timeout=timeout)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> tuple[int, str]:
+        """Signal the daemon and return (exit code, stderr)."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+        try:
+            _, err = self.process.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            _, err = self.process.communicate()
+            raise
+        return self.process.returncode, err
+
+
+def armd_command(*args: str) -> list[str]:
+    """The ``armd`` command line, run with this interpreter."""
+    return [sys.executable, "-m", "armd.cli", *args]
+
+
+def start_daemon(*args: str, name: str = "desk6", port: int | None = None) -> Daemon:
+    """Start ``armd`` on a free loopback port and wait until it answers."""
+    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    process = subprocess.Popen(
+        armd_command("--listen", endpoint, *args), cwd=REPO, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    daemon = Daemon(process, endpoint, name)
+    deadline = time.monotonic() + 30
+    while True:
+        if process.poll() is not None:
+            raise RuntimeError(f"armd exited early: {process.communicate()[1]}")
+        try:
+            daemon.arm(timeout=1.0).close()
+            return daemon
+        except NotConnected:
+            if time.monotonic() > deadline:
+                process.kill()
+                raise
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def sim_daemon() -> Iterator[Daemon]:
+    """One simulated desk6 daemon shared by a test module."""
+    daemon = start_daemon("--backend", "sim")
+    yield daemon
+    daemon.stop()
+
+
+@pytest.fixture
+def arm(sim_daemon: Daemon) -> Iterator[Arm]:
+    """A client of the module's daemon, with the arm at home and at rest."""
+    with sim_daemon.arm() as client:
+        client.home(timeout=20)
+        yield client
