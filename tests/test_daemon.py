@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from armd.client import Arm, ArmState
-from armd.errors import GoalFailed, RequestError
+from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import load_robot
 from tests.conftest import Daemon, armd_command, free_port, start_daemon
 
@@ -49,9 +49,17 @@ class Recorder:
         with self._lock:
             return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]
 
-    def modes(self) -> list[str]:
+    def modes(self, since_goal: int | None = None) -> list[str]:
+        """Mode changes, from the activation of goal ``since_goal`` on (all if None).
+
+        Events of an earlier goal may still be in flight when a recorder starts.
+        """
         with self._lock:
-            return [e["mode"] for e in self.events if e["kind"] == "mode"]
+            start = -math.inf
+            if since_goal is not None:
+                start = next(e["t"] for e in self.events if e["kind"] == "goal"
+                             and e["id"] == since_goal and e["status"] == "active")
+            return [e["mode"] for e in self.events if e["kind"] == "mode" and e["t"] >= start]
 
 
 def wait_for(predicate: Any, timeout: float = 5.0) -> None:
@@ -76,7 +84,7 @@ def test_joint_goal_is_reached_in_the_simulation(arm: Arm) -> None:
     recorder = Recorder(arm)
     goal = arm.move_joints(FAR, speed=1.0)
     # wait() may return on the state stream before the event arrives on its own key
-    wait_for(lambda: "succeeded" in recorder.goal_statuses(goal.id) and "idle" in recorder.modes())
+    wait_for(lambda: recorder.modes(since_goal=goal.id) == ["moving", "idle"])
     recorder.close()
     assert goal.status == "succeeded"
     state = arm.state()
@@ -84,7 +92,6 @@ def test_joint_goal_is_reached_in_the_simulation(arm: Arm) -> None:
     np.testing.assert_allclose(state.q_cmd, FAR, atol=1e-9)
     assert state.mode == "idle"
     assert recorder.goal_statuses(goal.id) == ["active", "succeeded"]
-    assert recorder.modes() == ["moving", "idle"]
     speeds = np.array([np.abs(s.dq_cmd) for s in recorder.states])
     assert np.all(speeds <= ROBOT.max_velocity * (1 + 1e-6))
 
@@ -102,7 +109,7 @@ def test_stop_mid_motion_decelerates_within_limits(arm: Arm) -> None:
     wait_for(lambda: arm.state().mode == "moving")
     time.sleep(0.4)
     arm.stop(wait=True)
-    wait_for(lambda: recorder.modes()[-1:] == ["idle"])
+    wait_for(lambda: recorder.modes(since_goal=goal.id)[-1:] == ["idle"])
     recorder.close()
     with pytest.raises(GoalFailed) as failure:
         goal.wait(1)
@@ -110,7 +117,7 @@ def test_stop_mid_motion_decelerates_within_limits(arm: Arm) -> None:
     state = arm.state()
     assert state.mode == "idle" and np.all(state.dq_cmd == 0)
     assert np.max(np.abs(state.q_cmd - FAR)) > 0.1  # stopped well short of the target
-    assert recorder.modes() == ["moving", "stopping", "idle"]
+    assert recorder.modes(since_goal=goal.id) == ["moving", "stopping", "idle"]
     assert_smooth(recorder.states)
 
 
@@ -285,3 +292,37 @@ def test_second_daemon_for_the_same_arm_fails_clearly(sim_daemon: Daemon) -> Non
     )
     assert result.returncode == 2
     assert "already running" in result.stderr
+
+
+def test_stop_key_takes_any_payload(arm: Arm) -> None:
+    goal = arm.move_joints(FAR, wait=False)
+    wait_for(lambda: arm.state().mode == "moving")
+    arm.session.put(arm.keys.stop, b"\xc1 not msgpack at all")
+    with pytest.raises(GoalFailed):
+        goal.wait(5)
+    wait_for(lambda: arm.state().mode == "idle")
+
+
+def test_waiting_on_a_goal_times_out_clearly(arm: Arm) -> None:
+    goal = arm.move_joints(FAR, speed=0.3, wait=False)
+    with pytest.raises(ArmdTimeout, match=f"goal {goal.id} still"):
+        goal.wait(timeout=0.05)
+    arm.stop(wait=True)
+
+
+def test_client_without_daemon_says_so() -> None:
+    with pytest.raises(NotConnected, match="no armd for arm 'nobody'"):
+        Arm("nobody", f"tcp/127.0.0.1:{free_port()}", timeout=0.5)
+
+
+def test_state_decimation() -> None:
+    daemon = start_daemon("--backend", "mock", "--state-decimation", "10")
+    try:
+        with daemon.arm() as arm:
+            assert arm.info()["state_rate"] == 50.0
+            samples = [arm.state() for _ in range(10)]
+        gaps = np.diff([s.t for s in samples])
+        assert np.min(gaps) >= 10 / 500 - 1e-6  # never more often than every 10th tick
+        assert np.median(gaps) == pytest.approx(10 / 500, abs=1e-6)
+    finally:
+        assert daemon.stop()[0] == 0
