@@ -184,9 +184,9 @@ class TrajectoryPlanner:
         onward = self._plan(rest, target, limits)
         return Motion([Segment(t, brake), Segment(t + float(brake.duration), onward)])
 
-    def to_rest(self, start: Setpoint, t: float, speed: float = 1.0) -> Motion:
-        """A jerk-limited stop from ``start``, beginning at loop time ``t`` [s]."""
-        return Motion([Segment(t, self._plan_rest(start, self.limits.scaled(speed)))])
+    def to_rest(self, start: Setpoint, t: float) -> Motion:
+        """A jerk-limited stop at full limits from ``start``, beginning at loop time ``t`` [s]."""
+        return Motion([Segment(t, self._plan_rest(start, self.limits))])
 
     def _plan(
         self, start: Setpoint, target: FloatArray, limits: KinematicLimits
@@ -237,7 +237,7 @@ class TrajectoryPlanner:
 
     def _check_inside(self, q: FloatArray, what: str) -> None:
         low, high = self.limits.lower - POSITION_SLACK, self.limits.upper + POSITION_SLACK
-        outside = (q < low) | (q > high)
+        outside = ~np.isfinite(q) | (q < low) | (q > high)
         if np.any(outside):
             i = int(np.argmax(outside))
             raise PlanningError(
