@@ -45,6 +45,7 @@ ERROR_CODES = (
     "unknown_type",  # a goal type the daemon does not know
     "out_of_range",  # a number outside its allowed range (joint limits, speed)
     "unavailable",  # the arm cannot take goals now (fault, shutting down)
+    "internal",  # the daemon failed on a valid request (a bug: please report it)
 )
 
 

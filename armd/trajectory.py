@@ -113,8 +113,8 @@ class Motion:
         for segment in self.segments:
             if t < segment.end or segment is self.segments[-1]:
                 local = min(max(t - segment.start, 0.0), float(segment.trajectory.duration))
-                q, dq, ddq = segment.trajectory.at_time(local)
-                return Setpoint(np.array(q), np.array(dq), np.array(ddq))
+                q, dq, ddq = np.array(segment.trajectory.at_time(local))
+                return Setpoint(q, dq, ddq)
         raise AssertionError("unreachable")  # pragma: no cover
 
 

@@ -18,9 +18,16 @@ ENCODING = "application/msgpack"
 MAX_REQUEST_BYTES = 1 << 20
 
 
+_packer = msgpack.Packer(use_bin_type=True)
+
+
 def encode(message: Any) -> bytes:
-    """Pack a message (maps, lists, str, numbers, None) into msgpack bytes."""
-    return msgpack.packb(message, use_bin_type=True)  # type: ignore[no-any-return]
+    """Pack a message (maps, lists, str, numbers, None) into msgpack bytes.
+
+    Not thread-safe (one shared packer, reused to spare an allocation per tick):
+    call it from the event loop's thread, or use ``msgpack.packb`` elsewhere.
+    """
+    return _packer.pack(message)  # type: ignore[no-any-return]
 
 
 def decode(payload: bytes) -> Any:

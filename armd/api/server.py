@@ -49,7 +49,10 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,
-            "lateness_us": loop.lateness_us._asdict(), "compute_us": loop.compute_us._asdict(),
+            "lateness_us": {"p50": loop.lateness_us.p50, "p99": loop.lateness_us.p99,
+                            "max": loop.lateness_us.max},
+            "compute_us": {"p50": loop.compute_us.p50, "p99": loop.compute_us.p99,
+                           "max": loop.compute_us.max},
         },
     }
 
@@ -105,14 +108,22 @@ class ApiServer:
             keys.event, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
         self.requests = 0  # requests handled (goal, info, stop)
         self.rejected = 0  # requests answered with an error
+        self.publish_errors = 0  # state or event samples zenoh refused
 
     # -- the loop's sink ---------------------------------------------------------
 
     def state(self, sample: StateSample) -> None:  # noqa: D102
-        self._state_pub.put(encode(state_to_wire(sample)))
+        self._put(self._state_pub, encode(state_to_wire(sample)))
 
     def event(self, event: dict[str, Any]) -> None:  # noqa: D102
-        self._event_pub.put(encode(event))
+        self._put(self._event_pub, encode(event))
+
+    def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
+        """Publish without ever raising into the tick (a closing session, say)."""
+        try:
+            publisher.put(payload)
+        except zenoh.ZError:
+            self.publish_errors += 1
 
     # -- serving ---------------------------------------------------------------
 
@@ -169,6 +180,11 @@ class ApiServer:
         except RequestError as exc:
             self.rejected += 1
             query.reply_err(encode(exc.to_wire()), encoding=ENCODING)
+        except Exception as exc:  # a bug must not leave the caller without an answer
+            log.exception("goal request failed")
+            self.rejected += 1
+            error = {"error": "internal", "message": f"the daemon failed on this goal: {exc}"}
+            query.reply_err(encode(error), encoding=ENCODING)
         else:
             reply = {"id": goal_id, "status": "accepted", "type": goal.type}
             query.reply(self.keys.goal, encode(reply), encoding=ENCODING)

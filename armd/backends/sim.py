@@ -45,9 +45,11 @@ class SimBackend(Backend):
     ) -> None:
         self.model = mujoco.MjModel.from_xml_path(str(robot.model_path))
         self.data = mujoco.MjData(self.model)
-        self._qpos = np.array([self._joint(name).qposadr[0] for name in robot.joint_names])
-        self._qvel = np.array([self._joint(name).dofadr[0] for name in robot.joint_names])
-        self._ctrl = np.array([self._actuator_for(name) for name in robot.joint_names])
+        self._qpos = _index([self._joint(name).qposadr[0] for name in robot.joint_names])
+        self._qvel = _index([self._joint(name).dofadr[0] for name in robot.joint_names])
+        self._ctrl = _index([self._actuator_for(name) for name in robot.joint_names])
+        self._timestep = float(self.model.opt.timestep)
+        self._diverged = 0  # MuJoCo's count of bad-acceleration resets
         self._initial = np.array(robot.home if initial_q is None else initial_q, dtype=float)
         self._want_viewer = viewer
         self._viewer: Any = None
@@ -73,14 +75,15 @@ class SimBackend(Backend):
             self.skipped_time += behind - MAX_CATCH_UP
             self._time_offset += behind - MAX_CATCH_UP
             target = t - self._time_offset
-        half_step = 0.5 * self.model.opt.timestep
-        while self.data.time < target - half_step:
-            mujoco.mj_step(self.model, self.data)
+        steps = int((target - self.data.time) / self._timestep + 0.5)
+        if steps > 0:
+            mujoco.mj_step(self.model, self.data, steps)
         self._sync_viewer(t)
-        state = self._state()
-        if not np.all(np.isfinite(state.q)):
-            raise BackendError("simulation diverged: joint positions are not finite")
-        return state
+        diverged = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        if diverged != self._diverged:
+            self._diverged = diverged
+            raise BackendError("simulation diverged: MuJoCo reset it after bad accelerations")
+        return self._state()
 
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
         self.data.ctrl[self._ctrl] = q
@@ -124,6 +127,14 @@ class SimBackend(Backend):
                     and self.model.actuator_trnid[a, 0] == joint_id):
                 return a
         raise ConfigError(f"joint {joint_name!r} has no actuator in the MuJoCo model")
+
+
+def _index(indices: list[int]) -> slice | np.ndarray:
+    """Indices into MuJoCo's arrays: a slice when contiguous (cheaper than fancy indexing)."""
+    first = indices[0]
+    if indices == list(range(first, first + len(indices))):
+        return slice(first, first + len(indices))
+    return np.array(indices)
 
 
 def _open_viewer(model: mujoco.MjModel, data: mujoco.MjData) -> Any:

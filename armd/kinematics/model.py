@@ -44,6 +44,10 @@ class Kinematics:
         self.data = self.model.createData()
         self._q_index = np.array([self._q_index_of(name) for name in robot.joint_names])
         self._q = pin.neutral(self.model)
+        self._identity_order = bool(
+            self.model.nq == len(self._q_index)
+            and np.array_equal(self._q_index, np.arange(self.model.nq))
+        )
         self.tool_frame = robot.tool_frame
         self._tool_id = self.frame_id(robot.tool_frame)
 
@@ -65,11 +69,15 @@ class Kinematics:
     def fk(self, q: FloatArray, frame: str | None = None) -> Pose:
         """Pose of ``frame`` (default: the tool frame) at joint positions ``q`` [rad]."""
         frame_id = self._tool_id if frame is None else self.frame_id(frame)
-        self._q[self._q_index] = q
-        pin.forwardKinematics(self.model, self.data, self._q)
+        if self._identity_order:
+            configuration = q
+        else:
+            self._q[self._q_index] = q
+            configuration = self._q
+        pin.forwardKinematics(self.model, self.data, configuration)
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
-        quat = pin.Quaternion(placement.rotation).coeffs()  # (x, y, z, w)
-        return Pose(placement.translation.copy(), np.array(quat))
+        xyz_quat = pin.SE3ToXYZQUAT(placement)  # (x, y, z, qx, qy, qz, qw)
+        return Pose(xyz_quat[:3], xyz_quat[3:])
 
     def _q_index_of(self, joint_name: str) -> int:
         if not self.model.existJointName(joint_name):

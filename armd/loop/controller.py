@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -239,7 +240,7 @@ class ControlLoop:
         except Exception as exc:  # any backend failure is a fault, never a crash
             self._fault(t, f"backend read failed: {exc}")
             return False
-        if not (np.all(np.isfinite(measured.q)) and np.all(np.isfinite(measured.dq))):
+        if not math.isfinite(np.add.reduce(measured.q) + np.add.reduce(measured.dq)):
             self._fault(t, "backend returned non-finite joint state")
             return False
         self._measured = measured
@@ -255,10 +256,11 @@ class ControlLoop:
 
     def _check(self, setpoint: Setpoint) -> bool:
         """Last guard before the backend: finite and inside the position limits."""
-        if not np.all(np.isfinite(setpoint.q)):
+        q = setpoint.q
+        if not math.isfinite(np.add.reduce(q)):
             self._fault(self._now, "trajectory produced a non-finite setpoint")
             return False
-        np.clip(setpoint.q, self.robot.lower, self.robot.upper, out=setpoint.q)
+        np.minimum(np.maximum(q, self.robot.lower, out=q), self.robot.upper, out=q)
         return True
 
     # -- state machine ---------------------------------------------------------

@@ -77,7 +77,9 @@ class LoopStats:
     @property
     def report(self) -> LoopReport:
         """The latest summary (refreshed every ``refresh`` ticks)."""
-        return self._report._replace(ticks=self.ticks, missed=self.missed, overruns=self.overruns)
+        r = self._report
+        return LoopReport(r.rate, self.ticks, self.missed, self.overruns, r.lateness_us,
+                          r.compute_us)
 
     def _summarise(self) -> LoopReport:
         n = min(self.ticks, len(self._lateness))
@@ -88,6 +90,9 @@ class LoopStats:
 
 
 def _distribution(seconds: np.ndarray) -> Distribution:
-    p50, p99 = np.percentile(seconds, [50, 99]) * 1e6
-    return Distribution(round(float(p50), 1), round(float(p99), 1),
-                        round(float(seconds.max()) * 1e6, 1))
+    """Nearest-rank percentiles: one partial sort, cheap enough to run between ticks."""
+    n = len(seconds)
+    ranks = sorted({(n - 1) // 2, (99 * (n - 1)) // 100, n - 1})
+    ordered = np.partition(seconds, ranks)
+    p50, p99, top = (float(ordered[k]) * 1e6 for k in ((n - 1) // 2, (99 * (n - 1)) // 100, n - 1))
+    return Distribution(round(p50, 1), round(p99, 1), round(top, 1))

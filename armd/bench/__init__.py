@@ -1,0 +1,43 @@
+"""Benchmarks: ``armd bench <name>``, distributions printed, never asserted.
+
+Speed on these shared, noisy machines is judged by a distribution and a ratio
+against a baseline run in the same process (DESIGN.md, testing rules), so each
+benchmark prints both and exits 0 whatever the numbers say.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
+
+__all__ = ["LoopBenchOptions", "RunResult", "bench_parser", "main", "run_loop_bench"]
+
+
+def bench_parser() -> argparse.ArgumentParser:
+    """Build the ``armd bench`` command line: one subcommand per benchmark."""
+    parser = argparse.ArgumentParser(
+        prog="armd bench", description="Benchmarks of armd; they print distributions and exit 0.")
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    loop = sub.add_parser(
+        "loop", help="control-loop wake-up lateness and compute time vs a naive asyncio.sleep loop",
+        description="Run the real control loop (sim backend, state published over zenoh) at each "
+        "rate, then the same loop on a naive asyncio.sleep clock; print lateness and compute "
+        "percentiles, missed ticks and the naive/armd median-lateness ratio.")
+    add_loop_arguments(loop)
+    return parser
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run ``armd bench ARGS``; called by :func:`armd.cli.main`.
+
+    Returns:
+        The exit code: 0 once the benchmark ran (goals are informational).
+    """
+    ns = bench_parser().parse_args(list(argv))
+    if ns.bench == "loop":
+        options = LoopBenchOptions.from_namespace(ns)
+        run_loop_bench(options)
+        return 0
+    raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover
