@@ -44,7 +44,7 @@ def _run_daemon(args: list[str]) -> int:
         listen=tuple(ns.listen) if ns.listen else None, connect=tuple(ns.connect),
         zenoh_config=ns.zenoh_config, state_decimation=ns.state_decimation,
         viewer=ns.viewer, initial_q=tuple(ns.initial_q) if ns.initial_q else None,
-        clock=ns.clock,
+        clock=ns.clock, spin=ns.spin_us * 1e-6,
     )
     return asyncio.run(run_daemon(options))
 
@@ -70,6 +70,9 @@ def daemon_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--initial-q", type=float, nargs="+", metavar="RAD",
                    help="start pose of the sim/mock arm [rad] (default: home)")
+    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                   help="busy-wait the last US µs before each tick: ticks on time with a warm "
+                   "CPU, at the cost of US * rate of a core (default 0: off)")
     p.add_argument("--clock", default="timerfd", choices=["timerfd", "sleep"],
                    help=argparse.SUPPRESS)
     return p

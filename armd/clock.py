@@ -33,7 +33,6 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
 from typing import NamedTuple, Protocol, runtime_checkable
 
 __all__ = ["PeriodicClock", "SleepClock", "Tick", "TimerfdClock", "make_clock"]
@@ -262,13 +261,19 @@ class TimerfdClock(_GridClock):
     its first ``wait()``; it may move to a new loop once the old one closed.
     """
 
-    def __init__(self, period: float) -> None:
+    def __init__(self, period: float, spin: float = 0.0) -> None:
         """Create a stopped clock (no fd yet).
 
         Args:
             period: Grid spacing [s]; finite, >= 1 ns.
+            spin: Wake this long before each grid point and busy-wait the rest
+                [s], in [0, period / 2].  Trades CPU (spin / period of a core)
+                for wake-ups on the grid point itself, with the CPU warm.
         """
         super().__init__(period)
+        if not (math.isfinite(spin) and 0.0 <= spin <= period / 2):
+            raise ValueError(f"spin must be in [0, period/2] = [0, {period / 2:g}] s, got {spin!r}")
+        self._spin_ns = _to_ns(spin, "spin")
         self._fd: int | None = None
         self._expired = 0  # kernel expiration count since arming == grid index
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -289,7 +294,7 @@ class TimerfdClock(_GridClock):
         t0_ns = self._origin_ns(t0)
         if self._fd is None:
             self._fd = _timerfd_create()
-        _timerfd_arm(self._fd, t0_ns + self._period_ns, self._period_ns)
+        _timerfd_arm(self._fd, t0_ns + self._period_ns - self._spin_ns, self._period_ns)
         self._expired = 0  # timerfd_settime resets the kernel count too
         self._reset_grid(t0_ns)
 
@@ -349,6 +354,12 @@ class TimerfdClock(_GridClock):
     async def _next_event(self, loop: asyncio.AbstractEventLoop) -> None:
         """Block until the reader sees an expiration (or a spurious wake)."""
         self._require_fd()
+        if self._spin_ns and self._expired > self._last_index:
+            # Woken ``spin`` early on purpose: busy-wait to the grid point.
+            grid_ns = self._grid_ns(self._last_index + 1)
+            while time.monotonic_ns() < grid_ns:
+                pass
+            return
         if self._expired > self._last_index:
             # The kernel counted a grid point that our monotonic reading has
             # not reached. Both are CLOCK_MONOTONIC, so this gap is at most
@@ -434,12 +445,13 @@ class SleepClock(_GridClock):
         self._closed = True
 
 
-def make_clock(rate_hz: float, kind: str = "timerfd") -> PeriodicClock:
+def make_clock(rate_hz: float, kind: str = "timerfd", spin: float = 0.0) -> PeriodicClock:
     """Create a stopped periodic clock; call ``start()`` then ``wait()``.
 
     Args:
         rate_hz: Tick rate [Hz]; finite and > 0. Period is ``1 / rate_hz``.
         kind: ``"timerfd"`` (precise, Linux) or ``"sleep"`` (baseline).
+        spin: timerfd only: busy-wait the last ``spin`` seconds before each tick.
 
     Returns:
         A ``TimerfdClock`` or ``SleepClock``.
@@ -447,13 +459,12 @@ def make_clock(rate_hz: float, kind: str = "timerfd") -> PeriodicClock:
     Raises:
         ValueError: For an unknown kind or a bad rate.
     """
-    factories: dict[str, Callable[[float], PeriodicClock]] = {
-        "timerfd": TimerfdClock,
-        "sleep": SleepClock,
-    }
-    if kind not in factories:
-        valid = ", ".join(repr(k) for k in factories)
+    kinds = ("timerfd", "sleep")
+    if kind not in kinds:
+        valid = ", ".join(repr(k) for k in kinds)
         raise ValueError(f"unknown clock kind {kind!r}; valid kinds: {valid}")
     if not math.isfinite(rate_hz) or rate_hz <= 0:
         raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
-    return factories[kind](1.0 / rate_hz)
+    if kind == "sleep":
+        return SleepClock(1.0 / rate_hz)
+    return TimerfdClock(1.0 / rate_hz, spin=spin)

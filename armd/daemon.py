@@ -12,7 +12,7 @@ import asyncio
 import logging
 import signal
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -45,7 +45,7 @@ class DaemonOptions:
     viewer: bool = False
     initial_q: tuple[float, ...] | None = None
     clock: str = "timerfd"
-    extra: dict[str, str] = field(default_factory=dict)
+    spin: float = 0.0
 
 
 async def run_daemon(options: DaemonOptions) -> int:
@@ -55,6 +55,11 @@ async def run_daemon(options: DaemonOptions) -> int:
     rate = options.rate or robot.rate
     if not (0 < rate <= 5000):
         raise ConfigError(f"--rate {rate} Hz is outside (0, 5000] Hz")
+    if not 0 <= options.spin <= 0.5 / rate:
+        raise ConfigError(
+            f"--spin-us {options.spin * 1e6:g} is outside [0, {0.5e6 / rate:g}] µs "
+            f"(half the period at {rate:g} Hz)"
+        )
     if options.state_decimation < 1:
         raise ConfigError("--state-decimation must be >= 1")
     kinematics = Kinematics(robot)
@@ -66,7 +71,7 @@ async def run_daemon(options: DaemonOptions) -> int:
                             rate / options.state_decimation)
         server = ApiServer(session, keys, info)
         config = LoopConfig(rate=rate, state_decimation=options.state_decimation,
-                            clock=options.clock)
+                            clock=options.clock, spin=options.spin)
         control = ControlLoop(robot, backend, kinematics, config, server)
         _on_signals(control)
         runner = asyncio.create_task(control.run())

@@ -21,7 +21,7 @@ import pytest
 
 from armd.clock import PeriodicClock, SleepClock, Tick, TimerfdClock, make_clock
 
-KINDS = ["timerfd", "sleep"]
+KINDS = ["timerfd", "sleep", "timerfd+spin"]  # +spin: wakes 0.5 ms early, busy-waits the rest
 RATE_HZ = 500.0
 PERIOD = 1.0 / RATE_HZ
 T = TypeVar("T")
@@ -38,7 +38,8 @@ def _run(factory: Callable[[], Awaitable[T]], timeout: float = 20.0) -> T:
 
 def _new(kind: str) -> TimerfdClock | SleepClock:
     """Create a 500 Hz clock of ``kind`` with its concrete type (for totals)."""
-    clock = make_clock(RATE_HZ, kind)
+    kind, _, spin = kind.partition("+")
+    clock = make_clock(RATE_HZ, kind, spin=0.5e-3 if spin else 0.0)
     assert isinstance(clock, TimerfdClock | SleepClock)
     return clock
 
@@ -242,3 +243,8 @@ def test_wait_before_start_and_concurrent_wait_raise(kind: str) -> None:
         _run(body)
     finally:
         clock.close()
+
+
+def test_spin_is_bounded_by_half_a_period() -> None:
+    with pytest.raises(ValueError, match=r"spin must be in \[0, period/2\]"):
+        make_clock(RATE_HZ, "timerfd", spin=0.6 * PERIOD)

@@ -86,6 +86,7 @@ class LoopBenchOptions:
             are judged at this rate.
         robot: robot name under ``robots/`` or a ``robot.toml`` path.
         publish: publish state over zenoh every tick (else a null sink).
+        spin: also run armd at the baseline rate with this clock spin [s] (0: no such run).
     """
 
     duration: float = 10.0
@@ -93,12 +94,13 @@ class LoopBenchOptions:
     baseline_rate: float = 500.0
     robot: str = "desk6"
     publish: bool = True
+    spin: float = 250e-6
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> LoopBenchOptions:
         """Options from the parsed ``armd bench loop`` command line."""
         return cls(duration=ns.duration, rates=tuple(ns.rates), baseline_rate=ns.baseline_rate,
-                   robot=ns.robot, publish=not ns.no_publish)
+                   robot=ns.robot, publish=not ns.no_publish, spin=ns.spin_us * 1e-6)
 
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,6 +114,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default 500)")
     parser.add_argument("--robot", default="desk6",
                         help="robot name under robots/ or a robot.toml path (default desk6)")
+    parser.add_argument("--spin-us", type=float, default=250.0, metavar="US",
+                        help="add an armd run at the baseline rate whose clock busy-waits the "
+                        "last US µs before each tick (armd --spin-us); 0 skips it (default 250)")
     parser.add_argument("--no-publish", action="store_true",
                         help="discard state instead of publishing it over zenoh")
 
@@ -318,7 +323,7 @@ async def _drive(control: ControlLoop, poses: Sequence[tuple[float, ...]]) -> No
 
 async def _run_once(
     name: str, clock: str, rate: float, duration: float, robot: Robot,
-    kinematics: Kinematics, link: _Link | None,
+    kinematics: Kinematics, link: _Link | None, spin: float = 0.0,
 ) -> RunResult:
     """One run: warm up, record ``duration`` s [s], shut down, count samples."""
     backend = SimBackend(robot)
@@ -332,7 +337,8 @@ async def _run_once(
             sink: Any = server
         else:
             counter, sink = None, _NullSink()
-        control = ControlLoop(robot, backend, kinematics, LoopConfig(rate=rate, clock=clock), sink)
+        config = LoopConfig(rate=rate, clock=clock.split("+")[0], spin=spin)
+        control = ControlLoop(robot, backend, kinematics, config, sink)
         control.stats = stats  # keeps every sample; the loop reads it only via its API
         stats.control = control
         home = tuple(robot.home)
@@ -380,13 +386,15 @@ async def _run_all(
     options: LoopBenchOptions, robot: Robot, kinematics: Kinematics, link: _Link | None,
     progress: Callable[[str], None],
 ) -> list[RunResult]:
-    plan = [("armd", "timerfd", rate) for rate in options.rates]
-    plan.append(("naive", "sleep", options.baseline_rate))
+    plan = [("armd", "timerfd", rate, 0.0) for rate in options.rates]
+    if options.spin > 0:
+        plan.append(("armd", "timerfd+spin", options.baseline_rate, options.spin))
+    plan.append(("naive", "sleep", options.baseline_rate, 0.0))
     results = []
-    for name, clock, rate in plan:
-        progress(f"  {name:<5} {clock:<7} {rate:6g} Hz for {options.duration:g} s ...")
+    for name, clock, rate, spin in plan:
+        progress(f"  {name:<5} {clock:<12} {rate:6g} Hz for {options.duration:g} s ...")
         results.append(await _run_once(name, clock, rate, options.duration, robot, kinematics,
-                                       link))
+                                       link, spin))
     return results
 
 
@@ -429,16 +437,16 @@ def _environment(options: LoopBenchOptions) -> str:
 
 def format_report(results: Sequence[RunResult], baseline_rate: float) -> str:
     """Format the table of runs, the naive/armd ratio and the goals' PASS/MISS lines."""
-    header = (f"{'run':<6}{'clock':<8}{'rate':>6}{'ticks':>7}{'missed':>7}"
+    header = (f"{'run':<6}{'clock':<14}{'rate':>6}{'ticks':>7}{'missed':>7}"
               f"{'late p50':>10}{'p99':>8}{'max':>8}{'comp p50':>10}{'p99':>8}{'max':>8}"
               f"{'moving':>8}{'states recv/pub':>17}")
-    units = f"{'':<6}{'':<8}{'[Hz]':>6}{'':>7}{'':>7}{'[µs]':>10}{'':>16}{'[µs]':>10}"
+    units = f"{'':<6}{'':<14}{'[Hz]':>6}{'':>7}{'':>7}{'[µs]':>10}{'':>16}{'[µs]':>10}"
     lines = ["", header, units, "-" * len(header)]
     for r in results:
         late, comp = r.lateness_us, r.compute_us
         states = "-" if r.received < 0 else f"{r.received}/{r.published}"
         lines.append(
-            f"{r.name:<6}{r.clock:<8}{r.rate:>6g}{r.ticks:>7}{r.missed:>7}"
+            f"{r.name:<6}{r.clock:<14}{r.rate:>6g}{r.ticks:>7}{r.missed:>7}"
             f"{late.p50:>10.0f}{late.p99:>8.0f}{late.max:>8.0f}"
             f"{comp.p50:>10.0f}{comp.p99:>8.0f}{comp.max:>8.0f}"
             f"{r.moving:>7.0%} {states:>17}")
@@ -450,13 +458,20 @@ def format_report(results: Sequence[RunResult], baseline_rate: float) -> str:
 
 
 def _verdicts(results: Sequence[RunResult], baseline_rate: float) -> list[str]:
-    armd = next((r for r in results if r.name == "armd" and r.rate == baseline_rate), None)
+    armd_runs = [r for r in results if r.name == "armd" and r.rate == baseline_rate and r.ticks]
     naive = next((r for r in results if r.name == "naive"), None)
-    if armd is None or naive is None or armd.ticks == 0 or naive.ticks == 0:
+    if not armd_runs or naive is None or naive.ticks == 0:
         return [f"goals: n/a (no armd run at the baseline rate {baseline_rate:g} Hz)"]
+    lines: list[str] = []
+    for armd in armd_runs:
+        lines += _verdicts_of(armd, naive, baseline_rate)
+    return [*lines, "(informational: timing on shared VMs is noisy; the exit code is 0 regardless)"]
+
+
+def _verdicts_of(armd: RunResult, naive: RunResult, baseline_rate: float) -> list[str]:
     # A spinning clock can reach a 0 µs median; floor it at 0.1 µs to keep a number.
     ratio = naive.lateness_us.p50 / max(armd.lateness_us.p50, 0.1)
-    at = f"at {baseline_rate:g} Hz"
+    at = f"at {baseline_rate:g} Hz ({armd.clock})"
     late, comp, naive_late = armd.lateness_us.p50, armd.compute_us.p50, naive.lateness_us.p50
     checks = [
         (f"median lateness {at}: {_us(late)} µs < {GOALS['lateness_p50_us']:g} µs",
@@ -466,8 +481,7 @@ def _verdicts(results: Sequence[RunResult], baseline_rate: float) -> list[str]:
         (f"median lateness naive/armd {at}: {_us(naive_late)} / {_us(late)} µs = {ratio:.1f}x "
          f">= {GOALS['ratio']:g}x", ratio >= GOALS["ratio"]),
     ]
-    return [f"{'PASS' if ok else 'MISS'}  {text}" for text, ok in checks] + [
-        "(informational: timing on shared VMs is noisy; the exit code is 0 regardless)"]
+    return [f"{'PASS' if ok else 'MISS'}  {text}" for text, ok in checks]
 
 
 def _us(value: float) -> str:

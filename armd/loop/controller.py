@@ -51,12 +51,15 @@ class LoopConfig:
         rate: tick rate [Hz].
         state_decimation: publish state every this many ticks.
         clock: ``timerfd`` (precise) or ``sleep`` (naive baseline).
+        spin: busy-wait this long before each tick instead of sleeping [s]
+            (timerfd only; costs spin * rate of a core).
         shutdown_timeout: longest wait for the arm to come to rest on shutdown [s].
     """
 
     rate: float
     state_decimation: int = 1
     clock: str = "timerfd"
+    spin: float = 0.0
     shutdown_timeout: float = 5.0
 
 
@@ -193,7 +196,7 @@ class ControlLoop:
             initial = await self.backend.connect()
             self._measured = initial
             self._setpoint = Setpoint.at_rest(initial.q)  # first setpoint = measured: no jump
-            self._clock = make_clock(self.config.rate, self.config.clock)
+            self._clock = make_clock(self.config.rate, self.config.clock, self.config.spin)
             self._clock.start()
             self.started.set()
             while not self._finished():
