@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 from armd.errors import ConfigError
 
@@ -15,9 +15,22 @@ _ARM_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 @dataclass(frozen=True)
 class Keys:
-    """The key expressions of the arm named ``arm``."""
+    """The key expressions of the arm named ``arm``: each attribute is ``armd/<arm>/<name>``.
+
+    Raises:
+        ConfigError: ``arm`` is not usable as one key chunk.
+    """
 
     arm: str
+    state: str = field(init=False)  # publisher: state samples
+    event: str = field(init=False)  # publisher: goal, mode and fault events
+    info: str = field(init=False)  # queryable: the arm's description
+    goal: str = field(init=False)  # queryable: submit a goal
+    stop: str = field(init=False)  # subscriber: any payload stops the arm
+    stream: str = field(init=False)  # subscriber: streaming targets
+    ik: str = field(init=False)  # queryable: inverse kinematics
+    fk: str = field(init=False)  # queryable: forward kinematics
+    alive: str = field(init=False)  # liveliness token
 
     def __post_init__(self) -> None:
         if not _ARM_NAME.match(self.arm):
@@ -25,42 +38,6 @@ class Keys:
                 f"arm name {self.arm!r} is not a valid key chunk; "
                 "use letters, digits, '_', '.', '-'"
             )
-
-    def _key(self, leaf: str) -> str:
-        return f"armd/{self.arm}/{leaf}"
-
-    @property
-    def state(self) -> str:  # noqa: D102
-        return self._key("state")
-
-    @property
-    def event(self) -> str:  # noqa: D102
-        return self._key("event")
-
-    @property
-    def info(self) -> str:  # noqa: D102
-        return self._key("info")
-
-    @property
-    def goal(self) -> str:  # noqa: D102
-        return self._key("goal")
-
-    @property
-    def stop(self) -> str:  # noqa: D102
-        return self._key("stop")
-
-    @property
-    def stream(self) -> str:  # noqa: D102
-        return self._key("stream")
-
-    @property
-    def ik(self) -> str:  # noqa: D102
-        return self._key("ik")
-
-    @property
-    def fk(self) -> str:  # noqa: D102
-        return self._key("fk")
-
-    @property
-    def alive(self) -> str:  # noqa: D102
-        return self._key("alive")
+        for key in fields(self):
+            if key.name != "arm":
+                object.__setattr__(self, key.name, f"armd/{self.arm}/{key.name}")
