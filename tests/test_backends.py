@@ -9,7 +9,7 @@ import pytest
 
 from armd.backends import make_backend
 from armd.backends.sim import MAX_CATCH_UP, SimBackend
-from armd.errors import ConfigError
+from armd.errors import BackendError, ConfigError
 from armd.robot import load_robot
 
 ROBOT = load_robot("desk6")
@@ -100,3 +100,18 @@ def test_unknown_backend_and_viewer_without_display_are_refused(
     sim = make_backend("sim", ROBOT, viewer=True)
     with pytest.raises(ConfigError, match="needs a display"):
         asyncio.run(sim.connect())
+
+
+def test_sim_divergence_is_a_backend_error_not_a_jump() -> None:
+    async def run() -> None:
+        sim = SimBackend(ROBOT)
+        await sim.connect()
+        await sim.read(0.0)
+        await sim.read(0.002)
+        sim.data.qvel[:] = 1e30  # blow the simulation up
+        with pytest.raises(BackendError, match="diverged"):
+            await sim.read(0.004)
+        state = await sim.read(0.006)  # MuJoCo reset it; reading goes on
+        assert np.all(np.isfinite(state.q))
+
+    asyncio.run(run())

@@ -49,7 +49,6 @@ class SimBackend(Backend):
         self._qvel = _index([self._joint(name).dofadr[0] for name in robot.joint_names])
         self._ctrl = _index([self._actuator_for(name) for name in robot.joint_names])
         self._timestep = float(self.model.opt.timestep)
-        self._diverged = 0  # MuJoCo's count of bad-acceleration resets
         self._initial = np.array(robot.home if initial_q is None else initial_q, dtype=float)
         self._want_viewer = viewer
         self._viewer: Any = None
@@ -75,14 +74,14 @@ class SimBackend(Backend):
             self.skipped_time += behind - MAX_CATCH_UP
             self._time_offset += behind - MAX_CATCH_UP
             target = t - self._time_offset
-        steps = int((target - self.data.time) / self._timestep + 0.5)
+        before = self.data.time
+        steps = int((target - before) / self._timestep + 0.5)
         if steps > 0:
             mujoco.mj_step(self.model, self.data, steps)
+            if self.data.time < before + 0.5 * self._timestep:  # MuJoCo reset it: diverged
+                self._time_offset = t - self.data.time
+                raise BackendError("simulation diverged: MuJoCo reset it after bad accelerations")
         self._sync_viewer(t)
-        diverged = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
-        if diverged != self._diverged:
-            self._diverged = diverged
-            raise BackendError("simulation diverged: MuJoCo reset it after bad accelerations")
         return self._state()
 
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
