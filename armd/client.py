@@ -34,6 +34,9 @@ from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import FloatArray
 
 TERMINAL = frozenset({"succeeded", "aborted", "preempted", "canceled"})
+#: How long a newer goal must be in state before a goal with no final event counts
+#: as replaced [s].
+SUPERSEDED_GRACE = 1.0
 
 
 @dataclass(frozen=True)
@@ -135,12 +138,14 @@ class Arm:
         self._goals: dict[int, tuple[str, str]] = {}
         self._listeners: list[Callable[[ArmState], None]] = []
         self._event_listeners: list[Callable[[dict[str, Any]], None]] = []
+        self._daemon_gone = False
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
         try:
             self._subs = [
                 self.session.declare_subscriber(self.keys.state, self._on_state),
                 self.session.declare_subscriber(self.keys.event, self._on_event),
+                self.session.liveliness().declare_subscriber(self.keys.alive, self._on_alive),
             ]
             self._info = self._wait_for_daemon(endpoints)
         except BaseException:
@@ -306,6 +311,11 @@ class Arm:
         for listener in listeners:
             listener(state)
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._daemon_gone = sample.kind == zenoh.SampleKind.DELETE
+            self._lock.notify_all()
+
     def _on_event(self, sample: zenoh.Sample) -> None:
         event = decode(sample.payload.to_bytes())
         with self._lock:
@@ -325,16 +335,34 @@ class Arm:
             return self._goals.get(goal_id, ("accepted", ""))
 
     def _wait_goal(self, goal_id: int, timeout: float | None) -> tuple[str, str]:
+        """Wait for a terminal status, from events or, as a fallback, from state.
+
+        Events are published without blocking the daemon's tick, so under
+        congestion one may be lost.  State always carries the latest goal: once a
+        newer goal has been there for :data:`SUPERSEDED_GRACE` without our goal's
+        final event, ours was replaced.
+        """
         deadline = None if timeout is None else time.monotonic() + timeout
+        superseded_since: float | None = None
         with self._lock:
             while True:
                 status, reason = self._goals.get(goal_id, ("accepted", ""))
                 if status in TERMINAL:
                     return status, reason
-                remaining = None if deadline is None else deadline - time.monotonic()
+                if self._daemon_gone:
+                    raise NotConnected(f"the daemon of arm {self.keys.arm!r} went away "
+                                       f"while goal {goal_id} was {status}")
+                now = time.monotonic()
+                latest = None if self._state is None else self._state.goal
+                if latest is not None and latest["id"] > goal_id:
+                    superseded_since = superseded_since or now
+                    if now - superseded_since > SUPERSEDED_GRACE:
+                        return "preempted", (f"superseded by goal {latest['id']} (the final "
+                                             "event of this goal was not received)")
+                remaining = None if deadline is None else deadline - now
                 if remaining is not None and remaining <= 0:
                     raise ArmdTimeout(f"goal {goal_id} still {status} after {timeout} s")
-                self._lock.wait(remaining)
+                self._lock.wait(0.1 if remaining is None else min(remaining, 0.1))
 
 
 def _client_config(endpoints: list[str], config_file: str | Path | None) -> zenoh.Config:

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import signal
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,13 +22,17 @@ import zenoh
 from armd.api.keys import Keys
 from armd.api.server import ApiServer, info_to_wire
 from armd.api.transport import DEFAULT_ENDPOINT, is_loopback, open_session, zenoh_config
+from armd.api.validate import joint_vector
 from armd.backends import make_backend
-from armd.errors import ConfigError
+from armd.errors import ConfigError, RequestError
 from armd.kinematics import Kinematics
 from armd.loop import ControlLoop, LoopConfig
-from armd.robot import load_robot
+from armd.robot import Robot, load_robot
 
 log = logging.getLogger("armd")
+
+#: Longest wait for a ``--connect`` peer before checking for a duplicate daemon [s].
+PEER_WAIT = 2.0
 
 
 @dataclass(frozen=True)
@@ -50,30 +56,22 @@ class DaemonOptions:
 
 async def run_daemon(options: DaemonOptions) -> int:
     """Run until SIGINT/SIGTERM; return the process exit code."""
+    shutdown = _ShutdownSignals()  # first: a signal during start-up must end it cleanly too
     robot = load_robot(options.robot)
     keys = Keys(options.name or robot.name)
-    rate = options.rate or robot.rate
-    if not (0 < rate <= 5000):
-        raise ConfigError(f"--rate {rate} Hz is outside (0, 5000] Hz")
-    if not 0 <= options.spin <= 0.5 / rate:
-        raise ConfigError(
-            f"--spin-us {options.spin * 1e6:g} is outside [0, {0.5e6 / rate:g}] µs "
-            f"(half the period at {rate:g} Hz)"
-        )
-    if options.state_decimation < 1:
-        raise ConfigError("--state-decimation must be >= 1")
+    rate = _check_options(options, robot)
     kinematics = Kinematics(robot)
     backend = make_backend(options.backend, robot, options.initial_q, options.viewer)
     session = _open(options, keys)
     try:
-        _refuse_duplicate(session, keys)
+        _refuse_duplicate(session, keys, expect_peers=bool(options.connect))
         info = info_to_wire(keys, robot, kinematics, backend.kind, rate,
                             rate / options.state_decimation)
         server = ApiServer(session, keys, info)
         config = LoopConfig(rate=rate, state_decimation=options.state_decimation,
                             clock=options.clock, spin=options.spin)
         control = ControlLoop(robot, backend, kinematics, config, server)
-        _on_signals(control)
+        shutdown.attach(control)
         runner = asyncio.create_task(control.run())
         await _started(control, runner)
         server.serve(control, robot)
@@ -89,6 +87,50 @@ async def run_daemon(options: DaemonOptions) -> int:
     return 0
 
 
+def _check_options(options: DaemonOptions, robot: Robot) -> float:
+    """Check the options that depend on the robot; return the loop rate [Hz]."""
+    rate = robot.rate if options.rate is None else options.rate
+    if not (math.isfinite(rate) and 0 < rate <= 5000):
+        raise ConfigError(f"--rate {rate:g} Hz is outside (0, 5000] Hz")
+    if not 0 <= options.spin <= 0.5 / rate:
+        raise ConfigError(
+            f"--spin-us {options.spin * 1e6:g} is outside [0, {0.5e6 / rate:g}] µs "
+            f"(half the period at {rate:g} Hz)"
+        )
+    if options.state_decimation < 1:
+        raise ConfigError("--state-decimation must be >= 1")
+    if options.initial_q is not None:
+        try:
+            joint_vector(list(options.initial_q), "--initial-q", robot)
+        except RequestError as exc:
+            raise ConfigError(exc.message) from exc
+    return rate
+
+
+class _ShutdownSignals:
+    """SIGINT/SIGTERM handlers, installed before anything slow starts.
+
+    A signal before the loop exists is remembered and honoured as soon as it does.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._control: ControlLoop | None = None
+        aio = asyncio.get_running_loop()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            aio.add_signal_handler(signum, self._on_signal)
+
+    def attach(self, control: ControlLoop) -> None:
+        self._control = control
+        if self.requested:
+            control.request_shutdown()
+
+    def _on_signal(self) -> None:
+        self.requested = True
+        if self._control is not None:
+            self._control.request_shutdown()
+
+
 def _open(options: DaemonOptions, keys: Keys) -> zenoh.Session:
     listen = options.listen
     if listen is None and options.zenoh_config is None:
@@ -101,21 +143,22 @@ def _open(options: DaemonOptions, keys: Keys) -> zenoh.Session:
     return open_session(config, f"armd {keys.arm}")
 
 
-def _refuse_duplicate(session: zenoh.Session, keys: Keys) -> None:
-    """Two daemons for one arm name would fight over it: refuse to start the second."""
-    replies = session.liveliness().get(keys.alive, timeout=0.5)
+def _refuse_duplicate(session: zenoh.Session, keys: Keys, expect_peers: bool) -> None:
+    """Two daemons for one arm name would fight over it: refuse to start the second.
+
+    With ``--connect``, the links come up in the background; wait for a peer
+    (bounded) so the liveliness query reaches the network it is meant for.
+    """
+    deadline = time.monotonic() + PEER_WAIT
+    while expect_peers and not session.info.peers_zid() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    replies = session.liveliness().get(keys.alive, timeout=1.0)
     for reply in replies:
         if reply.ok is not None:
             raise ConfigError(
                 f"an armd for arm {keys.arm!r} is already running on this zenoh network; "
                 f"stop it or give this one another --name"
             )
-
-
-def _on_signals(control: ControlLoop) -> None:
-    aio = asyncio.get_running_loop()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        aio.add_signal_handler(signum, control.request_shutdown)
 
 
 async def _started(control: ControlLoop, runner: asyncio.Task[None]) -> None:

@@ -212,6 +212,9 @@ BAD_INPUT = [
     ("unknown field", pack({"type": "joint", "q": Q_OK, "sped": 0.5}), "invalid",
      "unknown field 'sped'"),
     ("field on stop", pack({"type": "stop", "now": True}), "invalid", "unknown field 'now'"),
+    ("map keyed by a list", b"\x81\x91\x01\x01", "malformed", "cannot be decoded"),
+    ("nested too deeply", b"\x91" * 100_000 + b"\x01", "malformed", "nested too deeply"),
+    ("non-string key", pack({1: "joint"}), "invalid", "keys must be strings"),
 ]
 
 
@@ -320,9 +323,47 @@ def test_state_decimation() -> None:
     try:
         with daemon.arm() as arm:
             assert arm.info()["state_rate"] == 50.0
-            samples = [arm.state() for _ in range(10)]
-        gaps = np.diff([s.t for s in samples])
-        assert np.min(gaps) >= 10 / 500 - 1e-6  # never more often than every 10th tick
-        assert np.median(gaps) == pytest.approx(10 / 500, abs=1e-6)
+            samples = [arm.state() for _ in range(20)]
+        steps = np.diff([s.loop["ticks"] for s in samples])
+        assert np.all(steps % 10 == 0) and np.min(steps) == 10  # every 10th tick, no other
     finally:
         assert daemon.stop()[0] == 0
+
+
+def test_bad_initial_pose_is_a_configuration_error() -> None:
+    for args, text in [(["0", "1"], "--initial-q has 2 values"),
+                       (["0", "3.1", "-1.5", "1.8", "1.57", "0"], "outside the limits of joint j2"),
+                       (["nan", "1", "-1", "1", "1", "0"], "--initial-q[0] must be finite")]:
+        result = subprocess.run(
+            armd_command("--backend", "mock", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                         "--initial-q", *args),
+            capture_output=True, text=True, timeout=30,
+        )
+        assert result.returncode == 2, result.stderr
+        assert text in result.stderr
+
+
+def test_a_client_survives_a_daemon_restart() -> None:
+    port = free_port()
+    daemon = start_daemon("--backend", "mock", port=port)
+    with daemon.arm() as arm:
+        assert arm.move_joints(FAR).status == "succeeded"
+        assert daemon.stop()[0] == 0
+        daemon = start_daemon("--backend", "mock", port=port)  # starts at home again
+        try:
+            goal = arm.move_joints(FAR, speed=0.5, wait=False)
+            assert goal.status in ("accepted", "active")  # not taken for the old run's goal
+            assert goal.wait(20) == "succeeded"
+            np.testing.assert_allclose(arm.state().q, FAR, atol=1e-9)
+        finally:
+            assert daemon.stop()[0] == 0
+
+
+def test_waiting_on_a_goal_when_the_daemon_dies_says_so() -> None:
+    daemon = start_daemon("--backend", "mock")
+    with daemon.arm() as arm:
+        goal = arm.move_joints(FAR, speed=0.2, wait=False)
+        daemon.process.kill()
+        daemon.process.wait()
+        with pytest.raises((NotConnected, GoalFailed)):
+            goal.wait(timeout=15)

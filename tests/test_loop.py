@@ -5,15 +5,16 @@ from __future__ import annotations
 import asyncio
 import statistics
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
 import numpy as np
+import pytest
 
 from armd.backends.mock import MockBackend
-from armd.errors import BackendError
+from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics
-from armd.loop import ControlLoop, JointGoal, LoopConfig, Mode, StateSample, StopGoal
+from armd.loop import ControlLoop, HoldGoal, JointGoal, LoopConfig, Mode, StateSample, StopGoal
 from armd.robot import load_robot
 from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
 
@@ -45,10 +46,11 @@ class Sink:
 
 def run_loop(
     script: Callable[[ControlLoop, Sink, MockBackend], Awaitable[None]], rate: float = 500.0,
+    initial_q: Sequence[float] = ROBOT.home,
 ) -> tuple[ControlLoop, Sink, MockBackend]:
     """Run a loop on the mock backend while ``script`` drives it, then shut it down."""
     sink = Sink()
-    backend = MockBackend(ROBOT.home)
+    backend = MockBackend(initial_q)
     loop = ControlLoop(ROBOT, backend, KINEMATICS, LoopConfig(rate=rate), sink)
 
     async def main() -> None:
@@ -93,17 +95,18 @@ def test_trajectory_time_follows_the_wall_clock_through_a_stall() -> None:
             await asyncio.sleep(0.01)
 
     loop, sink, _ = run_loop(script)
-    active = next(e for e in sink.events if e.get("status") == "active")
-    done = next(e for e in sink.events if e.get("status") == "succeeded")
-    start = active["t"]
+    start = next(e for e in sink.events if e.get("status") == "active")["t"]
     expected = planner.to_position(Setpoint.at_rest(ROBOT.home), np.array(TARGET), start)
     assert loop.stats.missed >= 20
-    # the motion ends on schedule despite the stall: no lag
-    assert done["t"] - start <= expected.duration + 0.01
-    # and every published setpoint is the planned one at its grid time
-    for sample in sink.states:
-        if start <= sample.t <= expected.end:
-            np.testing.assert_allclose(sample.q_cmd, expected.sample(sample.t).q, atol=1e-9)
+    # every published setpoint is the planned one at its grid time: no lag after the stall
+    during = [s for s in sink.states if start <= s.t <= expected.end]
+    assert len(during) > 100
+    for sample in during:
+        np.testing.assert_allclose(sample.q_cmd, expected.sample(sample.t).q, atol=1e-9)
+    # and the first tick at or past the planned end commands the target, at rest
+    first_after = next(s for s in sink.states if s.t >= expected.end)
+    np.testing.assert_allclose(first_after.q_cmd, TARGET, atol=1e-9)
+    assert np.all(first_after.dq_cmd == 0)
 
 
 def test_goal_life_cycle_and_preemption_events() -> None:
@@ -122,6 +125,9 @@ def test_goal_life_cycle_and_preemption_events() -> None:
     assert modes == ["moving", "stopping", "idle"]
 
 
+PUSHED = (0.2, 0.8, -1.0, 1.2, 1.0, -0.2)  # where the arm ends up while the bus is down
+
+
 def test_backend_failure_faults_then_recovers_without_a_jump() -> None:
     async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
         goal = loop.submit(JointGoal(TARGET))
@@ -134,33 +140,111 @@ def test_backend_failure_faults_then_recovers_without_a_jump() -> None:
         frozen = backend.writes
         await asyncio.sleep(0.1)
         assert backend.writes == frozen  # nothing is written while the backend is failing
+        backend.displace(PUSHED)
         backend.fail_reads = None
         await asyncio.sleep(0.8)  # recovery waits out the hold-off
         assert loop.mode is Mode.IDLE and loop.faults == ()
 
-    _, sink, _backend = run_loop(script)
+    _, sink, _ = run_loop(script)
     kinds = [e["kind"] for e in sink.events]
     assert kinds.count("fault") == 1 and kinds.count("fault_cleared") == 1
-    # after recovery the command starts from where the arm was: no jump
-    recovered = next(i for i, s in enumerate(sink.states) if s.mode is Mode.IDLE and i > 10)
-    before, after = sink.states[recovered - 1], sink.states[recovered]
-    np.testing.assert_allclose(after.q_cmd, before.q, atol=1e-12)
+    # in fault, state shows the arm held where it was last seen, at rest
+    faulted = [s for s in sink.states if s.mode is Mode.FAULT]
+    assert all(np.all(s.dq_cmd == 0) for s in faulted)
+    # after recovery the command starts from where the arm now is, at rest: no jump
+    recovered = next(s for s in sink.states if s.mode is Mode.IDLE and s.t > faulted[-1].t)
+    np.testing.assert_allclose(recovered.q_cmd, PUSHED, atol=1e-12)
+    assert np.all(recovered.dq_cmd == 0)
 
 
-def test_goals_are_refused_in_fault_but_stop_is_taken() -> None:
+def test_goals_are_refused_in_fault_but_stop_is_answered() -> None:
     async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
         backend.fail_reads = BackendError("port vanished")
         await asyncio.sleep(0.05)
-        try:
+        with pytest.raises(RequestError, match="fault: backend read failed: port vanished"):
             loop.submit(JointGoal(TARGET))
-        except Exception as exc:
-            assert "fault" in str(exc) and "port vanished" in str(exc)
-        else:
-            raise AssertionError("goal accepted in fault")
-        loop.submit(StopGoal())
+        stop = loop.submit(StopGoal())
+        await asyncio.sleep(0.05)
+        assert loop.mode is Mode.FAULT
+        assert [e["status"] for e in sink.goal_events(stop)] == ["active", "succeeded"]
         backend.fail_reads = None
 
     run_loop(script)
+
+
+def test_a_goal_queued_as_the_fault_begins_is_aborted_not_replayed() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        backend.fail_reads = BackendError("servo 2 timed out")
+        goal = loop.submit(JointGoal(TARGET))  # accepted: the fault is not seen yet
+        await asyncio.sleep(0.05)
+        assert [e["status"] for e in sink.goal_events(goal)] == ["aborted"]
+        backend.fail_reads = None
+        await asyncio.sleep(0.8)
+        assert loop.mode is Mode.IDLE  # recovered, and the old goal did not start
+
+    _, sink, _ = run_loop(script)
+    assert "moving" not in [e["mode"] for e in sink.events if e["kind"] == "mode"]
+
+
+def test_failing_writes_keep_the_fault_until_a_write_succeeds() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        backend.fail_writes = BackendError("bus overload")
+        await asyncio.sleep(1.5)  # reads work; recovery would try every 0.5 s
+        assert loop.mode is Mode.FAULT
+        backend.fail_writes = None
+        await asyncio.sleep(0.8)
+        assert loop.mode is Mode.IDLE
+
+    _, sink, _ = run_loop(script)
+    kinds = [e["kind"] for e in sink.events]
+    assert kinds.count("fault") == 1 and kinds.count("fault_cleared") == 1  # no flapping
+
+
+def test_stop_after_a_hold_leaves_the_arm_idle() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        loop.submit(HoldGoal())
+        await asyncio.sleep(0.05)
+        assert loop.mode is Mode.HOLDING
+        loop.request_stop()
+        await asyncio.sleep(0.05)
+        assert loop.mode is Mode.IDLE
+
+    run_loop(script)
+
+
+def test_a_bug_in_a_tick_faults_instead_of_crashing() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        working = sink.state
+
+        def fail_once(sample: StateSample) -> None:
+            sink.state = working  # type: ignore[method-assign]
+            raise ZeroDivisionError("bug")
+
+        sink.state = fail_once  # type: ignore[method-assign]
+        await asyncio.sleep(0.05)
+        assert loop.mode is Mode.FAULT and "ZeroDivisionError" in loop.faults[0]
+        await asyncio.sleep(0.8)
+        assert loop.mode is Mode.IDLE  # the loop kept ticking and recovered
+
+    loop, _, _ = run_loop(script)
+    assert loop.internal_errors == 1
+
+
+def test_an_arm_found_outside_its_limits_is_not_clamped_into_them() -> None:
+    outside = list(ROBOT.home)
+    outside[1] = float(ROBOT.upper[1]) + 0.2  # j2 past its upper limit
+
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        await asyncio.sleep(0.05)
+        loop.submit(JointGoal(ROBOT.home, speed=0.5))
+        while loop.mode is not Mode.IDLE or len(sink.states) < 50:
+            await asyncio.sleep(0.01)
+
+    _, sink, _ = run_loop(script, initial_q=outside)
+    np.testing.assert_allclose(sink.states[0].q_cmd, outside)  # held where it was found
+    j2 = np.array([s.q_cmd[1] for s in sink.states])
+    assert np.all(np.diff(j2) <= 1e-12)  # then it only ever moves back in
+    np.testing.assert_allclose(sink.states[-1].q_cmd, ROBOT.home, atol=1e-9)
 
 
 def test_shutdown_mid_motion_brakes_to_rest() -> None:

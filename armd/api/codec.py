@@ -45,8 +45,12 @@ def decode(payload: bytes) -> Any:
         raise RequestError("malformed", "payload is empty; expected a msgpack map")
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+    except msgpack.StackError as exc:
+        raise RequestError("malformed", "payload is nested too deeply") from exc
+    except (msgpack.ExtraData, msgpack.FormatError, ValueError) as exc:
         raise RequestError("malformed", f"payload is not valid msgpack ({exc})") from exc
+    except TypeError as exc:  # e.g. a map keyed by a list: valid msgpack, no Python dict
+        raise RequestError("malformed", f"payload cannot be decoded ({exc})") from exc
 
 
 def decode_map(payload: bytes, what: str) -> dict[str, Any]:

@@ -25,8 +25,9 @@ class MockBackend(Backend):
         self._dq = np.zeros_like(self._q)
         self._open = False
         self.writes = 0
-        #: set to an exception to make the next reads fail (fault injection)
+        #: set to an exception to make reads (or writes) fail: fault injection
         self.fail_reads: BackendError | None = None
+        self.fail_writes: BackendError | None = None
 
     async def connect(self) -> JointState:  # noqa: D102
         self._open = True
@@ -42,9 +43,16 @@ class MockBackend(Backend):
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
         if not self._open:
             raise BackendError("mock backend is not connected")
+        if self.fail_writes is not None:
+            raise self.fail_writes
         self._q[:] = q
         self._dq[:] = dq
         self.writes += 1
+
+    def displace(self, q: Sequence[float]) -> None:
+        """Move the arm behind the loop's back (someone pushed it while it was unpowered)."""
+        self._q[:] = q
+        self._dq[:] = 0.0
 
     def stop(self) -> None:  # noqa: D102
         self._dq[:] = 0.0

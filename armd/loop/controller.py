@@ -123,6 +123,18 @@ class _GoalRecord:
 
 _STOP_REQUEST = object()  # marker in the request queue for a stop without a goal
 
+#: Goals waiting for the next tick beyond which new ones are refused.
+MAX_PENDING_GOALS = 64
+
+
+def _first_goal_id() -> int:
+    """First goal id of this run: the wall clock [ms] x 1000.
+
+    Ids of one daemon run are then never mistaken for those of an earlier run by a
+    client that stayed connected across a restart.
+    """
+    return time.time_ns() // 1_000_000 * 1000
+
 
 class ControlLoop:
     """Runs one arm.
@@ -148,17 +160,20 @@ class ControlLoop:
         self.stats = LoopStats(config.rate)
         self.mode = Mode.IDLE
         self.faults: tuple[str, ...] = ()
+        self.internal_errors = 0
         self._clock: PeriodicClock | None = None
         self._requests: deque[Any] = deque()
-        self._next_id = 1
+        self._pending_goals = 0
+        self._next_id = _first_goal_id()
         self._goal: _GoalRecord | None = None
         self._motion: Motion | None = None
+        self._rest_mode = Mode.IDLE  # where the current stop or hold ends
         self._setpoint = Setpoint.at_rest(np.zeros(robot.dof))
         self._measured = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
         self._shutdown_at: float | None = None
         self._seq = 0
         self._now = 0.0
-        self._last_failure = -np.inf
+        self._last_failure = -math.inf
         self.started = asyncio.Event()
 
     # -- requests (called on the event loop's thread) ------------------------------
@@ -167,26 +182,32 @@ class ControlLoop:
         """Queue a validated goal for the next tick and return its id.
 
         Raises:
-            RequestError: the arm cannot take goals now (fault, shutting down).
+            RequestError: the arm cannot take goals now (fault, shutting down, flooded).
         """
         if self._shutdown_at is not None:
             raise RequestError("unavailable", "the daemon is shutting down")
         if self.mode is Mode.FAULT and not isinstance(goal, StopGoal | HoldGoal):
             raise RequestError("unavailable", f"the arm is in fault: {'; '.join(self.faults)}")
+        if self._pending_goals >= MAX_PENDING_GOALS:
+            raise RequestError(
+                "unavailable", f"{MAX_PENDING_GOALS} goals are already waiting for the next tick"
+            )
         record = _GoalRecord(self._next_id, goal)
         self._next_id += 1
+        self._pending_goals += 1
         self._requests.append(record)
         return record.id
 
     def request_stop(self) -> None:
         """Stop now, jerk-limited; always obeyed, whatever the mode."""
-        self._requests.append(_STOP_REQUEST)
+        if not self._requests or self._requests[-1] is not _STOP_REQUEST:
+            self._requests.append(_STOP_REQUEST)  # back-to-back stops are one stop
 
     def request_shutdown(self) -> None:
         """Stop, wait for rest (bounded by ``shutdown_timeout``), then end :meth:`run`."""
         if self._shutdown_at is None:
             self._shutdown_at = time.monotonic()
-            self._requests.append(_STOP_REQUEST)
+            self.request_stop()
 
     # -- running ---------------------------------------------------------------
 
@@ -196,12 +217,16 @@ class ControlLoop:
             initial = await self.backend.connect()
             self._measured = initial
             self._setpoint = Setpoint.at_rest(initial.q)  # first setpoint = measured: no jump
+            self._warn_outside_limits(initial.q)
             self._clock = make_clock(self.config.rate, self.config.clock, self.config.spin)
             self._clock.start()
             self.started.set()
             while not self._finished():
                 tick = await self._clock.wait()
-                await self._tick(tick.time, tick.wake)
+                try:
+                    await self._tick(tick.time)
+                except Exception as exc:  # a bug must not take the arm down with it
+                    self._internal_error(tick.time, exc)
                 self.stats.record(tick.lateness, time.monotonic() - tick.wake, tick.missed)
         finally:
             self._stop_backend()
@@ -224,65 +249,96 @@ class ControlLoop:
             except Exception:  # the stop path never raises
                 log.exception("backend close failed")
 
-    async def _tick(self, t: float, wake: float) -> None:
+    async def _tick(self, t: float) -> None:
         self._now = t
-        if not await self._read(t):
-            self._publish(t)
-            return
-        self._apply_requests(t)
-        setpoint = self._motion.sample(t) if self._motion is not None else self._setpoint
-        if self._check(setpoint):
-            self._setpoint = setpoint
-            await self._write(setpoint)
-        self._advance_goal(t)
+        measured = await self._read(t)
+        if measured is not None and self.mode is Mode.FAULT:
+            await self._try_recover(t, measured)
+        self._apply_requests(t)  # also in fault: goals get their answer, stops succeed
+        if self.mode is not Mode.FAULT:
+            setpoint = self._motion.sample(t) if self._motion is not None else self._setpoint
+            if self._check(setpoint):
+                self._setpoint = setpoint
+                await self._write(setpoint)
+            self._advance_goal(t)
         self._publish(t)
 
-    async def _read(self, t: float) -> bool:
+    async def _read(self, t: float) -> JointState | None:
         try:
             measured = await self.backend.read(t)
         except Exception as exc:  # any backend failure is a fault, never a crash
             self._fault(t, f"backend read failed: {exc}")
-            return False
+            return None
         if not math.isfinite(np.add.reduce(measured.q) + np.add.reduce(measured.dq)):
             self._fault(t, "backend returned non-finite joint state")
-            return False
+            return None
         self._measured = measured
-        if self.mode is Mode.FAULT:
-            self._recover(t, measured)
-        return self.mode is not Mode.FAULT
+        return measured
 
-    async def _write(self, setpoint: Setpoint) -> None:
+    async def _write(self, setpoint: Setpoint) -> bool:
         try:
             await self.backend.write(setpoint.q, setpoint.dq)
         except Exception as exc:
             self._fault(self._now, f"backend write failed: {exc}")
+            return False
+        return True
 
     def _check(self, setpoint: Setpoint) -> bool:
-        """Last guard before the backend: finite and inside the position limits."""
+        """Last guard before the backend: finite, and never further outside a limit.
+
+        A setpoint is kept inside the position limits, except that an arm found
+        outside them (at start-up, after a fault) is commanded where it is and
+        may only move back in: clamping it would be a jump.
+        """
         q = setpoint.q
         if not math.isfinite(np.add.reduce(q)):
             self._fault(self._now, "trajectory produced a non-finite setpoint")
             return False
-        np.minimum(np.maximum(q, self.robot.lower, out=q), self.robot.upper, out=q)
+        previous = self._setpoint.q
+        low = np.minimum(self.robot.lower, previous)
+        high = np.maximum(self.robot.upper, previous)
+        np.minimum(np.maximum(q, low, out=q), high, out=q)
         return True
+
+    def _warn_outside_limits(self, q: FloatArray) -> None:
+        outside = (q < self.robot.lower) | (q > self.robot.upper)
+        for i in np.flatnonzero(outside):
+            joint = self.robot.joints[i]
+            log.warning("joint %s starts at %.4f rad, outside its limits [%g, %g] rad: it is "
+                        "held there; the next goal brings it back", joint.name, q[i],
+                        *joint.position)
 
     # -- state machine ---------------------------------------------------------
 
     def _apply_requests(self, t: float) -> None:
-        while self._requests:
-            request = self._requests.popleft()
+        """Apply what arrived since the last tick, in order.
+
+        A joint goal followed by another request in the same batch never starts:
+        planning it only to replace it within the tick would waste the tick.
+        """
+        batch = list(self._requests)
+        self._requests.clear()
+        self._pending_goals = 0
+        for i, request in enumerate(batch):
+            later = batch[i + 1] if i + 1 < len(batch) else None
             if request is _STOP_REQUEST:
                 self._begin_stop(t, None, "stop requested")
+            elif isinstance(request.goal, JointGoal) and later is not None:
+                reason = ("stop requested" if later is _STOP_REQUEST
+                          else f"preempted by goal {later.id}")
+                status = GoalStatus.CANCELED if later is _STOP_REQUEST else GoalStatus.PREEMPTED
+                self._set_status(request, status, reason=reason)
             else:
                 self._apply_goal(t, request)
 
     def _apply_goal(self, t: float, record: _GoalRecord) -> None:
         goal = record.goal
-        if self.mode is Mode.FAULT and isinstance(goal, JointGoal):
-            self._finish_goal(record, GoalStatus.ABORTED, "the arm is in fault")
-            return
         if isinstance(goal, JointGoal):
-            self._begin_joint_motion(t, record, goal)
+            if self.mode is Mode.FAULT:
+                self._set_status(record, GoalStatus.ABORTED, reason="the arm is in fault: "
+                                 + "; ".join(self.faults))
+            else:
+                self._begin_joint_motion(t, record, goal)
         else:
             self._begin_stop(t, record, f"{goal.type} requested (goal {record.id})")
 
@@ -290,7 +346,7 @@ class ControlLoop:
         try:
             motion = self.planner.to_position(self._current(t), np.array(goal.q), t, goal.speed)
         except PlanningError as exc:
-            self._finish_goal(record, GoalStatus.ABORTED, str(exc))
+            self._set_status(record, GoalStatus.ABORTED, reason=str(exc))
             return
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
         self._motion = motion
@@ -301,15 +357,18 @@ class ControlLoop:
         """Stop or hold: decelerate from the commanded state, then rest."""
         if record is None:
             if self._goal is not None and not self._goal.status.terminal:
-                self._finish_goal(self._goal, GoalStatus.CANCELED, reason)
+                self._set_status(self._goal, GoalStatus.CANCELED, reason=reason)
         else:
             self._replace_goal(record, GoalStatus.CANCELED, reason)
             self._set_status(record, GoalStatus.ACTIVE)
-        current = self._current(t)
-        if self.mode is Mode.FAULT:
+        holding = record is not None and isinstance(record.goal, HoldGoal)
+        self._rest_mode = Mode.HOLDING if holding else Mode.IDLE
+        if self.mode is Mode.FAULT:  # the backend already holds the arm where it is
             if record is not None:
-                self._finish_goal(record, GoalStatus.SUCCEEDED, "the arm is in fault and holds")
+                self._set_status(record, GoalStatus.SUCCEEDED, reason="the arm is in fault; "
+                                 "the backend holds it")
             return
+        current = self._current(t)
         if current.is_at_rest():
             self._motion = None
             self._setpoint = Setpoint.at_rest(current.q)
@@ -345,13 +404,13 @@ class ControlLoop:
         assert isinstance(goal, JointGoal) and record.reached_at is not None
         error = np.abs(self._measured.q - np.array(goal.q))
         if np.all(error <= self.robot.goal_tolerance):
-            self._finish_goal(record, GoalStatus.SUCCEEDED)
+            self._set_status(record, GoalStatus.SUCCEEDED)
             self._set_mode(t, Mode.IDLE)
         elif t - record.reached_at > self.robot.settle_time:
             i = int(np.argmax(error))
-            self._finish_goal(
+            self._set_status(
                 record, GoalStatus.ABORTED,
-                f"joint {self.robot.joint_names[i]} is {error[i]:.4f} rad from its target "
+                reason=f"joint {self.robot.joint_names[i]} is {error[i]:.4f} rad from its target "
                 f"{self.robot.settle_time} s after the motion ended "
                 f"(tolerance {self.robot.goal_tolerance} rad)",
             )
@@ -359,25 +418,28 @@ class ControlLoop:
 
     def _come_to_rest(self, t: float) -> None:
         record = self._goal
-        holding = record is not None and isinstance(record.goal, HoldGoal)
-        stopping = record is not None and isinstance(record.goal, StopGoal | HoldGoal)
-        if stopping and record is not None and not record.status.terminal:
-            self._finish_goal(record, GoalStatus.SUCCEEDED)
-        self._set_mode(t, Mode.HOLDING if holding else Mode.IDLE)
+        if (record is not None and isinstance(record.goal, StopGoal | HoldGoal)
+                and not record.status.terminal):
+            self._set_status(record, GoalStatus.SUCCEEDED)
+        self._set_mode(t, self._rest_mode)
 
     def _current(self, t: float) -> Setpoint:
         """The commanded state at loop time ``t``: where a new plan must start."""
         return self._motion.sample(t) if self._motion is not None else self._setpoint
 
+    # -- faults ----------------------------------------------------------------
+
     def _fault(self, t: float, reason: str) -> None:
+        """Enter fault: abort the goal, hold the arm where it is, refuse motion."""
         self._last_failure = t
         if self.mode is Mode.FAULT:
             return
         log.error("fault: %s", reason)
         self.faults = (reason,)
         self._motion = None
+        self._setpoint = Setpoint.at_rest(self._measured.q)  # what backend.stop() commands
         if self._goal is not None and not self._goal.status.terminal:
-            self._finish_goal(self._goal, GoalStatus.ABORTED, reason)
+            self._set_status(self._goal, GoalStatus.ABORTED, reason=reason)
         self._set_mode(t, Mode.FAULT)
         self.sink.event({"kind": "fault", "t": t, "fault": reason})
         try:
@@ -385,20 +447,35 @@ class ControlLoop:
         except Exception:
             log.exception("backend stop failed during fault")
 
-    def _recover(self, t: float, measured: JointState) -> None:
-        """The backend answers again: restart from where the arm is, at rest.
+    async def _try_recover(self, t: float, measured: JointState) -> None:
+        """Clear the fault once the backend read for :data:`RECOVERY_HOLDOFF` and takes a command.
 
-        Recovery waits :data:`RECOVERY_HOLDOFF` after the last failure so a
-        flapping backend does not flood events.
+        The arm restarts from where it is, at rest.
         """
         if t - self._last_failure < RECOVERY_HOLDOFF:
             return
-        self._setpoint = Setpoint.at_rest(measured.q)
+        rest = Setpoint.at_rest(measured.q)
+        try:
+            await self.backend.write(rest.q, rest.dq)
+        except Exception as exc:
+            self._last_failure = t
+            log.warning("backend still failing, fault kept: %s", exc)
+            return
+        self._setpoint = rest
         self._motion = None
-        cleared = self.faults
-        self.faults = ()
+        cleared, self.faults = self.faults, ()
         self.sink.event({"kind": "fault_cleared", "t": t, "faults": list(cleared)})
         self._set_mode(t, Mode.IDLE)
+
+    def _internal_error(self, t: float, exc: Exception) -> None:
+        """A bug in a tick: log it, fault (the backend holds the arm), keep ticking."""
+        self.internal_errors += 1
+        log.error("internal error in a tick", exc_info=exc)
+        try:
+            self._fault(t, f"internal error: {exc!r}")
+        except Exception:
+            log.exception("fault handling failed")
+            self.backend.stop()
 
     # -- bookkeeping -----------------------------------------------------------
 
@@ -406,11 +483,8 @@ class ControlLoop:
         """Make ``record`` the goal in state, ending the previous one with ``status``."""
         previous = self._goal
         if previous is not None and not previous.status.terminal:
-            self._finish_goal(previous, status, reason)
+            self._set_status(previous, status, reason=reason)
         self._goal = record
-
-    def _finish_goal(self, record: _GoalRecord, status: GoalStatus, reason: str = "") -> None:
-        self._set_status(record, status, reason=reason)
 
     def _set_status(self, record: _GoalRecord, status: GoalStatus, **extra: Any) -> None:
         record.status = status
