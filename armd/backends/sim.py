@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -27,6 +28,8 @@ log = logging.getLogger(__name__)
 MAX_CATCH_UP = 0.1
 #: Viewer refresh period [s].
 VIEWER_PERIOD = 1 / 60
+#: Longest wait for the viewer's window to close [s].
+VIEWER_CLOSE_TIMEOUT = 2.0
 
 
 class SimBackend(Backend):
@@ -52,6 +55,7 @@ class SimBackend(Backend):
         self._initial = np.array(robot.home if initial_q is None else initial_q, dtype=float)
         self._want_viewer = viewer
         self._viewer: Any = None
+        self._viewer_threads: list[threading.Thread] = []  # MuJoCo does not expose its own
         self._last_sync = 0.0
         self._time_offset: float | None = None
         self.skipped_time = 0.0  # simulated time dropped after long pauses [s]
@@ -62,7 +66,9 @@ class SimBackend(Backend):
         self.data.ctrl[self._ctrl] = self._initial
         mujoco.mj_forward(self.model, self.data)
         if self._want_viewer:
+            before = set(threading.enumerate())
             self._viewer = _open_viewer(self.model, self.data)
+            self._viewer_threads = [t for t in threading.enumerate() if t not in before]
         return self._state()
 
     async def read(self, t: float) -> JointState:  # noqa: D102
@@ -95,8 +101,12 @@ class SimBackend(Backend):
 
     def close(self) -> None:  # noqa: D102
         if self._viewer is not None:
-            self._viewer.close()
-            self._viewer = None
+            viewer, self._viewer = self._viewer, None
+            viewer.close()
+            # Its render thread must be gone before the process exits, or it draws
+            # into a destroyed window (an X error, then a crash at exit).
+            for thread in self._viewer_threads:
+                thread.join(VIEWER_CLOSE_TIMEOUT)
 
     @property
     def sim_time(self) -> float:
