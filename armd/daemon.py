@@ -77,6 +77,9 @@ async def run_daemon(options: DaemonOptions) -> int:
         server.serve(control, robot)
         log.info("armd: arm %r (%s, %s backend) at %g Hz on %s", keys.arm, robot.name,
                  backend.kind, rate, ", ".join(_endpoints(options)) or "configured endpoints")
+        if options.spin:
+            log.info("armd: busy-waiting %g µs before each tick (%.1f %% of a core)",
+                     options.spin * 1e6, 100 * options.spin * rate)
         try:
             await runner
         finally:
