@@ -169,6 +169,8 @@ class ControlLoop:
         self._motion: Motion | None = None
         self._rest_mode = Mode.IDLE  # where the current stop or hold ends
         self._setpoint = Setpoint.at_rest(np.zeros(robot.dof))
+        self._bounds = (robot.lower, robot.upper)  # where a setpoint may go [rad]
+        self._outside_limits = False
         self._measured = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
         self._shutdown_at: float | None = None
         self._seq = 0
@@ -217,6 +219,7 @@ class ControlLoop:
             initial = await self.backend.connect()
             self._measured = initial
             self._setpoint = Setpoint.at_rest(initial.q)  # first setpoint = measured: no jump
+            self._set_bounds(initial.q)
             self._warn_outside_limits(initial.q)
             self._clock = make_clock(self.config.rate, self.config.clock, self.config.spin)
             self._clock.start()
@@ -294,11 +297,17 @@ class ControlLoop:
         if not math.isfinite(np.add.reduce(q)):
             self._fault(self._now, "trajectory produced a non-finite setpoint")
             return False
-        previous = self._setpoint.q
-        low = np.minimum(self.robot.lower, previous)
-        high = np.maximum(self.robot.upper, previous)
-        np.minimum(np.maximum(q, low, out=q), high, out=q)
+        low, high = self._bounds
+        np.clip(q, low, high, out=q)
+        if self._outside_limits:  # the bounds follow the arm back inside the limits
+            self._set_bounds(q)
         return True
+
+    def _set_bounds(self, q: FloatArray) -> None:
+        """Setpoint bounds: the position limits, widened to include ``q`` where it is outside."""
+        lower, upper = self.robot.lower, self.robot.upper
+        self._outside_limits = bool(np.any((q < lower) | (q > upper)))
+        self._bounds = (np.minimum(lower, q), np.maximum(upper, q))
 
     def _warn_outside_limits(self, q: FloatArray) -> None:
         outside = (q < self.robot.lower) | (q > self.robot.upper)
@@ -438,6 +447,7 @@ class ControlLoop:
         self.faults = (reason,)
         self._motion = None
         self._setpoint = Setpoint.at_rest(self._measured.q)  # what backend.stop() commands
+        self._set_bounds(self._setpoint.q)
         if self._goal is not None and not self._goal.status.terminal:
             self._set_status(self._goal, GoalStatus.ABORTED, reason=reason)
         self._set_mode(t, Mode.FAULT)
@@ -462,6 +472,7 @@ class ControlLoop:
             log.warning("backend still failing, fault kept: %s", exc)
             return
         self._setpoint = rest
+        self._set_bounds(rest.q)
         self._motion = None
         cleared, self.faults = self.faults, ()
         self.sink.event({"kind": "fault_cleared", "t": t, "faults": list(cleared)})
