@@ -1,5 +1,6 @@
-"""Kinematics on Pinocchio, loaded from the robot's single model file."""
+"""Kinematics on Pinocchio, loaded from the robot's single model file: FK, Jacobians, IK."""
 
+from armd.kinematics.ik import MODES, IkOptions, IkResult, IkSolver, IkTarget
 from armd.kinematics.model import Kinematics, Pose
 
-__all__ = ["Kinematics", "Pose"]
+__all__ = ["MODES", "IkOptions", "IkResult", "IkSolver", "IkTarget", "Kinematics", "Pose"]

@@ -42,7 +42,9 @@ class Kinematics:
     def __init__(self, robot: Robot) -> None:
         self.model = pin.buildModelFromMJCF(str(robot.model_path))
         self.data = self.model.createData()
+        self.robot = robot
         self._q_index = np.array([self._q_index_of(name) for name in robot.joint_names])
+        self._v_index = np.array([self._v_index_of(name) for name in robot.joint_names])
         self._q = pin.neutral(self.model)
         self._identity_order = bool(
             self.model.nq == len(self._q_index)
@@ -50,6 +52,11 @@ class Kinematics:
         )
         self.tool_frame = robot.tool_frame
         self._tool_id = self.frame_id(robot.tool_frame)
+
+    @property
+    def tool_id(self) -> int:
+        """Pinocchio id of the tool frame."""
+        return self._tool_id
 
     @property
     def frames(self) -> list[str]:
@@ -69,15 +76,50 @@ class Kinematics:
     def fk(self, q: FloatArray, frame: str | None = None) -> Pose:
         """Pose of ``frame`` (default: the tool frame) at joint positions ``q`` [rad]."""
         frame_id = self._tool_id if frame is None else self.frame_id(frame)
-        if self._identity_order:
-            configuration = q
-        else:
-            self._q[self._q_index] = q
-            configuration = self._q
-        pin.forwardKinematics(self.model, self.data, configuration)
+        pin.forwardKinematics(self.model, self.data, self._configuration(q))
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
         xyz_quat = pin.SE3ToXYZQUAT(placement)  # (x, y, z, qx, qy, qz, qw)
         return Pose(xyz_quat[:3], xyz_quat[3:])
+
+    def placement(self, q: FloatArray, frame_id: int) -> tuple[FloatArray, FloatArray]:
+        """Position [m] and rotation matrix of a frame at joint positions ``q`` [rad]."""
+        pin.forwardKinematics(self.model, self.data, self._configuration(q))
+        placement = pin.updateFramePlacement(self.model, self.data, frame_id)
+        return placement.translation.copy(), placement.rotation.copy()
+
+    def placement_and_jacobian(
+        self, q: FloatArray, frame_id: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position [m], rotation and Jacobian (see :meth:`jacobian`) in one pass."""
+        full = pin.computeFrameJacobian(
+            self.model, self.data, self._configuration(q), frame_id,
+            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
+        )  # also updates the joint placements
+        placement = pin.updateFramePlacement(self.model, self.data, frame_id)
+        return placement.translation.copy(), placement.rotation.copy(), full[:, self._v_index]
+
+    def jacobian(self, q: FloatArray, frame_id: int) -> FloatArray:
+        """Frame Jacobian at ``q`` [m/rad, 1], shape (6, dof).
+
+        Rows are (vx, vy, vz, wx, wy, wz) in the base frame, at the frame's
+        origin; columns in joint order.
+        """
+        full = pin.computeFrameJacobian(
+            self.model, self.data, self._configuration(q), frame_id,
+            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
+        )
+        jacobian: FloatArray = full[:, self._v_index]
+        return jacobian
+
+    def _configuration(self, q: FloatArray) -> FloatArray:
+        if self._identity_order:
+            return q
+        self._q[self._q_index] = q
+        configuration: FloatArray = self._q
+        return configuration
+
+    def _v_index_of(self, joint_name: str) -> int:
+        return int(self.model.joints[self.model.getJointId(joint_name)].idx_v)
 
     def _q_index_of(self, joint_name: str) -> int:
         if not self.model.existJointName(joint_name):

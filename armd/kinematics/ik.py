@@ -1,0 +1,299 @@
+"""Inverse kinematics: damped least squares (Levenberg–Marquardt) with restarts.
+
+One solve runs LM from the seed (the current pose, so the answer is the
+nearest continuation of the arm), then, if that fails, from random seeds
+inside the joint limits until a time budget runs out.  Each step solves
+
+    (Jᵀ W J + λ I) Δq = Jᵀ W e,     λ = λ0 · ‖W e‖² + λ_min
+
+with the error-dependent damping of Sugihara's LM: large steps far from the
+target, Gauss–Newton speed close to it, and no blow-up at singularities.
+Joint limits are kept by projecting every step back into the box.
+
+Modes:
+    ``pose`` (6-D): position and full orientation.
+    ``axis`` (5-D): position and the direction of the tool's z axis, the
+        rotation about it free (what a 5-DOF arm such as the SO-101 can do).
+    ``position`` (3-D): position only.
+
+When no solve converges, the result carries the nearest pose found, its
+residual and the likely reason: outside the workspace, joint limits, or a
+singularity.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from armd.kinematics.model import Kinematics
+from armd.robot import FloatArray
+
+Mode = Literal["pose", "axis", "position"]
+MODES: tuple[Mode, ...] = ("pose", "axis", "position")
+
+
+@dataclass(frozen=True)
+class IkOptions:
+    """Tolerances and budgets of a solve.
+
+    Attributes:
+        position_tolerance: accepted position error [m].
+        orientation_tolerance: accepted orientation (or axis) error [rad].
+        max_iterations: LM iterations per attempt.
+        time_budget: wall time for all attempts of one solve [s].
+        max_restarts: random restarts after the seed attempt.
+        damping: λ0, the error-proportional damping [-].
+        min_damping: λ_min, the floor that keeps steps finite at singularities.
+        max_step: longest joint step per iteration [rad] (a trust region).
+    """
+
+    position_tolerance: float = 1e-5
+    orientation_tolerance: float = 1e-4
+    max_iterations: int = 60
+    time_budget: float = 0.02
+    max_restarts: int = 50
+    damping: float = 1e-3
+    min_damping: float = 1e-9
+    max_step: float = 1.0
+
+
+class IkTarget(NamedTuple):
+    """What the tool frame must reach.
+
+    Attributes:
+        p: position [m] in the base frame.
+        rotation: orientation (3x3), or None in ``position`` mode. In ``axis``
+            mode only its z column (the tool axis) counts.
+        mode: ``pose``, ``axis`` or ``position``.
+        weights: per-row weights of the error (x, y, z, rx, ry, rz), or None.
+    """
+
+    p: FloatArray
+    rotation: FloatArray | None = None
+    mode: Mode = "pose"
+    weights: FloatArray | None = None
+
+
+class IkResult(NamedTuple):
+    """Outcome of a solve.
+
+    Attributes:
+        q: the solution, or the nearest pose found [rad].
+        success: True when both tolerances are met.
+        position_error: remaining position error [m].
+        orientation_error: remaining orientation (or axis) error [rad].
+        iterations: LM iterations over all attempts.
+        attempts: attempts made (1 = the seed attempt alone).
+        reason: empty on success, else why (``outside the workspace``,
+            ``joint limits``, ``singular``, ``not converged``).
+    """
+
+    q: FloatArray
+    success: bool
+    position_error: float
+    orientation_error: float
+    iterations: int
+    attempts: int
+    reason: str
+
+
+class IkSolver:
+    """IK of one frame of a robot.
+
+    Args:
+        kinematics: the robot's kinematics (not shared with the control loop:
+            give the solver its own instance).
+        frame: frame to place; default the tool frame.
+        options: tolerances and budgets.
+        seed: random-restart seed, for repeatable results.
+    """
+
+    def __init__(
+        self, kinematics: Kinematics, frame: str | None = None,
+        options: IkOptions | None = None, seed: int = 0,
+    ) -> None:
+        self.kinematics = kinematics
+        self.frame_id = kinematics.tool_id if frame is None else kinematics.frame_id(frame)
+        self.options = options or IkOptions()
+        robot = kinematics.robot
+        self.lower, self.upper = robot.lower, robot.upper
+        self._rng = np.random.default_rng(seed)
+        self._reach = self._estimate_reach()
+
+    def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
+        """Solve from ``seed_q`` [rad], restarting from random seeds if needed."""
+        opts = self.options
+        deadline = time.perf_counter() + opts.time_budget
+        start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
+        best = self._attempt(target, start)
+        iterations, attempts = best[3], 1
+        if self._converged(best):
+            return self._result(target, best, iterations, attempts)
+        while attempts <= opts.max_restarts and time.perf_counter() < deadline:
+            candidate = self._attempt(target, self._rng.uniform(self.lower, self.upper))
+            iterations += candidate[3]
+            attempts += 1
+            if self._converged(candidate):
+                return self._result(target, candidate, iterations, attempts)
+            if _cost(candidate) < _cost(best):
+                best = candidate
+        return self._result(target, best, iterations, attempts)
+
+    def error(self, q: FloatArray, target: IkTarget) -> tuple[float, float]:
+        """Position [m] and orientation [rad] errors of ``q`` against ``target``."""
+        e, _ = self._residual(q, target, with_jacobian=False)
+        return _errors(e, _weights(target))
+
+    # -- one LM run --------------------------------------------------------------
+
+    def _attempt(self, target: IkTarget, q: FloatArray) -> tuple[FloatArray, float, float, int]:
+        """LM from ``q``: returns (q, position error, orientation error, iterations)."""
+        opts = self.options
+        weights = _weights(target)
+        eye = np.eye(len(q))
+        history: list[float] = []
+        for iteration in range(1, opts.max_iterations + 1):
+            e, jac = self._residual(q, target, with_jacobian=True)
+            position_error, orientation_error = _errors(e, weights)
+            if (position_error <= opts.position_tolerance
+                    and orientation_error <= opts.orientation_tolerance):
+                return q, float(position_error), float(orientation_error), iteration
+            history.append(float(position_error + 0.1 * orientation_error))
+            if _stalled(history):  # stuck in a local minimum or on a limit: restart sooner
+                return q, float(position_error), float(orientation_error), iteration
+            we = weights * e
+            wj = weights[:, None] * jac
+            damping = opts.damping * float(we @ we) + opts.min_damping
+            step = np.linalg.solve(wj.T @ wj + damping * eye, wj.T @ we)
+            norm = float(np.linalg.norm(step))
+            if norm > opts.max_step:  # a trust region: linearisation holds only so far
+                step *= opts.max_step / norm
+            q = np.clip(q + step, self.lower, self.upper)
+        e, _ = self._residual(q, target, with_jacobian=False)
+        return (q, *_errors(e, weights), opts.max_iterations)
+
+    def _residual(
+        self, q: FloatArray, target: IkTarget, with_jacobian: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """Error (target - current) as 6 rows, and its Jacobian in the same rows.
+
+        Rotation rows are world-frame rotation vectors: for ``pose`` the log of
+        the rotation still to go; for ``axis`` the shortest rotation turning the
+        tool's z axis onto the target's, with the Jacobian's angular rows
+        projected off the tool axis (turning about it changes nothing).
+        """
+        if with_jacobian:
+            p, rotation, jac = self.kinematics.placement_and_jacobian(q, self.frame_id)
+        else:
+            p, rotation = self.kinematics.placement(q, self.frame_id)
+        e = np.zeros(6)
+        e[:3] = target.p - p
+        projector = None
+        if target.mode == "pose":
+            assert target.rotation is not None
+            e[3:] = pin.log3(target.rotation @ rotation.T)
+        elif target.mode == "axis":
+            assert target.rotation is not None
+            axis, wanted = rotation[:, 2], target.rotation[:, 2]
+            e[3:] = _rotation_between(axis, wanted)
+            projector = np.eye(3) - np.outer(axis, axis)
+        if not with_jacobian:
+            return e, np.empty((0, 0))
+        if target.mode == "position":
+            jac = np.vstack([jac[:3], np.zeros_like(jac[3:])])
+        elif projector is not None:
+            jac = np.vstack([jac[:3], projector @ jac[3:]])
+        return e, jac
+
+    # -- outcomes ----------------------------------------------------------------
+
+    def _converged(self, attempt: tuple[FloatArray, float, float, int]) -> bool:
+        return (attempt[1] <= self.options.position_tolerance
+                and attempt[2] <= self.options.orientation_tolerance)
+
+    def _result(
+        self, target: IkTarget, attempt: tuple[FloatArray, float, float, int],
+        iterations: int, attempts: int,
+    ) -> IkResult:
+        q, position_error, orientation_error, _ = attempt
+        success = self._converged(attempt)
+        reason = "" if success else self._why(target, q)
+        return IkResult(q, success, position_error, orientation_error, iterations, attempts,
+                        reason)
+
+    def _why(self, target: IkTarget, q: FloatArray) -> str:
+        """The likely reason the best attempt did not reach the target."""
+        center, radius = self._reach
+        distance = float(np.linalg.norm(target.p - center))
+        if distance > radius:
+            return (f"outside the workspace: the target is {distance:.3f} m from the first "
+                    f"joint, the arm reaches {radius:.3f} m")
+        at_limit = np.flatnonzero((q <= self.lower + 1e-6) | (q >= self.upper - 1e-6))
+        if at_limit.size:
+            names = ", ".join(self.kinematics.robot.joint_names[i] for i in at_limit)
+            return f"joint limits: the nearest pose found has {names} at a limit"
+        _, jac = self._residual(q, target, with_jacobian=True)
+        rows = jac[:3] if target.mode == "position" else jac
+        if np.linalg.svd(rows, compute_uv=False)[-1 if target.mode != "axis" else -2] < 1e-3:
+            return "singular: the nearest pose found is at a singularity"
+        return "not converged: no attempt within the time budget reached the tolerances"
+
+    def _estimate_reach(self) -> tuple[FloatArray, float]:
+        """Center (the first joint) and radius of a sphere holding every tool position [m]."""
+        rng = np.random.default_rng(12345)
+        samples = rng.uniform(self.lower, self.upper, size=(2000, len(self.lower)))
+        self.kinematics.placement(samples[0], self.frame_id)
+        center = self.kinematics.data.oMi[1].translation.copy()  # does not move with q
+        radius = max(float(np.linalg.norm(self.kinematics.placement(q, self.frame_id)[0] - center))
+                     for q in samples)
+        return center, radius * 1.02
+
+
+def _errors(e: FloatArray, weights: FloatArray) -> tuple[float, float]:
+    """Position [m] and orientation [rad] error norms over the rows that count (weight > 0)."""
+    counted = np.where(weights > 0, e, 0.0)
+    return float(np.linalg.norm(counted[:3])), float(np.linalg.norm(counted[3:]))
+
+
+def _weights(target: IkTarget) -> FloatArray:
+    if target.weights is not None:
+        return np.asarray(target.weights, dtype=float)
+    if target.mode == "position":
+        return np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    return np.ones(6)
+
+
+#: An attempt is abandoned when its error fell less than this fraction over
+#: :data:`STALL_WINDOW` iterations.
+STALL_PROGRESS = 0.05
+STALL_WINDOW = 6
+
+
+def _stalled(history: list[float]) -> bool:
+    if len(history) <= STALL_WINDOW:
+        return False
+    return history[-1] > (1.0 - STALL_PROGRESS) * history[-1 - STALL_WINDOW]
+
+
+def _cost(attempt: tuple[FloatArray, float, float, int]) -> float:
+    return attempt[1] + 0.1 * attempt[2]
+
+
+def _rotation_between(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Rotation vector [rad] of the shortest rotation turning unit vector ``a`` onto ``b``."""
+    cross = np.cross(a, b)
+    sin, cos = float(np.linalg.norm(cross)), float(a @ b)
+    if sin < 1e-12:
+        if cos > 0:
+            return np.zeros(3)
+        other = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        perpendicular = np.cross(a, other)
+        half_turn: FloatArray = np.pi * perpendicular / np.linalg.norm(perpendicular)
+        return half_turn
+    rotation: FloatArray = cross / sin * np.arctan2(sin, cos)
+    return rotation

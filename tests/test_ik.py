@@ -1,0 +1,98 @@
+"""Kinematics properties on seeded random configurations: Jacobians, IK round trips, failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from armd.kinematics import Kinematics
+from armd.kinematics.ik import IkOptions, IkSolver, IkTarget
+from armd.robot import load_robot
+
+ROBOT = load_robot("desk6")
+KIN = Kinematics(ROBOT)
+SOLVER = IkSolver(Kinematics(ROBOT))
+OPTS = SOLVER.options
+
+
+def random_q(rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(ROBOT.lower, ROBOT.upper)
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    rng = np.random.default_rng(7)
+    h = 1e-6
+    for _ in range(100):
+        q = random_q(rng)
+        jac = KIN.jacobian(q, KIN.tool_id)
+        p0, r0 = KIN.placement(q, KIN.tool_id)
+        for j in range(ROBOT.dof):
+            dq = np.zeros(ROBOT.dof)
+            dq[j] = h
+            p1, r1 = KIN.placement(q + dq, KIN.tool_id)
+            np.testing.assert_allclose((p1 - p0) / h, jac[:3, j], atol=1e-5)
+            np.testing.assert_allclose(pin.log3(r1 @ r0.T) / h, jac[3:, j], atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["pose", "axis", "position"])
+def test_fk_ik_fk_round_trips_inside_the_limits(mode: str) -> None:
+    rng = np.random.default_rng({"pose": 1, "axis": 2, "position": 3}[mode])
+    failures = 0
+    for _ in range(150):
+        goal_q = random_q(rng)
+        p, rotation = KIN.placement(goal_q, KIN.tool_id)
+        result = SOLVER.solve(IkTarget(p, rotation, mode), random_q(rng))  # type: ignore[arg-type]
+        if not result.success:
+            failures += 1
+            continue
+        assert np.all(result.q >= ROBOT.lower) and np.all(result.q <= ROBOT.upper)
+        p_out, r_out = KIN.placement(result.q, KIN.tool_id)
+        assert np.linalg.norm(p_out - p) <= OPTS.position_tolerance * 1.0001
+        if mode == "pose":
+            assert np.linalg.norm(pin.log3(rotation @ r_out.T)) <= OPTS.orientation_tolerance
+        if mode == "axis":
+            angle = np.arccos(np.clip(r_out[:, 2] @ rotation[:, 2], -1.0, 1.0))
+            assert angle <= OPTS.orientation_tolerance * 1.0001
+    assert failures <= 3  # reachable by construction: nearly every target is solved
+
+
+def test_the_solution_nearest_the_seed_is_preferred() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        seed = random_q(rng)
+        nearby = np.clip(seed + rng.normal(0.0, 0.05, ROBOT.dof), ROBOT.lower, ROBOT.upper)
+        p, rotation = KIN.placement(nearby, KIN.tool_id)
+        result = SOLVER.solve(IkTarget(p, rotation), seed)
+        assert result.success and result.attempts == 1
+        # the same branch: no farther from the seed than the known solution (the wrist's
+        # redundancy near j5 = 0 can give another, equally near one)
+        assert np.linalg.norm(result.q - seed) <= 1.5 * np.linalg.norm(nearby - seed) + 1e-3
+
+
+def test_an_unreachable_target_returns_the_nearest_pose_and_why() -> None:
+    far = np.array([2.0, 0.0, 0.3])
+    result = SOLVER.solve(IkTarget(far, np.eye(3), "position"), np.array(ROBOT.home))
+    assert not result.success
+    assert result.reason.startswith("outside the workspace")
+    reach = np.linalg.norm(KIN.placement(result.q, KIN.tool_id)[0] - np.array([0, 0, 0.0]))
+    assert result.position_error == pytest.approx(np.linalg.norm(far) - reach, abs=0.02)
+
+
+def test_weights_can_free_an_axis() -> None:
+    rng = np.random.default_rng(5)
+    q = random_q(rng)
+    p, rotation = KIN.placement(q, KIN.tool_id)
+    target = IkTarget(p + np.array([0.0, 0.0, 0.5]), rotation, "pose",
+                      weights=np.array([1.0, 1.0, 0.0, 1.0, 1.0, 1.0]))  # z free
+    result = SOLVER.solve(target, q)
+    p_out, r_out = KIN.placement(result.q, KIN.tool_id)
+    assert np.linalg.norm((p_out - p)[:2]) < 1e-4
+    assert np.linalg.norm(pin.log3(rotation @ r_out.T)) < 1e-3
+
+
+def test_budget_and_restarts_are_bounded() -> None:
+    solver = IkSolver(Kinematics(ROBOT), options=IkOptions(max_restarts=3))
+    result = solver.solve(IkTarget(np.array([2.0, 0.0, 0.3]), None, "position"),
+                          np.array(ROBOT.home))
+    assert result.attempts == 4 and not result.success
