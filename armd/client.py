@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import zenoh
 
-from armd.api.codec import ENCODING, decode, encode
+from armd.api.codec import ENCODING, decode
 from armd.api.keys import Keys
 from armd.api.transport import DEFAULT_ENDPOINT, open_session, zenoh_config
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
@@ -206,6 +207,63 @@ class Arm:
 
         return unsubscribe
 
+    # -- kinematics ------------------------------------------------------------
+
+    def fk(self, q: Sequence[float] | FloatArray, frame: str | None = None,
+           timeout: float | None = None) -> dict[str, Any]:
+        """Pose of ``frame`` (default the tool) at joint positions ``q`` [rad].
+
+        ``q`` may also be a list of joint vectors: then the reply has ``poses``.
+
+        Returns:
+            ``{"frame", "p", "quat_xyzw"}`` (or ``{"frame", "poses": [...]}``).
+        """
+        array = np.asarray(q, dtype=float)
+        message: dict[str, Any] = {"q": array.tolist()}
+        if frame is not None:
+            message["frame"] = frame
+        return self._query(self.keys.fk, message, timeout)
+
+    def ik(
+        self, p: Sequence[float] | FloatArray,
+        quat_xyzw: Sequence[float] | FloatArray | None = None, *, mode: str | None = None,
+        seed: Sequence[float] | FloatArray | None = None,
+        weights: Sequence[float] | None = None, frame: str | None = None,
+        timeout: float | None = None,
+    ) -> dict[str, Any]:
+        """Joint positions that put ``frame`` at position ``p`` [m] and ``quat_xyzw``.
+
+        Args:
+            p: target position [m] in the base frame.
+            quat_xyzw: target orientation (unit quaternion), or None.
+            mode: ``pose`` (default with a quaternion), ``axis`` (position and the tool's
+                z axis) or ``position`` (default without one).
+            seed: where the search starts [rad]; default the arm's commanded pose.
+            weights: per-row error weights (x, y, z, rx, ry, rz).
+            frame: the frame to place; default the tool frame.
+            timeout: how long to wait for the answer [s] (default: the client's).
+
+        Returns:
+            ``{"q", "success", "position_error", "orientation_error", "reason", ...}``;
+            ``success`` False comes with the nearest pose found and the reason.
+        """
+        message: dict[str, Any] = {"p": [float(x) for x in p]}
+        for name, value in (("quat_xyzw", quat_xyzw), ("seed", seed), ("weights", weights)):
+            if value is not None:
+                message[name] = [float(x) for x in value]
+        if mode is not None:
+            message["mode"] = mode
+        if frame is not None:
+            message["frame"] = frame
+        return self._query(self.keys.ik, message, timeout)
+
+    def ik_batch(self, targets: Sequence[dict[str, Any]], timeout: float | None = None,
+                 **defaults: Any) -> list[dict[str, Any]]:
+        """Solve many targets in one query: each ``{"p", "quat_xyzw"?, "mode"?, "seed"?}``."""
+        message = {"targets": list(targets), **defaults}
+        results: list[dict[str, Any]] = self._query(self.keys.ik, message, timeout)["results"]
+        return results
+
     # -- goals ---------------------------------------------------------------
 
     def move_joints(
@@ -274,16 +332,17 @@ class Arm:
 
     # -- internals -------------------------------------------------------------
 
-    def _query(self, key: str, message: Any) -> dict[str, Any]:
-        payload = None if message is None else encode(message)
-        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=self.timeout)
+    def _query(self, key: str, message: Any, timeout: float | None = None) -> dict[str, Any]:
+        payload = None if message is None else msgpack.packb(message, use_bin_type=True)
+        timeout = self.timeout if timeout is None else timeout
+        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout)
         for reply in replies:
             if reply.ok is not None:
                 return decode(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
             err = reply.err
             error = _decode_error(b"" if err is None else err.payload.to_bytes())
             raise RequestError(error.get("error", "error"), error.get("message", repr(error)))
-        raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {self.timeout} s")
+        raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {timeout} s")
 
     def _wait_for_daemon(self, endpoints: list[str]) -> dict[str, Any]:
         deadline = time.monotonic() + self.timeout

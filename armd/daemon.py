@@ -9,6 +9,7 @@ the backend, undeclare, close the session.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import signal
@@ -26,6 +27,7 @@ from armd.api.validate import joint_vector
 from armd.backends import make_backend
 from armd.errors import ConfigError, RequestError
 from armd.kinematics import Kinematics
+from armd.kinematics.service import KinematicsService
 from armd.loop import ControlLoop, LoopConfig
 from armd.robot import Robot, load_robot
 
@@ -63,7 +65,8 @@ async def run_daemon(options: DaemonOptions) -> int:
     kinematics = Kinematics(robot)
     backend = make_backend(options.backend, robot, options.initial_q, options.viewer)
     session = _open(options, keys)
-    try:
+    with contextlib.ExitStack() as stack:
+        stack.callback(session.close)
         _refuse_duplicate(session, keys, expect_peers=bool(options.connect))
         info = info_to_wire(keys, robot, kinematics, backend.kind, rate,
                             rate / options.state_decimation)
@@ -72,9 +75,13 @@ async def run_daemon(options: DaemonOptions) -> int:
                             clock=options.clock, spin=options.spin)
         control = ControlLoop(robot, backend, kinematics, config, server)
         shutdown.attach(control)
+        service = KinematicsService(str(robot.source))
+        stack.callback(service.close)
+        warm = service.warm_up()
         runner = asyncio.create_task(control.run())
         await _started(control, runner)
-        server.serve(control, robot)
+        await asyncio.wrap_future(warm)  # the worker answers before the keys appear
+        server.serve(control, robot, service, kinematics.frames)
         log.info("armd: arm %r (%s, %s backend) at %g Hz on %s", keys.arm, robot.name,
                  backend.kind, rate, ", ".join(_endpoints(options)) or "configured endpoints")
         if options.spin:
@@ -83,9 +90,7 @@ async def run_daemon(options: DaemonOptions) -> int:
         try:
             await runner
         finally:
-            server.close()
-    finally:
-        session.close()
+            server.close()  # undeclare before the worker and the session go
     log.info("armd: stopped cleanly")
     return 0
 

@@ -61,6 +61,7 @@ class Robot:
         joints: the actuated joints, in the order every vector uses.
         goal_tolerance: joint error under which a goal counts as reached [rad].
         settle_time: time allowed after a motion ends to get there [s].
+        source: the ``robot.toml`` it was loaded from.
     """
 
     name: str
@@ -72,6 +73,7 @@ class Robot:
     joints: tuple[Joint, ...]
     goal_tolerance: float = 0.02
     settle_time: float = 1.0
+    source: Path = Path()
 
     @property
     def dof(self) -> int:
@@ -187,6 +189,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         joints=joints,
         goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
         settle_time=_positive(raw, "settle_time", where, default=1.0),
+        source=toml_path,
     )
     _check_home(robot, where)
     return robot

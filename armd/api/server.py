@@ -21,9 +21,10 @@ import zenoh
 from armd import __version__
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import parse_goal
+from armd.api.validate import parse_fk, parse_goal, parse_ik
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
+from armd.kinematics.service import KinematicsService
 from armd.loop import ControlLoop, StateSample
 from armd.robot import Robot
 
@@ -80,6 +81,7 @@ def info_to_wire(
         "frames": kinematics.frames,
         "goal_tolerance": robot.goal_tolerance,
         "goal_types": ["joint", "home", "stop", "hold"],
+        "ik_modes": ["pose", "axis", "position"],
     }
 
 
@@ -100,6 +102,8 @@ class ApiServer:
         self._info = encode(info)
         self._robot: Robot | None = None
         self._control: ControlLoop | None = None
+        self._kinematics: KinematicsService | None = None
+        self._frames: list[str] = []
         self._aio: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []
         self._state_pub = session.declare_publisher(
@@ -127,18 +131,24 @@ class ApiServer:
 
     # -- serving ---------------------------------------------------------------
 
-    def serve(self, control: ControlLoop, robot: Robot) -> None:
+    def serve(
+        self, control: ControlLoop, robot: Robot, kinematics: KinematicsService, frames: list[str]
+    ) -> None:
         """Declare the queryables, the stop subscriber and the liveliness token.
 
         Call on the event loop's thread once the control loop is running.
         """
         self._control = control
         self._robot = robot
+        self._kinematics = kinematics
+        self._frames = frames
         self._aio = asyncio.get_running_loop()
         keys, session = self.keys, self.session
         self._declared += [
             session.declare_queryable(keys.info, self._handoff(self._on_info)),
             session.declare_queryable(keys.goal, self._handoff(self._on_goal)),
+            session.declare_queryable(keys.fk, self._handoff(self._on_fk)),
+            session.declare_queryable(keys.ik, self._handoff(self._on_ik)),
             session.declare_subscriber(keys.stop, self._handoff(self._on_stop)),
             session.liveliness().declare_token(keys.alive),
         ]
@@ -188,6 +198,52 @@ class ApiServer:
         else:
             reply = {"id": goal_id, "status": "accepted", "type": goal.type}
             query.reply(self.keys.goal, encode(reply), encoding=ENCODING)
+        finally:
+            query.drop()
+
+    def _on_fk(self, query: zenoh.Query) -> None:
+        self._answer_kinematics(query, "fk")
+
+    def _on_ik(self, query: zenoh.Query) -> None:
+        self._answer_kinematics(query, "ik")
+
+    def _answer_kinematics(self, query: zenoh.Query, kind: str) -> None:
+        """Validate now; solve in the worker process; reply when it is done."""
+        self.requests += 1
+        assert self._control is not None and self._robot is not None
+        assert self._kinematics is not None and self._aio is not None
+        try:
+            payload = b"" if query.payload is None else query.payload.to_bytes()
+            message = decode_map(payload, f"{kind} query")
+            if kind == "fk":
+                qs, frame, batch = parse_fk(message, self._robot, self._frames)
+                future = self._kinematics.fk(qs, frame)
+            else:
+                targets, frame, batch = parse_ik(message, self._robot, self._frames,
+                                                 self._control.commanded_q)
+                future = self._kinematics.ik(targets, frame)
+        except RequestError as exc:
+            self.rejected += 1
+            query.reply_err(encode(exc.to_wire()), encoding=ENCODING)
+            query.drop()
+            return
+        frame_name = frame or self._robot.tool_frame
+        self._aio.create_task(self._reply_when_done(query, kind, future, frame_name, batch))
+
+    async def _reply_when_done(self, query: zenoh.Query, kind: str, future: Any,
+                               frame: str, batch: bool) -> None:
+        try:
+            results = await asyncio.wrap_future(future)
+        except Exception as exc:
+            log.exception("%s query failed", kind)
+            self.rejected += 1
+            error = {"error": "internal", "message": f"the {kind} worker failed: {exc!r}"}
+            query.reply_err(encode(error), encoding=ENCODING)
+        else:
+            key = self.keys.fk if kind == "fk" else self.keys.ik
+            many = "poses" if kind == "fk" else "results"
+            reply = {"frame": frame, many: results} if batch else {"frame": frame, **results[0]}
+            query.reply(key, encode(reply), encoding=ENCODING)
         finally:
             query.drop()
 

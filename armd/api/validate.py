@@ -11,6 +11,8 @@ from collections.abc import Callable
 from typing import Any
 
 from armd.errors import RequestError
+from armd.kinematics.ik import MODES
+from armd.kinematics.service import IkQuery
 from armd.loop.commands import Goal, HoldGoal, JointGoal, StopGoal
 from armd.robot import Robot
 
@@ -117,10 +119,132 @@ def _speed(message: dict[str, Any]) -> float:
     return speed
 
 
-def _only_fields(message: dict[str, Any], kind: str, allowed: set[str]) -> None:
+def _only_fields(
+    message: dict[str, Any], kind: str, allowed: set[str], what: str = "goal"
+) -> None:
     extra = sorted(set(message) - allowed)
     if extra:
         raise RequestError(
-            "invalid", f"unknown field {extra[0]!r} in a {kind} goal; "
+            "invalid", f"unknown field {extra[0]!r} in a {kind} {what}; "
             f"fields: {', '.join(sorted(allowed))}"
         )
+
+
+#: Most poses or targets one fk/ik query may carry.
+MAX_BATCH = 10_000
+
+
+def parse_fk(message: dict[str, Any], robot: Robot, frames: list[str]
+             ) -> tuple[list[tuple[float, ...]], str | None, bool]:
+    """Validate an fk query: ``{"q": [...] | [[...], ...], "frame"?}``.
+
+    Returns:
+        (joint vectors, frame or None for the tool, whether it was a batch).
+
+    Raises:
+        RequestError: ``invalid`` or ``out_of_range``.
+    """
+    _only_fields(message, "fk", {"q", "frame"}, what="query")
+    if "q" not in message:
+        raise RequestError(
+            "invalid", f"fk needs 'q': {robot.dof} positions [rad], or a list of them"
+        )
+    frame = _frame(message, frames)
+    value = message["q"]
+    batch = isinstance(value, list) and bool(value) and isinstance(value[0], list | tuple)
+    if not batch:
+        return [joint_vector(value, "q", robot)], frame, False
+    _batch_size(value, "q")
+    return [joint_vector(v, f"q[{i}]", robot) for i, v in enumerate(value)], frame, True
+
+
+def parse_ik(message: dict[str, Any], robot: Robot, frames: list[str],
+             current_q: tuple[float, ...]) -> tuple[list[IkQuery], str | None, bool]:
+    """Validate an ik query: one target at the top level, or ``{"targets": [...]}``.
+
+    A target is ``{"p", "quat_xyzw"?, "mode"?, "seed"?, "weights"?}``; in a batch,
+    ``mode``, ``seed`` and ``weights`` at the top level are defaults for every target.
+    The seed defaults to the arm's commanded pose.
+
+    Returns:
+        (queries, frame or None for the tool, whether it was a batch).
+
+    Raises:
+        RequestError: ``invalid``, ``unknown_type`` or ``out_of_range``.
+    """
+    target_fields = {"p", "quat_xyzw", "mode", "seed", "weights"}
+    frame = _frame(message, frames)
+    if "targets" not in message:
+        _only_fields(message, "ik", target_fields | {"frame"}, what="query")
+        return [_ik_target(message, {}, robot, current_q, "")], frame, False
+    _only_fields(message, "ik", {"targets", "frame", "mode", "seed", "weights"}, what="query")
+    targets = message["targets"]
+    if not isinstance(targets, list) or not targets:
+        raise RequestError("invalid", "targets must be a non-empty list of target maps")
+    _batch_size(targets, "targets")
+    queries = []
+    for i, target in enumerate(targets):
+        where = f"targets[{i}]."
+        if not isinstance(target, dict):
+            raise RequestError("invalid", f"targets[{i}] must be a map with 'p'")
+        _only_fields(target, "ik target", target_fields, what="map")
+        queries.append(_ik_target(target, message, robot, current_q, where))
+    return queries, frame, True
+
+
+def _ik_target(target: dict[str, Any], defaults: dict[str, Any], robot: Robot,
+               current_q: tuple[float, ...], where: str) -> IkQuery:
+    def field(name: str) -> Any:
+        return target.get(name, defaults.get(name))
+
+    if "p" not in target:
+        raise RequestError("invalid", f"{where}p is missing: the position [m], 3 numbers")
+    p = _vector(target["p"], f"{where}p", 3)
+    quat = field("quat_xyzw")
+    quat_xyzw = None if quat is None else _unit_quaternion(quat, f"{where}quat_xyzw")
+    mode = field("mode") or ("position" if quat_xyzw is None else "pose")
+    if mode not in MODES:
+        raise RequestError("unknown_type",
+                           f"{where}mode {mode!r} is not one of {', '.join(MODES)}")
+    if mode != "position" and quat_xyzw is None:
+        raise RequestError("invalid", f"{where}quat_xyzw is needed in {mode} mode")
+    seed = field("seed")
+    seed_q = current_q if seed is None else joint_vector(seed, f"{where}seed", robot)
+    weights = field("weights")
+    if weights is not None:
+        weights = _vector(weights, f"{where}weights", 6)
+        if min(weights) < 0 or max(weights) == 0:
+            raise RequestError("out_of_range",
+                               f"{where}weights must be >= 0 with at least one > 0")
+    return IkQuery(p, quat_xyzw, mode, seed_q, weights)
+
+
+def _vector(value: Any, field: str, length: int) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) != length:
+        raise RequestError("invalid", f"{field} must be a list of {length} numbers")
+    return tuple(finite_number(x, f"{field}[{i}]") for i, x in enumerate(value))
+
+
+def _unit_quaternion(value: Any, field: str) -> tuple[float, ...]:
+    quat = _vector(value, field, 4)
+    norm = math.sqrt(sum(x * x for x in quat))
+    if abs(norm - 1.0) > 1e-3:
+        raise RequestError("invalid", f"{field} must be a unit quaternion (x, y, z, w); "
+                           f"its norm is {norm:.6g}")
+    return tuple(x / norm for x in quat)
+
+
+def _frame(message: dict[str, Any], frames: list[str]) -> str | None:
+    frame = message.get("frame")
+    if frame is None:
+        return None
+    if not isinstance(frame, str) or frame not in frames:
+        raise RequestError("invalid", f"frame {frame!r} is not a frame of the robot; "
+                           f"frames: {', '.join(frames)}")
+    return frame
+
+
+def _batch_size(items: list[Any], field: str) -> None:
+    if len(items) > MAX_BATCH:
+        raise RequestError("out_of_range",
+                           f"{field} has {len(items)} entries; the limit is {MAX_BATCH}")

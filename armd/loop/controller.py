@@ -178,6 +178,11 @@ class ControlLoop:
         self._last_failure = -math.inf
         self.started = asyncio.Event()
 
+    @property
+    def commanded_q(self) -> tuple[float, ...]:
+        """The latest commanded joint positions [rad] (the default IK seed)."""
+        return tuple(float(x) for x in self._setpoint.q)
+
     # -- requests (called on the event loop's thread) ------------------------------
 
     def submit(self, goal: Goal) -> int:
