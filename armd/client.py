@@ -279,6 +279,28 @@ class Arm:
         q_list = [float(x) for x in np.asarray(q, dtype=float).ravel()]
         return self.send_goal({"type": "joint", "q": q_list, "speed": float(speed)}, wait, timeout)
 
+    def move_pose(
+        self, p: Sequence[float] | FloatArray,
+        quat_xyzw: Sequence[float] | FloatArray | None = None, *, speed: float = 1.0,
+        mode: str | None = None, wait: bool = True, timeout: float | None = 30.0,
+    ) -> GoalHandle:
+        """Move the tool to position ``p`` [m] (and orientation ``quat_xyzw``).
+
+        The daemon solves IK from the arm's commanded pose, then runs a
+        jerk-limited joint motion at ``speed``.
+
+        Raises:
+            RequestError: ``unreachable`` (``details`` has the reason and residual),
+                ``out_of_range`` (outside the workspace, naming the coordinate), ...
+            GoalFailed: with ``wait``, the goal did not succeed.
+        """
+        goal: dict[str, Any] = {"type": "pose", "p": [float(x) for x in p], "speed": float(speed)}
+        if quat_xyzw is not None:
+            goal["quat_xyzw"] = [float(x) for x in quat_xyzw]
+        if mode is not None:
+            goal["mode"] = mode
+        return self.send_goal(goal, wait, timeout)
+
     def home(
         self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0
     ) -> GoalHandle:
@@ -341,7 +363,8 @@ class Arm:
                 return decode(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
             err = reply.err
             error = _decode_error(b"" if err is None else err.payload.to_bytes())
-            raise RequestError(error.get("error", "error"), error.get("message", repr(error)))
+            raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
+                               {k: v for k, v in error.items() if k not in ("error", "message")})
         raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {timeout} s")
 
     def _wait_for_daemon(self, endpoints: list[str]) -> dict[str, Any]:

@@ -27,12 +27,14 @@ class RequestError(ArmdError, ValueError):
     Attributes:
         code: machine-readable reason, one of :data:`ERROR_CODES`.
         message: human-readable text naming the field and the allowed range.
+        details: any further fields the daemon sent (``reason``, ``position_error``...).
     """
 
-    def __init__(self, code: str, message: str) -> None:
+    def __init__(self, code: str, message: str, details: dict[str, object] | None = None) -> None:
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+        self.details = details or {}  # extra fields of the reply (e.g. an IK residual)
 
     def to_wire(self) -> dict[str, str]:
         """The ``{"error", "message"}`` map sent in a ``reply_err``."""
@@ -45,6 +47,7 @@ ERROR_CODES = (
     "unknown_type",  # a goal type the daemon does not know
     "out_of_range",  # a number outside its allowed range (joint limits, speed)
     "unavailable",  # the arm cannot take goals now (fault, shutting down)
+    "unreachable",  # no joint positions reach a pose goal (the reply says why)
     "internal",  # the daemon failed on a valid request (a bug: please report it)
 )
 

@@ -48,6 +48,31 @@ class Joint:
 
 
 @dataclass(frozen=True)
+class Workspace:
+    """Where Cartesian goals may take the tool, in the base frame.
+
+    Attributes:
+        box_min: lowest x, y, z [m].
+        box_max: highest x, y, z [m].
+        floor: lowest z the tool may reach [m] (the table top plus a margin).
+    """
+
+    box_min: tuple[float, float, float] = (-math.inf, -math.inf, -math.inf)
+    box_max: tuple[float, float, float] = (math.inf, math.inf, math.inf)
+    floor: float = -math.inf
+
+    def violation(self, p: tuple[float, ...] | FloatArray, field: str = "p") -> str:
+        """Why position ``p`` [m] is outside, naming the coordinate; empty if inside."""
+        if p[2] < self.floor:
+            return f"{field}[2] = {p[2]:.4g} m is below the floor at z = {self.floor:g} m"
+        for i, axis in enumerate("xyz"):
+            if not self.box_min[i] <= p[i] <= self.box_max[i]:
+                return (f"{field}[{i}] = {p[i]:.4g} m is outside the workspace: {axis} in "
+                        f"[{self.box_min[i]:g}, {self.box_max[i]:g}] m")
+        return ""
+
+
+@dataclass(frozen=True)
 class Robot:
     """A checked robot definition.
 
@@ -61,6 +86,7 @@ class Robot:
         joints: the actuated joints, in the order every vector uses.
         goal_tolerance: joint error under which a goal counts as reached [rad].
         settle_time: time allowed after a motion ends to get there [s].
+        workspace: where Cartesian goals may take the tool.
         source: the ``robot.toml`` it was loaded from.
     """
 
@@ -73,6 +99,7 @@ class Robot:
     joints: tuple[Joint, ...]
     goal_tolerance: float = 0.02
     settle_time: float = 1.0
+    workspace: Workspace = Workspace()
     source: Path = Path()
 
     @property
@@ -189,6 +216,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         joints=joints,
         goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
         settle_time=_positive(raw, "settle_time", where, default=1.0),
+        workspace=_parse_workspace(raw.get("workspace", {}), where),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -214,6 +242,31 @@ def _parse_joint(
         acceleration=_positive(table, "acceleration", here),
         jerk=_positive(table, "jerk", here),
     )
+
+
+def _parse_workspace(table: Any, where: str) -> Workspace:
+    here = f"{where}: [workspace]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    unknown = sorted(set(table) - {"box_min", "box_max", "floor"})
+    if unknown:
+        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: box_min, box_max, floor")
+    default = Workspace()
+    box_min = _xyz(table.get("box_min", default.box_min), f"{here} box_min")
+    box_max = _xyz(table.get("box_max", default.box_max), f"{here} box_max")
+    if any(low >= high for low, high in zip(box_min, box_max, strict=True)):
+        raise ConfigError(f"{here}: box_min {box_min} must be below box_max {box_max}")
+    floor = table.get("floor", default.floor)
+    if isinstance(floor, bool) or not isinstance(floor, int | float):
+        raise ConfigError(f"{here}: floor must be a number [m], got {floor!r}")
+    return Workspace(box_min, box_max, float(floor))
+
+
+def _xyz(value: Any, where: str) -> tuple[float, float, float]:
+    if (not isinstance(value, list | tuple) or len(value) != 3
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+        raise ConfigError(f"{where} must be 3 numbers [m], got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
 
 
 def _check_home(robot: Robot, where: str) -> None:

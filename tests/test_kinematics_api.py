@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from armd.client import Arm
+from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
 
@@ -115,3 +116,34 @@ def test_heavy_ik_runs_beside_the_loop_without_delaying_it(arm: Arm) -> None:
     assert ticks >= 0.8 * busy * 500  # the loop kept ticking all along
     assert missed <= 0.05 * ticks  # accounting, wide margin: a noisy host misses a few
     assert after.loop["lateness_us"]["p50"] < 2000
+
+
+def test_pose_goal_is_reached_in_the_simulation(arm: Arm) -> None:
+    goal_q = np.array(ROBOT.home) + np.array([0.4, -0.2, 0.25, -0.1, 0.2, 0.3])
+    target = KIN.fk(goal_q)
+    goal = arm.move_pose(target.p, target.quat_xyzw, speed=0.8)
+    assert goal.status == "succeeded" and goal.type == "pose"
+    state = arm.state()
+    commanded = KIN.fk(state.q_cmd)
+    assert np.linalg.norm(commanded.p - target.p) <= 1e-5  # the IK solution, exactly
+    assert abs(abs(float(commanded.quat_xyzw @ target.quat_xyzw)) - 1.0) < 1e-8
+    # the servos settle within the goal tolerance of those joints: a few mm at the tool
+    assert np.linalg.norm(state.ee_p - target.p) < 0.01
+
+
+def test_unreachable_pose_goal_is_rejected_with_the_reason(arm: Arm) -> None:
+    with pytest.raises(RequestError) as rejected:
+        arm.move_pose([0.6, 0.3, 0.5], [0.0, 0.0, 0.0, 1.0])
+    assert rejected.value.code == "unreachable"
+    assert rejected.value.details["reason"].startswith("outside the workspace")
+    assert rejected.value.details["position_error"] > 0.05
+    assert arm.state().mode == "idle"  # nothing moved
+
+
+def test_pose_goal_outside_the_workspace_names_the_coordinate(arm: Arm) -> None:
+    with pytest.raises(RequestError) as below:
+        arm.move_pose([0.25, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+    assert below.value.code == "out_of_range"
+    assert below.value.message == "p[2] = 0 m is below the floor at z = 0.02 m"
+    with pytest.raises(RequestError, match=r"p\[1\] = 0.9 m is outside the workspace"):
+        arm.move_pose([0.1, 0.9, 0.2])

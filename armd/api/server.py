@@ -21,11 +21,11 @@ import zenoh
 from armd import __version__
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import parse_fk, parse_goal, parse_ik
+from armd.api.validate import PoseGoal, parse_fk, parse_goal, parse_ik
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
-from armd.loop import ControlLoop, StateSample
+from armd.loop import ControlLoop, JointGoal, StateSample
 from armd.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ def info_to_wire(
         "tool_frame": robot.tool_frame,
         "frames": kinematics.frames,
         "goal_tolerance": robot.goal_tolerance,
-        "goal_types": ["joint", "home", "stop", "hold"],
+        "goal_types": ["joint", "home", "stop", "hold", "pose"],
         "ik_modes": ["pose", "axis", "position"],
     }
 
@@ -183,23 +183,57 @@ class ApiServer:
     def _on_goal(self, query: zenoh.Query) -> None:
         self.requests += 1
         assert self._control is not None and self._robot is not None
+        assert self._aio is not None
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
-            goal = parse_goal(decode_map(payload, "goal"), self._robot)
-            goal_id = self._control.submit(goal)
+            goal = parse_goal(decode_map(payload, "goal"), self._robot,
+                              self._control.commanded_q, self._frames)
+            if isinstance(goal, PoseGoal):  # IK first, in the worker; the task replies
+                self._aio.create_task(self._answer_pose_goal(query, goal))
+                return
+            self._reply_accepted(query, self._control.submit(goal), goal.type)
         except RequestError as exc:
-            self.rejected += 1
-            query.reply_err(encode(exc.to_wire()), encoding=ENCODING)
+            self._reply_error(query, exc.to_wire())
         except Exception as exc:  # a bug must not leave the caller without an answer
             log.exception("goal request failed")
-            self.rejected += 1
-            error = {"error": "internal", "message": f"the daemon failed on this goal: {exc}"}
-            query.reply_err(encode(error), encoding=ENCODING)
-        else:
-            reply = {"id": goal_id, "status": "accepted", "type": goal.type}
-            query.reply(self.keys.goal, encode(reply), encoding=ENCODING)
-        finally:
-            query.drop()
+            self._reply_error(query, {"error": "internal",
+                                      "message": f"the daemon failed on this goal: {exc}"})
+
+    async def _answer_pose_goal(self, query: zenoh.Query, goal: PoseGoal) -> None:
+        """Solve the pose by IK from the commanded pose, then submit the joint motion."""
+        assert self._kinematics is not None and self._control is not None
+        try:
+            [result] = await asyncio.wrap_future(self._kinematics.ik([goal.target], goal.frame))
+            if not result["success"]:
+                self._reply_error(query, {
+                    "error": "unreachable",
+                    "message": f"no joint positions reach the pose: {result['reason']} "
+                               f"(nearest: {result['position_error']:.4g} m, "
+                               f"{result['orientation_error']:.4g} rad away)",
+                    "reason": result["reason"], "q": result["q"],
+                    "position_error": result["position_error"],
+                    "orientation_error": result["orientation_error"],
+                })
+                return
+            joint_goal = JointGoal(tuple(result["q"]), goal.speed, type="pose")
+            self._reply_accepted(query, self._control.submit(joint_goal), "pose",
+                                 q=result["q"])
+        except RequestError as exc:
+            self._reply_error(query, exc.to_wire())
+        except Exception as exc:
+            log.exception("pose goal failed")
+            self._reply_error(query, {"error": "internal",
+                                      "message": f"the daemon failed on this goal: {exc!r}"})
+
+    def _reply_accepted(self, query: zenoh.Query, goal_id: int, kind: str, **extra: Any) -> None:
+        reply = {"id": goal_id, "status": "accepted", "type": kind, **extra}
+        query.reply(self.keys.goal, encode(reply), encoding=ENCODING)
+        query.drop()
+
+    def _reply_error(self, query: zenoh.Query, error: dict[str, Any]) -> None:
+        self.rejected += 1
+        query.reply_err(encode(error), encoding=ENCODING)
+        query.drop()
 
     def _on_fk(self, query: zenoh.Query) -> None:
         self._answer_kinematics(query, "fk")
@@ -223,9 +257,7 @@ class ApiServer:
                                                  self._control.commanded_q)
                 future = self._kinematics.ik(targets, frame)
         except RequestError as exc:
-            self.rejected += 1
-            query.reply_err(encode(exc.to_wire()), encoding=ENCODING)
-            query.drop()
+            self._reply_error(query, exc.to_wire())
             return
         frame_name = frame or self._robot.tool_frame
         self._aio.create_task(self._reply_when_done(query, kind, future, frame_name, batch))

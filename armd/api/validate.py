@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from armd.errors import RequestError
@@ -17,16 +18,43 @@ from armd.loop.commands import Goal, HoldGoal, JointGoal, StopGoal
 from armd.robot import Robot
 
 
-def parse_goal(message: dict[str, Any], robot: Robot) -> Goal:
-    """Validate a goal request against the robot's limits.
+@dataclass(frozen=True)
+class PoseGoal:
+    """A tool pose to move to: solved by IK from the commanded pose, then a joint goal.
+
+    Attributes:
+        target: the IK target (its seed is the commanded pose).
+        speed: fraction of the joint limits, in (0, 1].
+        frame: frame to place, or None for the tool.
+    """
+
+    target: IkQuery
+    speed: float = 1.0
+    frame: str | None = None
+    type: str = "pose"
+
+
+def parse_goal(
+    message: dict[str, Any], robot: Robot, current_q: tuple[float, ...] = (),
+    frames: list[str] | None = None,
+) -> Goal | PoseGoal:
+    """Validate a goal request against the robot's limits and workspace.
+
+    Args:
+        message: the decoded request.
+        robot: the robot (limits, home, workspace).
+        current_q: the commanded pose [rad], the IK seed of pose goals.
+        frames: the robot's frames (pose goals may name one).
 
     Raises:
         RequestError: ``unknown_type``, ``invalid`` or ``out_of_range``.
     """
+    if message.get("type") == "pose":
+        return _pose_goal(message, robot, current_q, frames or [])
     kind = message.get("type")
     parser = _GOAL_PARSERS.get(kind) if isinstance(kind, str) else None
     if parser is None:
-        valid = ", ".join(_GOAL_PARSERS)
+        valid = ", ".join([*_GOAL_PARSERS, "pose"])
         if "type" not in message:
             raise RequestError("invalid", f"goal has no 'type'; valid types: {valid}")
         raise RequestError("unknown_type", f"unknown goal type {kind!r}; valid types: {valid}")
@@ -41,6 +69,19 @@ def _joint_goal(message: dict[str, Any], robot: Robot) -> Goal:
         )
     q = joint_vector(message["q"], "q", robot)
     return JointGoal(q=q, speed=_speed(message))
+
+
+def _pose_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ...],
+               frames: list[str]) -> PoseGoal:
+    _only_fields(message, "pose", {"type", "p", "quat_xyzw", "mode", "weights", "speed",
+                                   "frame"})
+    target_fields = {k: v for k, v in message.items() if k in ("p", "quat_xyzw", "mode",
+                                                                  "weights")}
+    target = _ik_target(target_fields, {}, robot, current_q, "")
+    outside = robot.workspace.violation(target.p)
+    if outside:
+        raise RequestError("out_of_range", outside)
+    return PoseGoal(target, _speed(message), _frame(message, frames))
 
 
 def _home_goal(message: dict[str, Any], robot: Robot) -> Goal:
