@@ -301,6 +301,39 @@ class Arm:
             goal["mode"] = mode
         return self.send_goal(goal, wait, timeout)
 
+    def move_linear(
+        self, p: Sequence[float] | FloatArray,
+        quat_xyzw: Sequence[float] | FloatArray | None = None, *, relative: bool = False,
+        reference: str = "base", speed: float = 1.0, mode: str | None = None,
+        wait: bool = True, timeout: float | None = 30.0,
+    ) -> GoalHandle:
+        """Move the tool along a straight line, orientation slerped, from rest.
+
+        Args:
+            p: goal position [m], or a displacement with ``relative``.
+            quat_xyzw: goal orientation (a rotation increment with ``relative``);
+                None keeps the present orientation.
+            relative: ``p`` and ``quat_xyzw`` are relative to the present tool pose.
+            reference: frame of a relative move: ``base`` or ``tool``.
+            speed: fraction of the robot's Cartesian limits, in (0, 1].
+            mode: ``pose`` (default) or ``position`` (orientation left free).
+            wait: block until the move ends.
+            timeout: how long to wait [s].
+
+        Raises:
+            RequestError: ``unreachable`` with the place and reason along the path
+                (outside the workspace, a singularity, a joint too fast), ...
+            GoalFailed: with ``wait``, the goal did not succeed.
+        """
+        goal: dict[str, Any] = {"type": "linear", "p": [float(x) for x in p],
+                                "relative": relative, "reference": reference,
+                                "speed": float(speed)}
+        if quat_xyzw is not None:
+            goal["quat_xyzw"] = [float(x) for x in quat_xyzw]
+        if mode is not None:
+            goal["mode"] = mode
+        return self.send_goal(goal, wait, timeout)
+
     def home(
         self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0
     ) -> GoalHandle:

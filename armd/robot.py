@@ -73,6 +73,27 @@ class Workspace:
 
 
 @dataclass(frozen=True)
+class CartesianLimits:
+    """Limits of straight-line moves (at speed 1).
+
+    Attributes:
+        speed: tool speed [m/s].
+        acceleration: tool acceleration [m/s^2].
+        jerk: tool jerk [m/s^3].
+        angular_speed: tool angular speed [rad/s].
+        angular_acceleration: [rad/s^2].
+        angular_jerk: [rad/s^3].
+    """
+
+    speed: float = 0.2
+    acceleration: float = 1.0
+    jerk: float = 10.0
+    angular_speed: float = 1.5
+    angular_acceleration: float = 6.0
+    angular_jerk: float = 60.0
+
+
+@dataclass(frozen=True)
 class Robot:
     """A checked robot definition.
 
@@ -87,6 +108,7 @@ class Robot:
         goal_tolerance: joint error under which a goal counts as reached [rad].
         settle_time: time allowed after a motion ends to get there [s].
         workspace: where Cartesian goals may take the tool.
+        cartesian: limits of straight-line moves.
         source: the ``robot.toml`` it was loaded from.
     """
 
@@ -100,6 +122,7 @@ class Robot:
     goal_tolerance: float = 0.02
     settle_time: float = 1.0
     workspace: Workspace = Workspace()
+    cartesian: CartesianLimits = CartesianLimits()
     source: Path = Path()
 
     @property
@@ -217,6 +240,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
         settle_time=_positive(raw, "settle_time", where, default=1.0),
         workspace=_parse_workspace(raw.get("workspace", {}), where),
+        cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -260,6 +284,20 @@ def _parse_workspace(table: Any, where: str) -> Workspace:
     if isinstance(floor, bool) or not isinstance(floor, int | float):
         raise ConfigError(f"{here}: floor must be a number [m], got {floor!r}")
     return Workspace(box_min, box_max, float(floor))
+
+
+def _parse_cartesian(table: Any, where: str) -> CartesianLimits:
+    here = f"{where}: [cartesian]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    default = CartesianLimits()
+    names = list(default.__dataclass_fields__)
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(names)}")
+    values = {name: _positive(table, name, here, default=getattr(default, name))
+              for name in names}
+    return CartesianLimits(**values)
 
 
 def _xyz(value: Any, where: str) -> tuple[float, float, float]:

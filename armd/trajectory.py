@@ -118,6 +118,50 @@ class Motion:
         raise AssertionError("unreachable")  # pragma: no cover
 
 
+class PathMotion:
+    """A joint path sampled once per control period, played back on the tick grid.
+
+    Velocity and acceleration come from central differences of the samples,
+    so a stop or a preemption mid-path starts from the path's real motion.
+
+    Args:
+        q: joint positions [rad], shape (samples, dof), at ``start + k * dt``.
+        start: loop time of the first sample [s].
+        dt: sample period [s] (the control period).
+    """
+
+    def __init__(self, q: FloatArray, start: float, dt: float) -> None:
+        self.q = np.asarray(q, dtype=float)
+        self.start = start
+        self.dt = dt
+        self.target = self.q[-1].copy()
+
+    @property
+    def end(self) -> float:
+        """Loop time of the last sample [s]."""
+        return self.start + (len(self.q) - 1) * self.dt
+
+    @property
+    def duration(self) -> float:
+        """Total duration [s]."""
+        return self.end - self.start
+
+    def done(self, t: float) -> bool:
+        """True once loop time ``t`` [s] is at or past the end."""
+        return t >= self.end - 1e-9
+
+    def sample(self, t: float) -> Setpoint:
+        """Commanded state at loop time ``t`` [s] (the nearest sample; ticks lie on its grid)."""
+        last = len(self.q) - 1
+        k = min(max(round((t - self.start) / self.dt), 0), last)
+        if k == last:
+            return Setpoint.at_rest(self.q[last])
+        before, after = self.q[max(k - 1, 0)], self.q[k + 1]
+        dq = (after - before) / (2 * self.dt) if k > 0 else (after - self.q[k]) / self.dt
+        ddq = (after - 2 * self.q[k] + before) / self.dt**2 if k > 0 else np.zeros_like(dq)
+        return Setpoint(self.q[k].copy(), dq, ddq)
+
+
 @dataclass(frozen=True)
 class KinematicLimits:
     """Per-joint limits a trajectory must respect.

@@ -21,11 +21,11 @@ import zenoh
 from armd import __version__
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import PoseGoal, parse_fk, parse_goal, parse_ik
+from armd.api.validate import LinearGoal, PoseGoal, parse_fk, parse_goal, parse_ik
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
-from armd.loop import ControlLoop, JointGoal, StateSample
+from armd.loop import ControlLoop, JointGoal, Mode, PathGoal, StateSample
 from armd.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ def info_to_wire(
         "tool_frame": robot.tool_frame,
         "frames": kinematics.frames,
         "goal_tolerance": robot.goal_tolerance,
-        "goal_types": ["joint", "home", "stop", "hold", "pose"],
+        "goal_types": ["joint", "home", "stop", "hold", "pose", "linear"],
         "ik_modes": ["pose", "axis", "position"],
     }
 
@@ -191,6 +191,9 @@ class ApiServer:
             if isinstance(goal, PoseGoal):  # IK first, in the worker; the task replies
                 self._aio.create_task(self._answer_pose_goal(query, goal))
                 return
+            if isinstance(goal, LinearGoal):  # the whole path first, in the worker
+                self._aio.create_task(self._answer_linear_goal(query, goal))
+                return
             self._reply_accepted(query, self._control.submit(goal), goal.type)
         except RequestError as exc:
             self._reply_error(query, exc.to_wire())
@@ -222,6 +225,29 @@ class ApiServer:
             self._reply_error(query, exc.to_wire())
         except Exception as exc:
             log.exception("pose goal failed")
+            self._reply_error(query, {"error": "internal",
+                                      "message": f"the daemon failed on this goal: {exc!r}"})
+
+    async def _answer_linear_goal(self, query: zenoh.Query, goal: LinearGoal) -> None:
+        """Plan and check the whole line from the commanded pose, then submit its joint path."""
+        assert self._kinematics is not None and self._control is not None
+        control = self._control
+        try:
+            if control.mode not in (Mode.IDLE, Mode.HOLDING):
+                raise RequestError("unavailable", f"a linear move starts from rest; the arm is "
+                                   f"{control.mode.value}: wait for it or stop it first")
+            future = self._kinematics.plan_linear(control.commanded_q, goal, control.config.rate)
+            plan = await asyncio.wrap_future(future)
+            if "error" in plan:
+                raise RequestError("unreachable", f"the straight line cannot be followed: "
+                                   f"{plan['error']}", {"reason": plan["error"]})
+            path = PathGoal(tuple(tuple(row) for row in plan["q"]), plan["dt"])
+            self._reply_accepted(query, control.submit(path), "linear",
+                                 duration=plan["duration"], length=plan["length"])
+        except RequestError as exc:
+            self._reply_error(query, {**exc.to_wire(), **exc.details})
+        except Exception as exc:
+            log.exception("linear goal failed")
             self._reply_error(query, {"error": "internal",
                                       "message": f"the daemon failed on this goal: {exc!r}"})
 

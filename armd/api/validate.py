@@ -34,10 +34,33 @@ class PoseGoal:
     type: str = "pose"
 
 
+@dataclass(frozen=True)
+class LinearGoal:
+    """A straight-line tool move, planned beside the loop before it starts.
+
+    Attributes:
+        p: goal position [m] (base frame), or a displacement when ``relative``.
+        quat_xyzw: goal orientation, a rotation increment when ``relative``, or
+            None: keep the present orientation.
+        mode: ``pose`` (orientation interpolated) or ``position`` (free).
+        relative: ``p`` and ``quat_xyzw`` are relative to the present pose.
+        reference: frame of a relative move: ``base`` or ``tool``.
+        speed: fraction of the robot's Cartesian limits, in (0, 1].
+    """
+
+    p: tuple[float, ...]
+    quat_xyzw: tuple[float, ...] | None
+    mode: str = "pose"
+    relative: bool = False
+    reference: str = "base"
+    speed: float = 1.0
+    type: str = "linear"
+
+
 def parse_goal(
     message: dict[str, Any], robot: Robot, current_q: tuple[float, ...] = (),
     frames: list[str] | None = None,
-) -> Goal | PoseGoal:
+) -> Goal | PoseGoal | LinearGoal:
     """Validate a goal request against the robot's limits and workspace.
 
     Args:
@@ -51,10 +74,12 @@ def parse_goal(
     """
     if message.get("type") == "pose":
         return _pose_goal(message, robot, current_q, frames or [])
+    if message.get("type") == "linear":
+        return _linear_goal(message, robot)
     kind = message.get("type")
     parser = _GOAL_PARSERS.get(kind) if isinstance(kind, str) else None
     if parser is None:
-        valid = ", ".join([*_GOAL_PARSERS, "pose"])
+        valid = ", ".join([*_GOAL_PARSERS, "pose", "linear"])
         if "type" not in message:
             raise RequestError("invalid", f"goal has no 'type'; valid types: {valid}")
         raise RequestError("unknown_type", f"unknown goal type {kind!r}; valid types: {valid}")
@@ -82,6 +107,32 @@ def _pose_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ..
     if outside:
         raise RequestError("out_of_range", outside)
     return PoseGoal(target, _speed(message), _frame(message, frames))
+
+
+def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
+    _only_fields(message, "linear", {"type", "p", "quat_xyzw", "mode", "relative", "reference",
+                                     "speed"})
+    if "p" not in message:
+        raise RequestError("invalid", "linear goal needs 'p': a position [m] "
+                           "(or a displacement with \"relative\": true)")
+    p = _vector(message["p"], "p", 3)
+    quat = message.get("quat_xyzw")
+    quat_xyzw = None if quat is None else _unit_quaternion(quat, "quat_xyzw")
+    mode = message.get("mode", "pose")
+    if mode not in ("pose", "position"):
+        raise RequestError("unknown_type", f"mode {mode!r} of a linear goal is not one of "
+                           "pose, position")
+    relative = message.get("relative", False)
+    if not isinstance(relative, bool):
+        raise RequestError("invalid", f"relative must be true or false, got {relative!r}")
+    reference = message.get("reference", "base")
+    if reference not in ("base", "tool"):
+        raise RequestError("invalid", f"reference {reference!r} is not one of base, tool")
+    if not relative:
+        outside = robot.workspace.violation(p)
+        if outside:
+            raise RequestError("out_of_range", outside)
+    return LinearGoal(p, quat_xyzw, mode, relative, reference, _speed(message))
 
 
 def _home_goal(message: dict[str, Any], robot: Robot) -> Goal:

@@ -18,8 +18,9 @@ import numpy as np
 import pinocchio as pin
 
 from armd.kinematics.ik import IkOptions, IkSolver, IkTarget, Mode
+from armd.kinematics.linear import PathError, plan_linear
 from armd.kinematics.model import Kinematics
-from armd.robot import load_robot
+from armd.robot import FloatArray, load_robot
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,35 @@ def _fk(qs: list[tuple[float, ...]], frame: str | None) -> list[dict[str, Any]]:
     return poses
 
 
+def _plan_linear(start_q: tuple[float, ...], p: tuple[float, ...],
+                 quat_xyzw: tuple[float, ...] | None, mode: Mode, relative: bool,
+                 reference: str, speed: float, rate: float) -> dict[str, Any]:
+    kinematics = _solvers[""].kinematics
+    robot = kinematics.robot
+    q0 = np.array(start_q)
+    p0, r0 = kinematics.placement(q0, kinematics.tool_id)
+    step = np.array(p)
+    turn = np.eye(3) if quat_xyzw is None else _rotation(quat_xyzw)
+    if not relative:
+        goal_p, goal_r = step, (r0 if quat_xyzw is None else turn)
+    elif reference == "tool":
+        goal_p, goal_r = p0 + r0 @ step, r0 @ turn
+    else:
+        goal_p, goal_r = p0 + step, turn @ r0
+    try:
+        plan = plan_linear(kinematics, q0, goal_p, None if mode == "position" else goal_r, mode,
+                           robot.cartesian, speed, rate, robot.workspace)
+    except PathError as exc:
+        return {"error": str(exc)}
+    return {"q": plan.q.tolist(), "dt": plan.dt, "duration": plan.duration,
+            "length": plan.length, "angle": plan.angle}
+
+
+def _rotation(quat_xyzw: tuple[float, ...]) -> FloatArray:
+    matrix: FloatArray = pin.Quaternion(np.array(quat_xyzw)).normalized().matrix()
+    return matrix
+
+
 def _ping() -> bool:
     return bool(_solvers)
 
@@ -115,6 +145,12 @@ class KinematicsService:
            ) -> Future[list[dict[str, Any]]]:
         """Pose of ``frame`` (default the tool) for each joint vector [rad]."""
         return self._pool.submit(_fk, qs, frame)
+
+    def plan_linear(self, start_q: tuple[float, ...], goal: Any, rate: float
+                    ) -> Future[dict[str, Any]]:
+        """Plan a straight-line move (a validated ``LinearGoal``) from ``start_q`` [rad]."""
+        return self._pool.submit(_plan_linear, start_q, goal.p, goal.quat_xyzw, goal.mode,
+                                 goal.relative, goal.reference, goal.speed, rate)
 
     def close(self) -> None:
         """Stop the worker (pending queries are cancelled)."""

@@ -58,6 +58,22 @@ class JointGoal:
 
 
 @dataclass(frozen=True)
+class PathGoal:
+    """Play back a joint path planned and checked beside the loop (a straight-line move).
+
+    Attributes:
+        q: joint positions [rad], one row per control period; the first row must
+            be the commanded pose when the goal starts (the arm at rest).
+        dt: period of the rows [s].
+        type: wire name of the request (``linear``).
+    """
+
+    q: tuple[tuple[float, ...], ...]
+    dt: float
+    type: str = "linear"
+
+
+@dataclass(frozen=True)
 class StopGoal:
     """Decelerate to rest (jerk-limited, at full limits), then stay idle."""
 
@@ -71,4 +87,4 @@ class HoldGoal:
     type: str = "hold"
 
 
-Goal = JointGoal | StopGoal | HoldGoal
+Goal = JointGoal | PathGoal | StopGoal | HoldGoal

@@ -32,10 +32,17 @@ from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
 from armd.errors import RequestError
 from armd.kinematics import Kinematics, Pose
-from armd.loop.commands import Goal, GoalStatus, HoldGoal, JointGoal, Mode, StopGoal
+from armd.loop.commands import Goal, GoalStatus, HoldGoal, JointGoal, Mode, PathGoal, StopGoal
 from armd.loop.stats import LoopReport, LoopStats
 from armd.robot import FloatArray, Robot
-from armd.trajectory import KinematicLimits, Motion, PlanningError, Setpoint, TrajectoryPlanner
+from armd.trajectory import (
+    KinematicLimits,
+    Motion,
+    PathMotion,
+    PlanningError,
+    Setpoint,
+    TrajectoryPlanner,
+)
 
 log = logging.getLogger(__name__)
 
@@ -112,12 +119,13 @@ class LoopSink(Protocol):
 class _GoalRecord:
     """A goal being tracked through its life cycle."""
 
-    __slots__ = ("goal", "id", "reached_at", "status")
+    __slots__ = ("goal", "id", "reached_at", "status", "target")
 
     def __init__(self, goal_id: int, goal: Goal) -> None:
         self.id = goal_id
         self.goal = goal
         self.status = GoalStatus.ACCEPTED
+        self.target: FloatArray | None = None  # where a motion goal ends [rad]
         self.reached_at: float | None = None  # loop time the motion ended [s]
 
 
@@ -166,7 +174,7 @@ class ControlLoop:
         self._pending_goals = 0
         self._next_id = _first_goal_id()
         self._goal: _GoalRecord | None = None
-        self._motion: Motion | None = None
+        self._motion: Motion | PathMotion | None = None
         self._rest_mode = Mode.IDLE  # where the current stop or hold ends
         self._setpoint = Setpoint.at_rest(np.zeros(robot.dof))
         self._bounds = (robot.lower, robot.upper)  # where a setpoint may go [rad]
@@ -337,7 +345,7 @@ class ControlLoop:
             later = batch[i + 1] if i + 1 < len(batch) else None
             if request is _STOP_REQUEST:
                 self._begin_stop(t, None, "stop requested")
-            elif isinstance(request.goal, JointGoal) and later is not None:
+            elif isinstance(request.goal, JointGoal | PathGoal) and later is not None:
                 reason = ("stop requested" if later is _STOP_REQUEST
                           else f"preempted by goal {later.id}")
                 status = GoalStatus.CANCELED if later is _STOP_REQUEST else GoalStatus.PREEMPTED
@@ -347,12 +355,13 @@ class ControlLoop:
 
     def _apply_goal(self, t: float, record: _GoalRecord) -> None:
         goal = record.goal
-        if isinstance(goal, JointGoal):
-            if self.mode is Mode.FAULT:
-                self._set_status(record, GoalStatus.ABORTED, reason="the arm is in fault: "
-                                 + "; ".join(self.faults))
-            else:
-                self._begin_joint_motion(t, record, goal)
+        if isinstance(goal, JointGoal | PathGoal) and self.mode is Mode.FAULT:
+            self._set_status(record, GoalStatus.ABORTED, reason="the arm is in fault: "
+                             + "; ".join(self.faults))
+        elif isinstance(goal, JointGoal):
+            self._begin_joint_motion(t, record, goal)
+        elif isinstance(goal, PathGoal):
+            self._begin_path(t, record, goal)
         else:
             self._begin_stop(t, record, f"{goal.type} requested (goal {record.id})")
 
@@ -362,8 +371,22 @@ class ControlLoop:
         except PlanningError as exc:
             self._set_status(record, GoalStatus.ABORTED, reason=str(exc))
             return
+        self._activate(t, record, motion)
+
+    def _begin_path(self, t: float, record: _GoalRecord, goal: PathGoal) -> None:
+        """Play a precomputed path; it was planned from the commanded pose at rest."""
+        current = self._current(t)
+        start = np.array(goal.q[0])
+        if not current.is_at_rest() or np.max(np.abs(current.q - start)) > 1e-6:
+            self._set_status(record, GoalStatus.ABORTED, reason="the arm moved while the path "
+                             "was planned; send the move again from rest")
+            return
+        self._activate(t, record, PathMotion(np.array(goal.q), t, goal.dt))
+
+    def _activate(self, t: float, record: _GoalRecord, motion: Motion | PathMotion) -> None:
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
         self._motion = motion
+        record.target = motion.target
         self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6))
         self._set_mode(t, Mode.MOVING)
 
@@ -406,7 +429,7 @@ class ControlLoop:
             self._come_to_rest(t)
             return
         record = self._goal
-        if record is None or record.status.terminal or not isinstance(record.goal, JointGoal):
+        if record is None or record.status.terminal or record.target is None:
             self._set_mode(t, Mode.IDLE)
             return
         record.reached_at = t
@@ -414,9 +437,8 @@ class ControlLoop:
 
     def _settle(self, t: float, record: _GoalRecord) -> None:
         """After a joint motion: succeed once measured positions are within tolerance."""
-        goal = record.goal
-        assert isinstance(goal, JointGoal) and record.reached_at is not None
-        error = np.abs(self._measured.q - np.array(goal.q))
+        assert record.target is not None and record.reached_at is not None
+        error = np.abs(self._measured.q - record.target)
         if np.all(error <= self.robot.goal_tolerance):
             self._set_status(record, GoalStatus.SUCCEEDED)
             self._set_mode(t, Mode.IDLE)

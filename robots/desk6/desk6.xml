@@ -30,12 +30,12 @@
     <default class="big_servo">
       <!-- a 25 kg.cm (2.5 N.m) class servo -->
       <joint damping="0.3"/>
-      <position kp="200" kv="2" forcerange="-2.5 2.5" inheritrange="1"/>
+      <position kp="500" kv="3" forcerange="-2.5 2.5" inheritrange="1"/>
     </default>
     <default class="small_servo">
       <!-- an 11 kg.cm (1.1 N.m) class servo -->
       <joint damping="0.12" armature="0.002"/>
-      <position kp="60" kv="0.4" forcerange="-1.1 1.1" inheritrange="1"/>
+      <position kp="150" kv="0.6" forcerange="-1.1 1.1" inheritrange="1"/>
     </default>
   </default>
 
