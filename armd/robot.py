@@ -107,6 +107,8 @@ class Robot:
         joints: the actuated joints, in the order every vector uses.
         goal_tolerance: joint error under which a goal counts as reached [rad].
         settle_time: time allowed after a motion ends to get there [s].
+        following_tolerance: largest measured-vs-commanded joint error while
+            moving before the motion is aborted [rad].
         workspace: where Cartesian goals may take the tool.
         cartesian: limits of straight-line moves.
         source: the ``robot.toml`` it was loaded from.
@@ -121,6 +123,7 @@ class Robot:
     joints: tuple[Joint, ...]
     goal_tolerance: float = 0.02
     settle_time: float = 1.0
+    following_tolerance: float = 0.2
     workspace: Workspace = Workspace()
     cartesian: CartesianLimits = CartesianLimits()
     source: Path = Path()
@@ -239,6 +242,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         joints=joints,
         goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
         settle_time=_positive(raw, "settle_time", where, default=1.0),
+        following_tolerance=_positive(raw, "following_tolerance", where, default=0.2),
         workspace=_parse_workspace(raw.get("workspace", {}), where),
         cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
         source=toml_path,

@@ -256,3 +256,23 @@ def test_shutdown_mid_motion_brakes_to_rest() -> None:
     assert sink.states[-1].mode is Mode.IDLE
     assert np.all(sink.states[-1].dq_cmd == 0)
     assert not np.allclose(sink.states[-1].q_cmd, TARGET)
+
+
+def test_a_motion_the_arm_does_not_follow_is_aborted_with_a_stop() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        backend.stuck = {2: ROBOT.home[2]}  # j3 blocked where it is
+        goal = loop.submit(JointGoal(TARGET))
+        while loop.mode is not Mode.IDLE or len(sink.goal_events(goal)) < 2:
+            await asyncio.sleep(0.01)
+        [_, aborted] = sink.goal_events(goal)
+        assert aborted["status"] == "aborted"
+        assert aborted["reason"].startswith("tracking failed: joint j3 is")
+
+    _, sink, _ = run_loop(script)
+    modes = [e["mode"] for e in sink.events if e["kind"] == "mode"]
+    assert modes == ["moving", "stopping", "idle"]  # a jerk-limited stop, not a freeze
+    # velocity continuous throughout: it changes by at most a_max per elapsed time
+    times = np.array([s.t for s in sink.states])
+    velocities = np.array([s.dq_cmd for s in sink.states])
+    steps = np.abs(np.diff(velocities, axis=0))
+    assert np.all(steps <= ROBOT.max_acceleration * np.diff(times)[:, None] * (1 + 1e-6) + 1e-9)

@@ -28,6 +28,8 @@ class MockBackend(Backend):
         #: set to an exception to make reads (or writes) fail: fault injection
         self.fail_reads: BackendError | None = None
         self.fail_writes: BackendError | None = None
+        #: joint index -> position [rad] where that joint is stuck (a blocked joint)
+        self.stuck: dict[int, float] = {}
 
     async def connect(self) -> JointState:  # noqa: D102
         self._open = True
@@ -47,6 +49,8 @@ class MockBackend(Backend):
             raise self.fail_writes
         self._q[:] = q
         self._dq[:] = dq
+        for joint, position in self.stuck.items():
+            self._q[joint], self._dq[joint] = position, 0.0
         self.writes += 1
 
     def displace(self, q: Sequence[float]) -> None:

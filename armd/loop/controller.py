@@ -276,6 +276,7 @@ class ControlLoop:
             if self._check(setpoint):
                 self._setpoint = setpoint
                 await self._write(setpoint)
+            self._check_following(t)
             self._advance_goal(t)
         self._publish(t)
 
@@ -413,6 +414,25 @@ class ControlLoop:
             return
         self._motion = self.planner.to_rest(current, t)
         self._set_mode(t, Mode.STOPPING)
+
+    def _check_following(self, t: float) -> None:
+        """Abort a motion the arm does not follow (blocked, overloaded, a collision).
+
+        The measured pose lagging the command by more than the robot's
+        ``following_tolerance`` ends the goal with a jerk-limited stop.
+        """
+        record = self._goal
+        if self.mode is not Mode.MOVING or record is None or record.status.terminal:
+            return
+        error = np.abs(self._measured.q - self._setpoint.q)
+        i = int(np.argmax(error))
+        if error[i] <= self.robot.following_tolerance:
+            return
+        reason = (f"tracking failed: joint {self.robot.joint_names[i]} is {error[i]:.3f} rad "
+                  f"from its command (tolerance {self.robot.following_tolerance} rad)")
+        log.warning("goal %d aborted: %s", record.id, reason)
+        self._set_status(record, GoalStatus.ABORTED, reason=reason)
+        self._begin_stop(t, None, reason)
 
     def _advance_goal(self, t: float) -> None:
         motion = self._motion
