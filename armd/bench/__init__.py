@@ -10,9 +10,13 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
 
-__all__ = ["LoopBenchOptions", "RunResult", "bench_parser", "main", "run_loop_bench"]
+__all__ = [
+    "IkBenchOptions", "LoopBenchOptions", "RunResult", "bench_parser", "main", "run_ik_bench",
+    "run_loop_bench",
+]
 
 
 def bench_parser() -> argparse.ArgumentParser:
@@ -26,6 +30,13 @@ def bench_parser() -> argparse.ArgumentParser:
         "rate, then the same loop on a naive asyncio.sleep clock; print lateness and compute "
         "percentiles, missed ticks and the naive/armd median-lateness ratio.")
     add_loop_arguments(loop)
+    ik = sub.add_parser(
+        "ik", help="IK success rate and solve time vs ikpy and scipy SLSQP on random targets",
+        description="Draw random configurations within the limits, take their FK as targets and "
+        "solve them with armd's IK from home and from a random seed, in each mode; solve a subset "
+        "in pose mode with ikpy and scipy SLSQP too. Every solve is re-checked with FK. Print "
+        "success rates, solve-time percentiles, the baseline/armd ratios and the goals.")
+    add_ik_arguments(ik)
     return parser
 
 
@@ -39,5 +50,8 @@ def main(argv: Sequence[str]) -> int:
     if ns.bench == "loop":
         options = LoopBenchOptions.from_namespace(ns)
         run_loop_bench(options)
+        return 0
+    if ns.bench == "ik":
+        run_ik_bench(IkBenchOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover

@@ -122,7 +122,8 @@ class IkSolver:
         self.options = options or IkOptions()
         robot = kinematics.robot
         self.lower, self.upper = robot.lower, robot.upper
-        self._rng = np.random.default_rng(seed)
+        # A stream of its own: default_rng(seed) would replay any caller's targets.
+        self._rng = np.random.default_rng([seed, 0x1C])
         self._reach = self._estimate_reach()
 
     def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
@@ -233,14 +234,15 @@ class IkSolver:
         if distance > radius:
             return (f"outside the workspace: the target is {distance:.3f} m from the first "
                     f"joint, the arm reaches {radius:.3f} m")
-        at_limit = np.flatnonzero((q <= self.lower + 1e-6) | (q >= self.upper - 1e-6))
-        if at_limit.size:
-            names = ", ".join(self.kinematics.robot.joint_names[i] for i in at_limit)
-            return f"joint limits: the nearest pose found has {names} at a limit"
         _, jac = self._residual(q, target, with_jacobian=True)
         rows = jac[:3] if target.mode == "position" else jac
         if np.linalg.svd(rows, compute_uv=False)[-1 if target.mode != "axis" else -2] < 1e-3:
             return "singular: the nearest pose found is at a singularity"
+        at_limit = np.flatnonzero((q <= self.lower + 1e-6) | (q >= self.upper - 1e-6))
+        if at_limit.size:
+            names = ", ".join(self.kinematics.robot.joint_names[i] for i in at_limit)
+            return (f"joint limits: no attempt within the time budget converged; the nearest "
+                    f"pose found has {names} at a limit")
         return "not converged: no attempt within the time budget reached the tolerances"
 
     def _estimate_reach(self) -> tuple[FloatArray, float]:

@@ -1,0 +1,72 @@
+"""``armd bench ik`` runs end to end (smoke runs: numbers are not judged here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from armd.bench.ik import FkCheck, make_problems
+from armd.kinematics import MODES, Kinematics
+from armd.robot import load_robot
+from tests.conftest import REPO, armd_command
+
+
+def _bench(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(armd_command("bench", "ik", *args), cwd=REPO, capture_output=True,
+                          text=True, timeout=300, env=env)
+
+
+def _table(stdout: str) -> list[tuple[str, str, str, str, int]]:
+    """(robot, solver, mode, seed, n) of each table row."""
+    rows = [line.split() for line in stdout.splitlines()]
+    return [(r[0], r[1], r[2], r[3], int(r[4])) for r in rows
+            if len(r) == 10 and r[1] in ("armd", "ikpy", "scipy") and r[4].isdigit()]
+
+
+def test_bench_ik_prints_its_table() -> None:
+    result = _bench("--samples", "30", "--baseline-samples", "5")
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert out.startswith("python ")  # the environment line comes first
+    table = _table(out)
+    armd = [(mode, seed, n) for _, solver, mode, seed, n in table if solver == "armd"]
+    assert armd == [(mode, seed, 30) for mode in MODES for seed in ("home", "random")]
+    for baseline in ("ikpy", "scipy"):
+        rows = [(mode, seed, n) for _, solver, mode, seed, n in table if solver == baseline]
+        if importlib.util.find_spec(baseline) is not None:
+            assert rows == [("pose", "home", 5), ("pose", "random", 5)]
+            assert f"{baseline}/armd desk6 pose from home (same 5 targets)" in out
+        else:
+            assert rows == []
+            assert f"{baseline} baseline skipped on desk6: {baseline} is not importable" in out
+    assert "desk6 pose from home: success" in out  # a PASS or MISS line for the goal
+
+
+def test_missing_ikpy_is_skipped_with_a_note(tmp_path: Path) -> None:
+    blocked = tmp_path / "ikpy"
+    blocked.mkdir()
+    (blocked / "__init__.py").write_text("raise ImportError('blocked by the test')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    result = _bench("--samples", "5", "--modes", "pose", "--baselines", "ikpy", env=env)
+    assert result.returncode == 0, result.stderr
+    assert "ikpy baseline skipped on desk6: ikpy is not importable" in result.stdout
+    assert [row[1] for row in _table(result.stdout)] == ["armd", "armd"]
+
+
+def test_fk_check_accepts_the_sampled_configuration_and_rejects_a_nudge() -> None:
+    kinematics = Kinematics(load_robot("desk6"))
+    problems = make_problems(kinematics, 20, seed=3)
+    check = FkCheck(kinematics)
+    robot = kinematics.robot
+    for i in range(20):
+        q = problems.q[i]
+        for mode in MODES:
+            assert check.passes(q, problems.target(i, mode))
+        nudged = np.clip(q + 1e-3, robot.lower, robot.upper)
+        assert not check.passes(nudged, problems.target(i, "pose"))
+        assert not check.passes(robot.upper + 1e-6, problems.target(i, "position"))
