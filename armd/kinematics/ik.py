@@ -23,6 +23,7 @@ singularity.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
@@ -156,22 +157,27 @@ class IkSolver:
         """LM from ``q``: returns (q, position error, orientation error, iterations)."""
         opts = self.options
         weights = _weights(target)
-        eye = np.eye(len(q))
+        counted = (weights > 0).astype(float)
+        column = weights[:, None]
+        diagonal = slice(None, None, len(q) + 1)  # the diagonal of a flattened dof x dof matrix
         history: list[float] = []
         for iteration in range(1, opts.max_iterations + 1):
             e, jac = self._residual(q, target, with_jacobian=True)
-            position_error, orientation_error = _errors(e, weights)
+            seen = e * counted
+            position_error = math.sqrt(seen[:3] @ seen[:3])
+            orientation_error = math.sqrt(seen[3:] @ seen[3:])
             if (position_error <= opts.position_tolerance
                     and orientation_error <= opts.orientation_tolerance):
-                return q, float(position_error), float(orientation_error), iteration
-            history.append(float(position_error + 0.1 * orientation_error))
+                return q, position_error, orientation_error, iteration
+            history.append(position_error + 0.1 * orientation_error)
             if _stalled(history):  # stuck in a local minimum or on a limit: restart sooner
-                return q, float(position_error), float(orientation_error), iteration
+                return q, position_error, orientation_error, iteration
             we = weights * e
-            wj = weights[:, None] * jac
-            damping = opts.damping * float(we @ we) + opts.min_damping
-            step = np.linalg.solve(wj.T @ wj + damping * eye, wj.T @ we)
-            norm = float(np.linalg.norm(step))
+            wj = column * jac
+            normal = wj.T @ wj
+            normal.flat[diagonal] += opts.damping * float(we @ we) + opts.min_damping
+            step = np.linalg.solve(normal, wj.T @ we)
+            norm = math.sqrt(step @ step)
             if norm > opts.max_step:  # a trust region: linearisation holds only so far
                 step *= opts.max_step / norm
             q = np.clip(q + step, self.lower, self.upper)

@@ -50,6 +50,10 @@ class Kinematics:
             self.model.nq == len(self._q_index)
             and np.array_equal(self._q_index, np.arange(self.model.nq))
         )
+        self._identity_columns = bool(
+            self.model.nv == len(self._v_index)
+            and np.array_equal(self._v_index, np.arange(self.model.nv))
+        )
         self.tool_frame = robot.tool_frame
         self._tool_id = self.frame_id(robot.tool_frame)
 
@@ -96,7 +100,8 @@ class Kinematics:
             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
         )  # also updates the joint placements
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
-        return placement.translation.copy(), placement.rotation.copy(), full[:, self._v_index]
+        jacobian = full if self._identity_columns else full[:, self._v_index]
+        return placement.translation, placement.rotation, jacobian
 
     def jacobian(self, q: FloatArray, frame_id: int) -> FloatArray:
         """Frame Jacobian at ``q`` [m/rad, 1], shape (6, dof).
