@@ -26,6 +26,7 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Directories searched for robot names, after ``$ARMD_ROBOT_PATH`` (colon-separated).
 BUILTIN_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+REPO_ROBOTS = BUILTIN_ROBOTS
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,25 @@ class CartesianLimits:
 
 
 @dataclass(frozen=True)
+class Servo:
+    """How the simulation models a servo, for models that have no actuators (URDF).
+
+    Attributes:
+        kp: stiffness [N.m/rad].
+        kv: damping of the position loop [N.m.s/rad].
+        torque: stall torque [N.m].
+        damping: joint friction [N.m.s/rad] (caps the no-load speed at torque / damping).
+        armature: rotor inertia seen through the gearbox [kg.m^2].
+    """
+
+    kp: float = 60.0
+    kv: float = 0.5
+    torque: float = 2.9
+    damping: float = 0.4
+    armature: float = 0.005
+
+
+@dataclass(frozen=True)
 class Robot:
     """A checked robot definition.
 
@@ -111,6 +131,8 @@ class Robot:
             moving before the motion is aborted [rad].
         workspace: where Cartesian goals may take the tool.
         cartesian: limits of straight-line moves.
+        servo: the simulated servo for URDF models.
+        package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
 
@@ -126,6 +148,8 @@ class Robot:
     following_tolerance: float = 0.2
     workspace: Workspace = Workspace()
     cartesian: CartesianLimits = CartesianLimits()
+    servo: Servo = Servo()
+    package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
     @property
@@ -245,6 +269,8 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         following_tolerance=_positive(raw, "following_tolerance", where, default=0.2),
         workspace=_parse_workspace(raw.get("workspace", {}), where),
         cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
+        servo=_parse_table(raw.get("servo", {}), Servo(), f"{where}: [servo]"),
+        package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -291,17 +317,21 @@ def _parse_workspace(table: Any, where: str) -> Workspace:
 
 
 def _parse_cartesian(table: Any, where: str) -> CartesianLimits:
-    here = f"{where}: [cartesian]"
+    limits: CartesianLimits = _parse_table(table, CartesianLimits(), f"{where}: [cartesian]")
+    return limits
+
+
+def _parse_table(table: Any, default: Any, here: str) -> Any:
+    """A table of positive numbers onto a frozen dataclass of defaults."""
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
-    default = CartesianLimits()
     names = list(default.__dataclass_fields__)
     unknown = sorted(set(table) - set(names))
     if unknown:
         raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(names)}")
     values = {name: _positive(table, name, here, default=getattr(default, name))
               for name in names}
-    return CartesianLimits(**values)
+    return type(default)(**values)
 
 
 def _xyz(value: Any, where: str) -> tuple[float, float, float]:
@@ -323,19 +353,25 @@ def _check_home(robot: Robot, where: str) -> None:
 
 
 def _model_position_limits(model_path: Path) -> dict[str, tuple[float, float]]:
-    """Position limits of the model's limited 1-DoF joints [rad], by name."""
-    import mujoco  # deferred: only robot loading needs it here
+    """Position limits of the model's 1-DoF joints [rad], by name (MJCF or URDF)."""
+    import pinocchio as pin  # deferred: only robot loading needs it here
 
     try:
-        model = mujoco.MjModel.from_xml_path(str(model_path))
-    except ValueError as exc:
-        raise ConfigError(f"{model_path}: MuJoCo cannot load it: {exc}") from exc
+        if model_path.suffix.lower() == ".urdf":
+            model = pin.buildModelFromUrdf(str(model_path))
+        else:
+            model = pin.buildModelFromMJCF(str(model_path))
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigError(f"{model_path}: Pinocchio cannot load it: {exc}") from exc
     limits: dict[str, tuple[float, float]] = {}
-    one_dof = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
-    for j in range(model.njnt):
-        if int(model.jnt_type[j]) in one_dof and model.jnt_limited[j]:
-            low, high = model.jnt_range[j]
-            limits[model.joint(j).name] = (float(low), float(high))
+    for joint_id in range(1, model.njoints):
+        joint = model.joints[joint_id]
+        if joint.nq != 1:
+            continue
+        low = float(model.lowerPositionLimit[joint.idx_q])
+        high = float(model.upperPositionLimit[joint.idx_q])
+        if math.isfinite(low) and math.isfinite(high) and low < high:
+            limits[model.names[joint_id]] = (low, high)
     return limits
 
 

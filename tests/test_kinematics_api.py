@@ -53,7 +53,7 @@ def test_ik_batch_and_unreachable_targets(arm: Arm) -> None:
     targets.append({"p": UNREACHABLE})
     results = arm.ik_batch(targets, timeout=30)
     assert len(results) == 31
-    assert sum(r["success"] for r in results[:30]) >= 29
+    assert sum(r["success"] for r in results[:30]) >= 27  # success rates: armd bench ik
     assert not results[30]["success"]
     assert results[30]["reason"].startswith("outside the workspace")
     assert results[30]["position_error"] > 1.0

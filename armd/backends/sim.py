@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from armd.backends.base import Backend, JointState
+from armd.backends.model import compile_model
 from armd.errors import BackendError, ConfigError
 from armd.robot import FloatArray, Robot
 
@@ -46,7 +47,7 @@ class SimBackend(Backend):
     def __init__(
         self, robot: Robot, initial_q: Sequence[float] | None = None, viewer: bool = False
     ) -> None:
-        self.model = mujoco.MjModel.from_xml_path(str(robot.model_path))
+        self.model = compile_model(robot)
         self.data = mujoco.MjData(self.model)
         self._qpos = _index([self._joint(name).qposadr[0] for name in robot.joint_names])
         self._qvel = _index([self._joint(name).dofadr[0] for name in robot.joint_names])

@@ -40,7 +40,9 @@ class Kinematics:
     """
 
     def __init__(self, robot: Robot) -> None:
-        self.model = pin.buildModelFromMJCF(str(robot.model_path))
+        path = str(robot.model_path)
+        urdf = robot.model_path.suffix.lower() == ".urdf"
+        self.model = pin.buildModelFromUrdf(path) if urdf else pin.buildModelFromMJCF(path)
         self.data = self.model.createData()
         self.robot = robot
         self._q_index = np.array([self._q_index_of(name) for name in robot.joint_names])

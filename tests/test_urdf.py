@@ -1,0 +1,142 @@
+"""Robots defined by a URDF: the SO-101, and a user's URDF with package:// meshes."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+from armd.backends.model import compile_model
+from armd.backends.sim import SimBackend
+from armd.kinematics import IkSolver, IkTarget, Kinematics
+from armd.robot import REPO_ROBOTS, load_robot
+from tests.conftest import start_daemon
+
+SO101 = load_robot("so101")
+KIN = Kinematics(SO101)
+
+
+def test_so101_limits_come_from_its_urdf() -> None:
+    assert SO101.joint_names == ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex",
+                                 "wrist_roll", "gripper")
+    np.testing.assert_allclose(SO101.lower, [-1.91986, -1.74533, -1.69, -1.65806, -2.74385,
+                                             -0.1745])
+    np.testing.assert_allclose(SO101.upper, [1.91986, 1.74533, 1.69, 1.65806, 2.84121, 1.7453])
+
+
+def test_mujoco_compiles_the_urdf_with_servos_and_agrees_with_pinocchio() -> None:
+    model = compile_model(SO101)
+    assert model.nu == SO101.dof  # one position actuator per joint, added by armd
+    data = mujoco.MjData(model)
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tool")
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        q = rng.uniform(SO101.lower, SO101.upper)
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        pose = KIN.fk(q)
+        np.testing.assert_allclose(data.site_xpos[site], pose.p, atol=1e-9)
+        rotation = pin.Quaternion(pose.quat_xyzw).matrix()
+        np.testing.assert_allclose(data.site_xmat[site].reshape(3, 3), rotation, atol=1e-9)
+
+
+def test_the_gripper_does_not_move_the_tool_frame() -> None:
+    q = np.array(SO101.home)
+    jacobian = KIN.jacobian(q, KIN.tool_id)
+    np.testing.assert_array_equal(jacobian[:, SO101.joint_names.index("gripper")], 0.0)
+
+
+def test_so101_five_d_ik_reaches_position_and_tool_axis() -> None:
+    solver = IkSolver(Kinematics(SO101))
+    rng = np.random.default_rng(21)
+    solved = 0
+    for _ in range(100):
+        goal = rng.uniform(SO101.lower, SO101.upper)
+        p, rotation = KIN.placement(goal, KIN.tool_id)
+        result = solver.solve(IkTarget(p, rotation, "axis"), rng.uniform(SO101.lower,
+                                                                         SO101.upper))
+        if not result.success:
+            continue
+        solved += 1
+        p_out, r_out = KIN.placement(result.q, KIN.tool_id)
+        assert np.linalg.norm(p_out - p) <= 1e-5
+        assert np.arccos(np.clip(r_out[:, 2] @ rotation[:, 2], -1, 1)) <= 1e-4
+    assert solved >= 97
+
+
+def test_so101_servos_hold_it_in_the_simulation() -> None:
+    async def run() -> np.ndarray:
+        sim = SimBackend(SO101)
+        await sim.connect()
+        for k in range(500):
+            state = await sim.read(0.004 * k)
+        return state.q
+
+    q = asyncio.run(run())
+    assert np.max(np.abs(q - np.array(SO101.home))) < SO101.goal_tolerance
+
+
+def binary_stl(triangles: list[tuple[tuple[float, float, float], ...]]) -> bytes:
+    """A binary STL (what MuJoCo reads) of the given triangles [m]."""
+    data = b"armd test mesh".ljust(80, b" ") + struct.pack("<I", len(triangles))
+    for triangle in triangles:
+        data += struct.pack("<3f", 0, 0, 0) + b"".join(struct.pack("<3f", *v) for v in triangle)
+        data += b"\0\0"
+    return data
+
+
+TETRAHEDRON = binary_stl([
+    ((0, 0, 0), (0, 0.01, 0), (0.01, 0, 0)), ((0, 0, 0), (0, 0, 0.01), (0, 0.01, 0)),
+    ((0, 0, 0), (0.01, 0, 0), (0, 0, 0.01)), ((0.01, 0, 0), (0, 0.01, 0), (0, 0, 0.01)),
+])
+
+
+def test_a_users_urdf_with_package_meshes_works_as_it_comes(tmp_path: Path) -> None:
+    # a ROS-style package holding the URDF and a mesh it names as package://
+    package = tmp_path / "ws" / "my_arm_description"
+    (package / "meshes").mkdir(parents=True)
+    (package / "meshes" / "tip.stl").write_bytes(TETRAHEDRON)
+    urdf = (REPO_ROBOTS / "so101" / "so101.urdf").read_text().replace(
+        '<link name="gripper_frame_link"/>',
+        '<link name="gripper_frame_link"><visual><geometry>'
+        '<mesh filename="package://my_arm_description/meshes/tip.stl"/></geometry></visual>'
+        '</link>')
+    (package / "arm.urdf").write_text(urdf)
+    # robot.toml elsewhere, pointing at the URDF where it lies: nothing copied
+    config = tmp_path / "config"
+    config.mkdir()
+    toml = (REPO_ROBOTS / "so101" / "robot.toml").read_text()
+    toml = toml.replace('model = "so101.urdf"',
+                        'model = "../ws/my_arm_description/arm.urdf"\npackage_dirs = ["../ws"]')
+    (config / "robot.toml").write_text(toml)
+    robot = load_robot(str(config / "robot.toml"))
+    model = compile_model(robot)
+    assert model.nmesh == 1 and model.nu == robot.dof
+    np.testing.assert_allclose(Kinematics(robot).fk(np.array(robot.home)).p,
+                               KIN.fk(np.array(SO101.home)).p, atol=1e-12)
+
+
+def test_so101_daemon_takes_pose_and_linear_goals() -> None:
+    daemon = start_daemon("--robot", "so101", name="so101")
+    try:
+        with daemon.arm(timeout=10) as arm:
+            assert arm.info()["robot"] == "so101"
+            start = KIN.fk(arm.state().q_cmd)
+            goal_p = start.p + np.array([0.03, 0.0, -0.02])  # in the arm's vertical plane
+            assert arm.move_pose(goal_p, start.quat_xyzw, mode="axis").status == "succeeded"
+            reached = KIN.fk(arm.state().q_cmd)
+            assert np.linalg.norm(reached.p - goal_p) < 1e-5
+            axis_error = np.arccos(np.clip(
+                pin.Quaternion(reached.quat_xyzw).matrix()[:, 2]
+                @ pin.Quaternion(start.quat_xyzw).matrix()[:, 2], -1, 1))
+            assert axis_error < 1e-4
+            line = arm.move_linear([0.0, 0.0, 0.03], relative=True, mode="position")
+            assert line.status == "succeeded"
+            np.testing.assert_allclose(KIN.fk(arm.state().q_cmd).p, goal_p + np.array([0, 0, 0.03]),
+                                       atol=1e-4)
+    finally:
+        assert daemon.stop()[0] == 0
