@@ -120,8 +120,8 @@ class Robot:
     Attributes:
         name: robot name (default key prefix of its daemon).
         root: directory of ``robot.toml``.
-        model_path: the model file (MJCF).
-        tool_frame: frame reported as ``ee`` in state (an MJCF site).
+        model_path: the model file (MJCF or URDF).
+        tool_frame: frame reported as ``ee`` in state (an MJCF site or a URDF link).
         rate: default control-loop rate [Hz].
         home: home pose [rad], in joint order.
         joints: the actuated joints, in the order every vector uses.
