@@ -240,9 +240,7 @@ class IkSolver:
         if distance > radius:
             return (f"outside the workspace: the target is {distance:.3f} m from the first "
                     f"joint, the arm reaches {radius:.3f} m")
-        _, jac = self._residual(q, target, with_jacobian=True)
-        rows = jac[:3] if target.mode == "position" else jac
-        if np.linalg.svd(rows, compute_uv=False)[-1 if target.mode != "axis" else -2] < 1e-3:
+        if self._singular(q, target):
             return "singular: the nearest pose found is at a singularity"
         at_limit = np.flatnonzero((q <= self.lower + 1e-6) | (q >= self.upper - 1e-6))
         if at_limit.size:
@@ -250,6 +248,19 @@ class IkSolver:
             return (f"joint limits: no attempt within the time budget converged; the nearest "
                     f"pose found has {names} at a limit")
         return "not converged: no attempt within the time budget reached the tolerances"
+
+    def _singular(self, q: FloatArray, target: IkTarget) -> bool:
+        """True when the task Jacobian at ``q`` has lost rank.
+
+        The rank expected is the task's (6, 5 or 3) or the number of joints that
+        move the frame, whichever is smaller (a gripper joint moves no tool frame).
+        """
+        _, jac = self._residual(q, target, with_jacobian=True)
+        task_rows = {"pose": 6, "axis": 5, "position": 3}[target.mode]
+        moving = int(np.count_nonzero(np.linalg.norm(jac, axis=0) > 1e-9))
+        rank = min(task_rows, moving)
+        sigma = np.linalg.svd(jac, compute_uv=False)
+        return rank > 0 and bool(sigma[rank - 1] < 1e-3)
 
     def _estimate_reach(self) -> tuple[FloatArray, float]:
         """Center (the first joint) and radius of a sphere holding every tool position [m]."""
