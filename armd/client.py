@@ -334,6 +334,16 @@ class Arm:
             goal["mode"] = mode
         return self.send_goal(goal, wait, timeout)
 
+    def gripper(self, position: float | str, speed: float = 1.0, wait: bool = True,
+                timeout: float | None = 10.0) -> GoalHandle:
+        """Move the gripper to ``position`` [rad], or ``"open"`` / ``"close"`` it (arm at rest)."""
+        goal: dict[str, Any] = {"type": "gripper", "speed": float(speed)}
+        if isinstance(position, str):
+            goal["command"] = position
+        else:
+            goal["position"] = float(position)
+        return self.send_goal(goal, wait, timeout)
+
     def home(
         self, speed: float = 1.0, wait: bool = True, timeout: float | None = 30.0
     ) -> GoalHandle:

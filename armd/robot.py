@@ -114,6 +114,21 @@ class Servo:
 
 
 @dataclass(frozen=True)
+class Gripper:
+    """A gripper driven as one of the robot's joints.
+
+    Attributes:
+        joint: its joint name (it must not move the tool frame).
+        open: joint position when open [rad].
+        closed: joint position when closed [rad].
+    """
+
+    joint: str
+    open: float
+    closed: float
+
+
+@dataclass(frozen=True)
 class Robot:
     """A checked robot definition.
 
@@ -132,6 +147,7 @@ class Robot:
         workspace: where Cartesian goals may take the tool.
         cartesian: limits of straight-line moves.
         servo: the simulated servo for URDF models.
+        gripper: the gripper, if the robot has one.
         package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
@@ -149,6 +165,7 @@ class Robot:
     workspace: Workspace = Workspace()
     cartesian: CartesianLimits = CartesianLimits()
     servo: Servo = Servo()
+    gripper: Gripper | None = None
     package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
@@ -271,6 +288,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
         servo=_parse_table(raw.get("servo", {}), Servo(), f"{where}: [servo]"),
         package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
+        gripper=_parse_gripper(raw.get("gripper"), joints, where),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -314,6 +332,24 @@ def _parse_workspace(table: Any, where: str) -> Workspace:
     if isinstance(floor, bool) or not isinstance(floor, int | float):
         raise ConfigError(f"{here}: floor must be a number [m], got {floor!r}")
     return Workspace(box_min, box_max, float(floor))
+
+
+def _parse_gripper(table: Any, joints: tuple[Joint, ...], where: str) -> Gripper | None:
+    if table is None:
+        return None
+    here = f"{where}: [gripper]"
+    if not isinstance(table, dict) or set(table) != {"joint", "open", "closed"}:
+        raise ConfigError(f"{here} must be a table with joint, open and closed")
+    joint = next((j for j in joints if j.name == table["joint"]), None)
+    if joint is None:
+        raise ConfigError(f"{here}: joint {table['joint']!r} is not one of the robot's joints")
+    for key in ("open", "closed"):
+        value = table[key]
+        low, high = joint.position
+        if not isinstance(value, int | float) or not low <= value <= high:
+            raise ConfigError(f"{here}: {key} = {value!r} must be inside {joint.name}'s "
+                              f"limits {list(joint.position)} rad")
+    return Gripper(joint.name, float(table["open"]), float(table["closed"]))
 
 
 def _parse_cartesian(table: Any, where: str) -> CartesianLimits:

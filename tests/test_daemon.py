@@ -367,3 +367,9 @@ def test_waiting_on_a_goal_when_the_daemon_dies_says_so() -> None:
         daemon.process.wait()
         with pytest.raises((NotConnected, GoalFailed)):
             goal.wait(timeout=15)
+
+
+def test_a_gripper_goal_on_an_arm_without_one_is_refused(arm: Arm) -> None:
+    with pytest.raises(RequestError, match="desk6 has no gripper") as refused:
+        arm.gripper("open")
+    assert refused.value.code == "unknown_type"

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import struct
+import time
 from pathlib import Path
 
 import mujoco
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from armd.backends.model import compile_model
 from armd.backends.sim import SimBackend
+from armd.errors import RequestError
 from armd.kinematics import IkSolver, IkTarget, Kinematics
 from armd.robot import REPO_ROBOTS, load_robot
 from tests.conftest import start_daemon
@@ -134,9 +137,21 @@ def test_so101_daemon_takes_pose_and_linear_goals() -> None:
                 pin.Quaternion(reached.quat_xyzw).matrix()[:, 2]
                 @ pin.Quaternion(start.quat_xyzw).matrix()[:, 2], -1, 1))
             assert axis_error < 1e-4
+            arm_q = arm.state().q_cmd[:5].copy()
+            assert arm.gripper("open").status == "succeeded"
+            state = arm.state()
+            assert abs(state.q[5] - SO101.gripper.open) < SO101.goal_tolerance  # type: ignore[union-attr]
+            np.testing.assert_array_equal(state.q_cmd[:5], arm_q)  # the arm did not move
+            with pytest.raises(RequestError, match=r"outside the limits of the gripper"):
+                arm.gripper(2.5)
             line = arm.move_linear([0.0, 0.0, 0.03], relative=True, mode="position")
             assert line.status == "succeeded"
             np.testing.assert_allclose(KIN.fk(arm.state().q_cmd).p, goal_p + np.array([0, 0, 0.03]),
                                        atol=1e-4)
+            arm.move_joints(np.array(SO101.home) + 0.3, speed=0.3, wait=False)
+            time.sleep(0.2)
+            with pytest.raises(RequestError, match=r"the gripper moves while the arm is at rest"):
+                arm.gripper("close")
+            arm.stop(wait=True)
     finally:
         assert daemon.stop()[0] == 0

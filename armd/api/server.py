@@ -80,7 +80,10 @@ def info_to_wire(
         "tool_frame": robot.tool_frame,
         "frames": kinematics.frames,
         "goal_tolerance": robot.goal_tolerance,
-        "goal_types": ["joint", "home", "stop", "hold", "pose", "linear"],
+        "goal_types": ["joint", "home", "stop", "hold", "pose", "linear", "gripper"],
+        "gripper": None if robot.gripper is None else {
+            "joint": robot.gripper.joint, "open": robot.gripper.open,
+            "closed": robot.gripper.closed},
         "ik_modes": ["pose", "axis", "position"],
     }
 
@@ -194,6 +197,9 @@ class ApiServer:
             if isinstance(goal, LinearGoal):  # the whole path first, in the worker
                 self._aio.create_task(self._answer_linear_goal(query, goal))
                 return
+            if goal.type == "gripper" and self._control.mode not in (Mode.IDLE, Mode.HOLDING):
+                raise RequestError("unavailable", "the gripper moves while the arm is at rest; "
+                                   f"the arm is {self._control.mode.value}")
             self._reply_accepted(query, self._control.submit(goal), goal.type)
         except RequestError as exc:
             self._reply_error(query, exc.to_wire())

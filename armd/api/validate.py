@@ -76,10 +76,12 @@ def parse_goal(
         return _pose_goal(message, robot, current_q, frames or [])
     if message.get("type") == "linear":
         return _linear_goal(message, robot)
+    if message.get("type") == "gripper":
+        return _gripper_goal(message, robot, current_q)
     kind = message.get("type")
     parser = _GOAL_PARSERS.get(kind) if isinstance(kind, str) else None
     if parser is None:
-        valid = ", ".join([*_GOAL_PARSERS, "pose", "linear"])
+        valid = ", ".join([*_GOAL_PARSERS, "pose", "linear", "gripper"])
         if "type" not in message:
             raise RequestError("invalid", f"goal has no 'type'; valid types: {valid}")
         raise RequestError("unknown_type", f"unknown goal type {kind!r}; valid types: {valid}")
@@ -133,6 +135,32 @@ def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
         if outside:
             raise RequestError("out_of_range", outside)
     return LinearGoal(p, quat_xyzw, mode, relative, reference, _speed(message))
+
+
+def _gripper_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ...]) -> Goal:
+    """Move the gripper joint only; the arm's joints keep their commanded positions."""
+    _only_fields(message, "gripper", {"type", "position", "command", "speed"})
+    gripper = robot.gripper
+    if gripper is None:
+        raise RequestError("unknown_type", f"{robot.name} has no gripper")
+    if ("position" in message) == ("command" in message):
+        raise RequestError("invalid", "a gripper goal needs either 'position' [rad] or "
+                           "'command': open or close")
+    if "command" in message:
+        command = message["command"]
+        if command not in ("open", "close"):
+            raise RequestError("invalid", f"command {command!r} is not one of open, close")
+        position = gripper.open if command == "open" else gripper.closed
+    else:
+        position = finite_number(message["position"], "position")
+    index = robot.joint_names.index(gripper.joint)
+    low, high = robot.joints[index].position
+    if not low <= position <= high:
+        raise RequestError("out_of_range", f"position = {position:.6g} rad is outside the "
+                           f"limits of the gripper ({gripper.joint}): [{low:.6g}, {high:.6g}] rad")
+    q = list(current_q)
+    q[index] = position
+    return JointGoal(tuple(q), _speed(message), type="gripper")
 
 
 def _home_goal(message: dict[str, Any], robot: Robot) -> Goal:
