@@ -128,23 +128,36 @@ class IkSolver:
         self._reach = self._estimate_reach()
 
     def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
-        """Solve from ``seed_q`` [rad], restarting from random seeds if needed."""
+        """Solve from ``seed_q`` [rad], restarting from new seeds if needed.
+
+        Most failed attempts end with a joint pressed against a limit: the
+        attempt went down the wrong branch. Every other restart therefore keeps
+        the last attempt's joints and re-draws only those at a limit; the others
+        draw every joint afresh.
+        """
         opts = self.options
         deadline = time.perf_counter() + opts.time_budget
         start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
-        best = self._attempt(target, start)
+        best = last = self._attempt(target, start)
         iterations, attempts = best[3], 1
-        if self._converged(best):
-            return self._result(target, best, iterations, attempts)
-        while attempts <= opts.max_restarts and time.perf_counter() < deadline:
-            candidate = self._attempt(target, self._rng.uniform(self.lower, self.upper))
-            iterations += candidate[3]
+        while (not self._converged(last) and attempts <= opts.max_restarts
+               and time.perf_counter() < deadline):
+            last = self._attempt(target, self._restart_seed(last[0], attempts))
+            iterations += last[3]
             attempts += 1
-            if self._converged(candidate):
-                return self._result(target, candidate, iterations, attempts)
-            if _cost(candidate) < _cost(best):
-                best = candidate
-        return self._result(target, best, iterations, attempts)
+            if _cost(last) < _cost(best):
+                best = last
+        return self._result(target, last if self._converged(last) else best, iterations,
+                            attempts)
+
+    def _restart_seed(self, q: FloatArray, attempts: int) -> FloatArray:
+        fresh = self._rng.uniform(self.lower, self.upper)
+        at_limit = (q <= self.lower + 1e-6) | (q >= self.upper - 1e-6)
+        if attempts % 2 == 0 or not at_limit.any():
+            return fresh
+        seed = q.copy()
+        seed[at_limit] = fresh[at_limit]
+        return seed
 
     def error(self, q: FloatArray, target: IkTarget) -> tuple[float, float]:
         """Position [m] and orientation [rad] errors of ``q`` against ``target``."""
