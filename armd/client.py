@@ -403,9 +403,13 @@ class Arm:
         replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout)
         for reply in replies:
             if reply.ok is not None:
-                return decode(reply.ok.payload.to_bytes())  # type: ignore[no-any-return]
+                return decode(reply.ok.payload.to_bytes(), limit=None)  # type: ignore[no-any-return]
             err = reply.err
-            error = _decode_error(b"" if err is None else err.payload.to_bytes())
+            raw = b"" if err is None else err.payload.to_bytes()
+            if raw == b"Timeout":  # zenoh's own answer when nobody replied in time
+                raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within "
+                                  f"{timeout} s")
+            error = _decode_error(raw)
             raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
                                {k: v for k, v in error.items() if k not in ("error", "message")})
         raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {timeout} s")

@@ -60,8 +60,9 @@ def test_so101_five_d_ik_reaches_position_and_tool_axis() -> None:
     for _ in range(100):
         goal = rng.uniform(SO101.lower, SO101.upper)
         p, rotation = KIN.placement(goal, KIN.tool_id)
-        result = solver.solve(IkTarget(p, rotation, "axis"), rng.uniform(SO101.lower,
-                                                                         SO101.upper))
+        seed = rng.uniform(SO101.lower, SO101.upper)
+        result = solver.solve(IkTarget(p, rotation, "axis"), seed)
+        assert result.q[5] == seed[5]  # IK never moves the gripper, even when it restarts
         if not result.success:
             continue
         solved += 1
@@ -130,7 +131,9 @@ def test_so101_daemon_takes_pose_and_linear_goals() -> None:
             assert arm.info()["robot"] == "so101"
             start = KIN.fk(arm.state().q_cmd)
             goal_p = start.p + np.array([0.03, 0.0, -0.02])  # in the arm's vertical plane
+            gripper_before = arm.state().q_cmd[5]
             assert arm.move_pose(goal_p, start.quat_xyzw, mode="axis").status == "succeeded"
+            assert arm.state().q_cmd[5] == gripper_before  # a pose goal leaves the gripper
             reached = KIN.fk(arm.state().q_cmd)
             assert np.linalg.norm(reached.p - goal_p) < 1e-5
             axis_error = np.arccos(np.clip(

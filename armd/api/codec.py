@@ -30,17 +30,15 @@ def encode(message: Any) -> bytes:
     return _packer.pack(message)  # type: ignore[no-any-return]
 
 
-def decode(payload: bytes) -> Any:
-    """Unpack a request.
+def decode(payload: bytes, limit: int | None = MAX_REQUEST_BYTES) -> Any:
+    """Unpack a request (bounded by ``limit`` bytes) or a reply (``limit=None``).
 
     Raises:
         RequestError: ``malformed`` when the bytes are not (exactly one) msgpack object,
-            or the payload is larger than :data:`MAX_REQUEST_BYTES`.
+            or the payload is larger than ``limit``.
     """
-    if len(payload) > MAX_REQUEST_BYTES:
-        raise RequestError(
-            "malformed", f"payload is {len(payload)} bytes; the limit is {MAX_REQUEST_BYTES}"
-        )
+    if limit is not None and len(payload) > limit:
+        raise RequestError("malformed", f"payload is {len(payload)} bytes; the limit is {limit}")
     if not payload:
         raise RequestError("malformed", "payload is empty; expected a msgpack map")
     try:

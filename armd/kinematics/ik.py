@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import pinocchio as pin
 
 from armd.kinematics.model import Kinematics
@@ -126,6 +127,7 @@ class IkSolver:
         # A stream of its own: default_rng(seed) would replay any caller's targets.
         self._rng = np.random.default_rng([seed, 0x1C])
         self._reach = self._estimate_reach()
+        self._idle = self._joints_that_do_not_move_the_frame()
 
     def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
         """Solve from ``seed_q`` [rad], restarting from new seeds if needed.
@@ -142,7 +144,9 @@ class IkSolver:
         iterations, attempts = best[3], 1
         while (not self._converged(last) and attempts <= opts.max_restarts
                and time.perf_counter() < deadline):
-            last = self._attempt(target, self._restart_seed(last[0], attempts))
+            seed = self._restart_seed(last[0], attempts)
+            seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
+            last = self._attempt(target, seed)
             iterations += last[3]
             attempts += 1
             if _cost(last) < _cost(best):
@@ -274,6 +278,15 @@ class IkSolver:
         rank = min(task_rows, moving)
         sigma = np.linalg.svd(jac, compute_uv=False)
         return rank > 0 and bool(sigma[rank - 1] < 1e-3)
+
+    def _joints_that_do_not_move_the_frame(self) -> npt.NDArray[np.bool_]:
+        """Joints whose Jacobian column is zero everywhere (a gripper, for the tool)."""
+        rng = np.random.default_rng(54321)
+        moved = np.zeros(len(self.lower), dtype=bool)
+        for q in rng.uniform(self.lower, self.upper, size=(20, len(self.lower))):
+            moved |= np.linalg.norm(self.kinematics.jacobian(q, self.frame_id), axis=0) > 1e-12
+        idle: npt.NDArray[np.bool_] = ~moved
+        return idle
 
     def _estimate_reach(self) -> tuple[FloatArray, float]:
         """Center (the first joint) and radius of a sphere holding every tool position [m]."""

@@ -29,6 +29,8 @@ from armd.robot import CartesianLimits, FloatArray, Workspace
 SINGULARITY_THRESHOLD = 0.02
 #: Slack on joint velocity limits for finite-difference speeds [-].
 VELOCITY_SLACK = 1.05
+#: Longest straight-line move [s]: its samples are planned and held in memory.
+MAX_DURATION = 60.0
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,9 @@ def _time_law(length: float, angle: float, limits: CartesianLimits, speed: float
     inp.max_jerk = [bound(limits.jerk, limits.angular_jerk, 3)]
     trajectory = ruckig.Trajectory(1)
     ruckig.Ruckig(1).calculate(inp, trajectory)
+    if trajectory.duration > MAX_DURATION:
+        raise PathError(f"the line would take {trajectory.duration:.0f} s at this speed; "
+                        f"the limit is {MAX_DURATION:g} s: raise the speed")
     samples = max(2, math.ceil(trajectory.duration / dt) + 1)
     s = np.array([trajectory.at_time(min(k * dt, trajectory.duration))[0][0]
                   for k in range(samples)])
