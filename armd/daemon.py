@@ -79,7 +79,7 @@ async def run_daemon(options: DaemonOptions) -> int:
         stack.callback(service.close)
         warm = service.warm_up()
         runner = asyncio.create_task(control.run())
-        await _started(control, runner)
+        await control.wait_running(runner)
         await asyncio.wrap_future(warm)  # the worker answers before the keys appear
         server.serve(control, robot, service, kinematics.frames)
         log.info("armd: arm %r (%s, %s backend) at %g Hz on %s", keys.arm, robot.name,
@@ -167,16 +167,6 @@ def _refuse_duplicate(session: zenoh.Session, keys: Keys, expect_peers: bool) ->
                 f"an armd for arm {keys.arm!r} is already running on this zenoh network; "
                 f"stop it or give this one another --name"
             )
-
-
-async def _started(control: ControlLoop, runner: asyncio.Task[None]) -> None:
-    """Wait for the loop's first tick, or re-raise why it could not start."""
-    waiter = asyncio.create_task(control.started.wait())
-    await asyncio.wait({waiter, runner}, return_when=asyncio.FIRST_COMPLETED)
-    if runner.done():
-        waiter.cancel()
-        runner.result()  # raises the start-up error
-        raise ConfigError("the control loop ended before it started")
 
 
 def _endpoints(options: DaemonOptions) -> Sequence[str]:

@@ -347,7 +347,7 @@ async def _run_once(
         runner = asyncio.create_task(control.run())
         driver: asyncio.Task[None] | None = None
         try:
-            await _started(control, runner)
+            await control.wait_running(runner)
             driver = asyncio.create_task(_drive(control, [away, home]))
             await asyncio.sleep(WARMUP)
             stats.recording = True
@@ -371,15 +371,6 @@ async def _run_once(
         sim_skipped=backend.skipped_time,
     )
 
-
-async def _started(control: ControlLoop, runner: asyncio.Task[None]) -> None:
-    """Wait for the loop's first tick, re-raising a start-up failure."""
-    waiter = asyncio.create_task(control.started.wait())
-    await asyncio.wait({waiter, runner}, return_when=asyncio.FIRST_COMPLETED)
-    if runner.done():
-        waiter.cancel()
-        runner.result()
-        raise RuntimeError("the control loop ended before it started")
 
 
 async def _run_all(

@@ -273,11 +273,7 @@ class IkSolver:
         move the frame, whichever is smaller (a gripper joint moves no tool frame).
         """
         _, jac = self._residual(q, target, with_jacobian=True)
-        task_rows = {"pose": 6, "axis": 5, "position": 3}[target.mode]
-        moving = int(np.count_nonzero(np.linalg.norm(jac, axis=0) > 1e-9))
-        rank = min(task_rows, moving)
-        sigma = np.linalg.svd(jac, compute_uv=False)
-        return rank > 0 and bool(sigma[rank - 1] < 1e-3)
+        return rank_lost(jac, {"pose": 6, "axis": 5, "position": 3}[target.mode], 1e-3)
 
     def _joints_that_do_not_move_the_frame(self) -> npt.NDArray[np.bool_]:
         """Joints whose Jacobian column is zero everywhere (a gripper, for the tool)."""
@@ -297,6 +293,18 @@ class IkSolver:
         radius = max(float(np.linalg.norm(self.kinematics.placement(q, self.frame_id)[0] - center))
                      for q in samples)
         return center, radius * 1.02
+
+
+def rank_lost(jacobian: FloatArray, task_rows: int, threshold: float) -> bool:
+    """True when ``jacobian`` has (nearly) lost the rank a task needs.
+
+    The rank needed is ``task_rows`` or the number of joints that move the
+    frame, whichever is smaller (a gripper joint moves no tool frame).
+    """
+    moving = int(np.count_nonzero(np.linalg.norm(jacobian, axis=0) > 1e-9))
+    rank = min(task_rows, moving)
+    sigma = np.linalg.svd(jacobian, compute_uv=False)
+    return rank > 0 and bool(sigma[rank - 1] < threshold)
 
 
 def _errors(e: FloatArray, weights: FloatArray) -> tuple[float, float]:

@@ -21,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 import ruckig
 
-from armd.kinematics.ik import IkOptions, IkSolver, IkTarget, Mode
+from armd.kinematics.ik import IkOptions, IkSolver, IkTarget, Mode, rank_lost
 from armd.kinematics.model import Kinematics
 from armd.robot import CartesianLimits, FloatArray, Workspace
 
@@ -102,18 +102,11 @@ def plan_linear(
                 f"(limit {robot.max_velocity[i]:g}); the line passes near a singularity or "
                 f"is too fast: lower the speed"
             )
-        if _near_singularity(kinematics.jacobian(path[k], frame), mode):
+        jacobian = kinematics.jacobian(path[k], frame)
+        rows = jacobian[:3] if mode == "position" else jacobian
+        if rank_lost(rows, 3 if mode == "position" else 6, SINGULARITY_THRESHOLD):
             raise PathError(f"{where}: the arm passes through a singularity")
     return LinearPlan(path, dt, length, angle)
-
-
-def _near_singularity(jacobian: FloatArray, mode: Mode) -> bool:
-    """True when the rank the task needs is (nearly) lost: see :data:`SINGULARITY_THRESHOLD`."""
-    rows = jacobian[:3] if mode == "position" else jacobian
-    moving = int(np.count_nonzero(np.linalg.norm(rows, axis=0) > 1e-9))
-    rank = min(3 if mode == "position" else 6, moving)
-    sigma = np.linalg.svd(rows, compute_uv=False)
-    return rank > 0 and bool(sigma[rank - 1] < SINGULARITY_THRESHOLD)
 
 
 def _time_law(length: float, angle: float, limits: CartesianLimits, speed: float,

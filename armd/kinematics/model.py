@@ -111,12 +111,7 @@ class Kinematics:
         Rows are (vx, vy, vz, wx, wy, wz) in the base frame, at the frame's
         origin; columns in joint order.
         """
-        full = pin.computeFrameJacobian(
-            self.model, self.data, self._configuration(q), frame_id,
-            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
-        )
-        jacobian: FloatArray = full[:, self._v_index]
-        return jacobian
+        return self.placement_and_jacobian(q, frame_id)[2]
 
     def _configuration(self, q: FloatArray) -> FloatArray:
         if self._identity_order:

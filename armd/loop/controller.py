@@ -30,7 +30,7 @@ import numpy as np
 
 from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
-from armd.errors import RequestError
+from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics, Pose
 from armd.loop.commands import Goal, GoalStatus, HoldGoal, JointGoal, Mode, PathGoal, StopGoal
 from armd.loop.stats import LoopReport, LoopStats
@@ -212,6 +212,19 @@ class ControlLoop:
         self._pending_goals += 1
         self._requests.append(record)
         return record.id
+
+    async def wait_running(self, runner: asyncio.Task[None]) -> None:
+        """Wait for the first tick of :meth:`run` (in ``runner``), or re-raise why it failed.
+
+        Raises:
+            BackendError: the loop ended before its first tick without an error of its own.
+        """
+        waiter = asyncio.create_task(self.started.wait())
+        await asyncio.wait({waiter, runner}, return_when=asyncio.FIRST_COMPLETED)
+        if runner.done():
+            waiter.cancel()
+            runner.result()  # raises the start-up error
+            raise BackendError("the control loop ended before it started")
 
     def request_stop(self) -> None:
         """Stop now, jerk-limited; always obeyed, whatever the mode."""
