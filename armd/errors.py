@@ -48,6 +48,7 @@ ERROR_CODES = (
     "out_of_range",  # a number outside its allowed range (joint limits, speed)
     "unavailable",  # the arm cannot take goals now (fault, shutting down)
     "unreachable",  # no joint positions reach a pose goal (the reply says why)
+    "canceled",  # a stop or a newer goal arrived while the goal was being planned
     "internal",  # the daemon failed on a valid request (a bug: please report it)
 )
 

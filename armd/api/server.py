@@ -19,16 +19,20 @@ from typing import Any
 import zenoh
 
 from armd import __version__
+from armd.api import worker
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import LinearGoal, PoseGoal, parse_fk, parse_goal, parse_ik
+from armd.api.validate import LinearGoal, PoseGoal, parse_goal
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
-from armd.kinematics.service import KinematicsService
-from armd.loop import ControlLoop, JointGoal, Mode, PathGoal, StateSample
+from armd.kinematics.service import KinematicsService, plan_line, solve_ik
+from armd.loop import ControlLoop, Goal, JointGoal, Mode, PathGoal, StateSample
 from armd.robot import Robot
 
 log = logging.getLogger(__name__)
+
+#: fk/ik queries answered at once, beyond which new ones are refused.
+MAX_QUERIES_IN_FLIGHT = 32
 
 
 def state_to_wire(sample: StateSample) -> dict[str, Any]:
@@ -113,6 +117,9 @@ class ApiServer:
             keys.state, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
         self._event_pub = session.declare_publisher(
             keys.event, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
+        self._arrivals = 0  # goals and stops received, numbered in order
+        self._latest_command = 0  # arrival number of the latest goal or stop given to the loop
+        self._queries_in_flight = 0  # fk/ik queries handed to the worker, not yet answered
         self.requests = 0  # requests handled (goal, info, stop)
         self.rejected = 0  # requests answered with an error
         self.publish_errors = 0  # state or event samples zenoh refused
@@ -187,20 +194,15 @@ class ApiServer:
         self.requests += 1
         assert self._control is not None and self._robot is not None
         assert self._aio is not None
+        arrival = self._arrive()
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
             goal = parse_goal(decode_map(payload, "goal"), self._robot,
                               self._control.commanded_q, self._frames)
-            if isinstance(goal, PoseGoal):  # IK first, in the worker; the task replies
-                self._aio.create_task(self._answer_pose_goal(query, goal))
+            if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the task replies
+                self._aio.create_task(self._answer_planned_goal(query, goal, arrival))
                 return
-            if isinstance(goal, LinearGoal):  # the whole path first, in the worker
-                self._aio.create_task(self._answer_linear_goal(query, goal))
-                return
-            if goal.type == "gripper" and self._control.mode not in (Mode.IDLE, Mode.HOLDING):
-                raise RequestError("unavailable", "the gripper moves while the arm is at rest; "
-                                   f"the arm is {self._control.mode.value}")
-            self._reply_accepted(query, self._control.submit(goal), goal.type)
+            self._start(query, goal, arrival)
         except RequestError as exc:
             self._reply_error(query, exc.to_wire())
         except Exception as exc:  # a bug must not leave the caller without an answer
@@ -208,54 +210,77 @@ class ApiServer:
             self._reply_error(query, {"error": "internal",
                                       "message": f"the daemon failed on this goal: {exc}"})
 
-    async def _answer_pose_goal(self, query: zenoh.Query, goal: PoseGoal) -> None:
-        """Solve the pose by IK from the commanded pose, then submit the joint motion."""
-        assert self._kinematics is not None and self._control is not None
-        try:
-            [result] = await asyncio.wrap_future(self._kinematics.ik([goal.target], goal.frame))
-            if not result["success"]:
-                self._reply_error(query, {
-                    "error": "unreachable",
-                    "message": f"no joint positions reach the pose: {result['reason']} "
-                               f"(nearest: {result['position_error']:.4g} m, "
-                               f"{result['orientation_error']:.4g} rad away)",
-                    "reason": result["reason"], "q": result["q"],
-                    "position_error": result["position_error"],
-                    "orientation_error": result["orientation_error"],
-                })
-                return
-            joint_goal = JointGoal(tuple(result["q"]), goal.speed, type="pose")
-            self._reply_accepted(query, self._control.submit(joint_goal), "pose",
-                                 q=result["q"])
-        except RequestError as exc:
-            self._reply_error(query, exc.to_wire())
-        except Exception as exc:
-            log.exception("pose goal failed")
-            self._reply_error(query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {exc!r}"})
+    def _arrive(self) -> int:
+        """Number the goal or stop just received (arrival order)."""
+        self._arrivals += 1
+        return self._arrivals
 
-    async def _answer_linear_goal(self, query: zenoh.Query, goal: LinearGoal) -> None:
-        """Plan and check the whole line from the commanded pose, then submit its joint path."""
-        assert self._kinematics is not None and self._control is not None
-        control = self._control
+    def _start(self, query: zenoh.Query, goal: Goal, arrival: int, **extra: Any) -> None:
+        """Hand a goal to the loop and reply with its id."""
+        assert self._control is not None
+        goal_id = self._control.submit(goal)
+        self._latest_command = max(self._latest_command, arrival)
+        self._reply_accepted(query, goal_id, goal.type, **extra)
+
+    async def _answer_planned_goal(self, query: zenoh.Query, goal: PoseGoal | LinearGoal,
+                                   arrival: int) -> None:
+        """Plan a pose or linear goal in the worker, then start it, if still wanted.
+
+        It is not started when a stop or a goal that arrived after it has
+        already reached the loop (the caller changed its mind while it was
+        planned), nor once its ``plan_timeout`` has passed (the caller gave up).
+        """
+        assert self._aio is not None
+        received = self._aio.time()
         try:
-            if control.mode not in (Mode.IDLE, Mode.HOLDING):
-                raise RequestError("unavailable", f"a linear move starts from rest; the arm is "
-                                   f"{control.mode.value}: wait for it or stop it first")
-            future = self._kinematics.plan_linear(control.commanded_q, goal, control.config.rate)
-            plan = await asyncio.wrap_future(future)
-            if "error" in plan:
-                raise RequestError("unreachable", f"the straight line cannot be followed: "
-                                   f"{plan['error']}", {"reason": plan["error"]})
-            path = PathGoal(tuple(tuple(row) for row in plan["q"]), plan["dt"])
-            self._reply_accepted(query, control.submit(path), "linear",
-                                 duration=plan["duration"], length=plan["length"])
+            if isinstance(goal, PoseGoal):
+                joint_goal, extra = await self._plan_pose(goal)
+            else:
+                joint_goal, extra = await self._plan_line(goal)
+            if self._latest_command > arrival:
+                raise RequestError("canceled", f"a stop or a newer goal arrived while this "
+                                   f"{goal.type} goal was planned; it was not started")
+            took = self._aio.time() - received
+            if took > goal.plan_timeout:
+                raise RequestError("unavailable", f"planning took {took:.2f} s, longer than "
+                                   f"plan_timeout ({goal.plan_timeout:g} s); the goal was not "
+                                   f"started")
+            self._start(query, joint_goal, arrival, **extra)
         except RequestError as exc:
             self._reply_error(query, {**exc.to_wire(), **exc.details})
         except Exception as exc:
-            log.exception("linear goal failed")
+            log.exception("%s goal failed", goal.type)
             self._reply_error(query, {"error": "internal",
                                       "message": f"the daemon failed on this goal: {exc!r}"})
+
+    async def _plan_pose(self, goal: PoseGoal) -> tuple[Goal, dict[str, Any]]:
+        """IK from the commanded pose; the joint goal that reaches the pose."""
+        assert self._kinematics is not None
+        [result] = await self._kinematics.call(solve_ik, [goal.target], goal.frame)
+        if not result["success"]:
+            raise RequestError(
+                "unreachable",
+                f"no joint positions reach the pose: {result['reason']} (nearest: "
+                f"{result['position_error']:.4g} m, {result['orientation_error']:.4g} rad away)",
+                {key: result[key] for key in ("reason", "q", "position_error",
+                                              "orientation_error")})
+        return JointGoal(tuple(result["q"]), goal.speed, type="pose"), {"q": result["q"]}
+
+    async def _plan_line(self, goal: LinearGoal) -> tuple[Goal, dict[str, Any]]:
+        """The whole line, planned and checked from the commanded pose at rest."""
+        assert self._kinematics is not None and self._control is not None
+        control = self._control
+        if control.mode not in (Mode.IDLE, Mode.HOLDING):
+            raise RequestError("unavailable", f"a linear move starts from rest; the arm is "
+                               f"{control.mode.value}: wait for it or stop it first")
+        plan = await self._kinematics.call(
+            plan_line, control.commanded_q, goal.p, goal.quat_xyzw, goal.mode, goal.relative,
+            goal.reference, goal.speed, control.config.rate)
+        if "error" in plan:
+            raise RequestError("unreachable", f"the straight line cannot be followed: "
+                               f"{plan['error']}", {"reason": plan["error"]})
+        extra = {key: plan[key] for key in ("duration", "length", "slowed")}
+        return PathGoal(plan["q"], plan["dt"]), extra
 
     def _reply_accepted(self, query: zenoh.Query, goal_id: int, kind: str, **extra: Any) -> None:
         reply = {"id": goal_id, "status": "accepted", "type": kind, **extra}
@@ -274,44 +299,46 @@ class ApiServer:
         self._answer_kinematics(query, "ik")
 
     def _answer_kinematics(self, query: zenoh.Query, kind: str) -> None:
-        """Validate now; solve in the worker process; reply when it is done."""
+        """Hand the request's bytes to the worker, which does everything else."""
         self.requests += 1
-        assert self._control is not None and self._robot is not None
-        assert self._kinematics is not None and self._aio is not None
+        assert self._aio is not None
+        if self._queries_in_flight >= MAX_QUERIES_IN_FLIGHT:
+            self._reply_error(query, {"error": "unavailable", "message": (
+                f"{MAX_QUERIES_IN_FLIGHT} fk/ik queries are already being answered; "
+                f"send this one again later")})
+            return
+        self._aio.create_task(self._reply_when_done(query, kind))
+
+    async def _reply_when_done(self, query: zenoh.Query, kind: str) -> None:
+        """Run the query's slices in the worker (goals may go in between), then reply."""
+        assert self._kinematics is not None and self._control is not None
+        self._queries_in_flight += 1
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
-            message = decode_map(payload, f"{kind} query")
-            if kind == "fk":
-                qs, frame, batch = parse_fk(message, self._robot, self._frames)
-                future = self._kinematics.fk(qs, frame)
-            else:
-                targets, frame, batch = parse_ik(message, self._robot, self._frames,
-                                                 self._control.commanded_q)
-                future = self._kinematics.ik(targets, frame)
+            step = await self._kinematics.call(worker.start, kind, payload,
+                                               self._control.commanded_q)
+            while step.job:
+                step = await self._kinematics.call(worker.resume, step.job)
         except RequestError as exc:
-            self._reply_error(query, exc.to_wire())
-            return
-        frame_name = frame or self._robot.tool_frame
-        self._aio.create_task(self._reply_when_done(query, kind, future, frame_name, batch))
-
-    async def _reply_when_done(self, query: zenoh.Query, kind: str, future: Any,
-                               frame: str, batch: bool) -> None:
-        try:
-            results = await asyncio.wrap_future(future)
+            step = worker.Step(0, encode(exc.to_wire()), ok=False)
         except Exception as exc:
             log.exception("%s query failed", kind)
-            self.rejected += 1
-            error = {"error": "internal", "message": f"the {kind} worker failed: {exc!r}"}
-            query.reply_err(encode(error), encoding=ENCODING)
-        else:
-            key = self.keys.fk if kind == "fk" else self.keys.ik
-            many = "poses" if kind == "fk" else "results"
-            reply = {"frame": frame, many: results} if batch else {"frame": frame, **results[0]}
-            query.reply(key, encode(reply), encoding=ENCODING)
+            step = worker.Step(0, encode({"error": "internal",
+                                          "message": f"the {kind} query failed: {exc!r}"}),
+                               ok=False)
         finally:
+            self._queries_in_flight -= 1
+        if step.ok:
+            query.reply(self.keys.fk if kind == "fk" else self.keys.ik, step.reply,
+                        encoding=ENCODING)
+            query.drop()
+        else:
+            self.rejected += 1
+            query.reply_err(step.reply, encoding=ENCODING)
             query.drop()
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         self.requests += 1
         assert self._control is not None
+        self._latest_command = self._arrive()  # cancels goals still being planned
         self._control.request_stop()

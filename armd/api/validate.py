@@ -17,6 +17,10 @@ from armd.kinematics.service import IkQuery
 from armd.loop.commands import Goal, HoldGoal, JointGoal, StopGoal
 from armd.robot import Robot
 
+#: How long a pose or linear goal may take to plan and start, unless it says [s];
+#: under the client's default reply timeout (5 s).
+DEFAULT_PLAN_TIMEOUT = 4.0
+
 
 @dataclass(frozen=True)
 class PoseGoal:
@@ -26,11 +30,14 @@ class PoseGoal:
         target: the IK target (its seed is the commanded pose).
         speed: fraction of the joint limits, in (0, 1].
         frame: frame to place, or None for the tool.
+        plan_timeout: longest the daemon may take to solve and start it [s];
+            past it the goal is refused (the caller has given up waiting).
     """
 
     target: IkQuery
     speed: float = 1.0
     frame: str | None = None
+    plan_timeout: float = DEFAULT_PLAN_TIMEOUT
     type: str = "pose"
 
 
@@ -46,6 +53,7 @@ class LinearGoal:
         relative: ``p`` and ``quat_xyzw`` are relative to the present pose.
         reference: frame of a relative move: ``base`` or ``tool``.
         speed: fraction of the robot's Cartesian limits, in (0, 1].
+        plan_timeout: longest the daemon may take to plan and start it [s].
     """
 
     p: tuple[float, ...]
@@ -54,6 +62,7 @@ class LinearGoal:
     relative: bool = False
     reference: str = "base"
     speed: float = 1.0
+    plan_timeout: float = DEFAULT_PLAN_TIMEOUT
     type: str = "linear"
 
 
@@ -101,19 +110,19 @@ def _joint_goal(message: dict[str, Any], robot: Robot) -> Goal:
 def _pose_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ...],
                frames: list[str]) -> PoseGoal:
     _only_fields(message, "pose", {"type", "p", "quat_xyzw", "mode", "weights", "speed",
-                                   "frame"})
+                                   "frame", "plan_timeout"})
     target_fields = {k: v for k, v in message.items() if k in ("p", "quat_xyzw", "mode",
                                                                   "weights")}
     target = _ik_target(target_fields, {}, robot, current_q, "")
     outside = robot.workspace.violation(target.p)
     if outside:
         raise RequestError("out_of_range", outside)
-    return PoseGoal(target, _speed(message), _frame(message, frames))
+    return PoseGoal(target, _speed(message), _frame(message, frames), _plan_timeout(message))
 
 
 def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
     _only_fields(message, "linear", {"type", "p", "quat_xyzw", "mode", "relative", "reference",
-                                     "speed"})
+                                     "speed", "plan_timeout"})
     if "p" not in message:
         raise RequestError("invalid", "linear goal needs 'p': a position [m] "
                            "(or a displacement with \"relative\": true)")
@@ -134,7 +143,8 @@ def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
         outside = robot.workspace.violation(p)
         if outside:
             raise RequestError("out_of_range", outside)
-    return LinearGoal(p, quat_xyzw, mode, relative, reference, _speed(message))
+    return LinearGoal(p, quat_xyzw, mode, relative, reference, _speed(message),
+                      _plan_timeout(message))
 
 
 def _gripper_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ...]) -> Goal:
@@ -237,6 +247,20 @@ def _speed(message: dict[str, Any]) -> float:
             "out_of_range", f"speed = {speed:g} is outside (0, 1] (fraction of the joint limits)"
         )
     return speed
+
+
+#: Longest ``plan_timeout`` a goal may ask for [s].
+MAX_PLAN_TIMEOUT = 120.0
+
+
+def _plan_timeout(message: dict[str, Any]) -> float:
+    if "plan_timeout" not in message:
+        return DEFAULT_PLAN_TIMEOUT
+    timeout = finite_number(message["plan_timeout"], "plan_timeout")
+    if not 0.0 < timeout <= MAX_PLAN_TIMEOUT:
+        raise RequestError("out_of_range", f"plan_timeout = {timeout:g} s is outside "
+                           f"(0, {MAX_PLAN_TIMEOUT:g}] s")
+    return timeout
 
 
 def _only_fields(

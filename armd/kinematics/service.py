@@ -1,26 +1,38 @@
-"""Kinematics queries answered in a worker process, beside the control loop.
+"""Kinematics answered in a worker process, beside the control loop.
 
 IK restarts can take milliseconds and hold the GIL the whole time; in a thread
 they would delay ticks.  A one-process pool keeps them off the loop's
-interpreter entirely: the daemon hands over plain arrays and gets plain
-results back.  The worker builds its own :class:`Kinematics` and
-:class:`IkSolver` from the robot definition once, at start.
+interpreter entirely: the daemon hands over plain values (bytes, tuples) and
+gets plain values or numpy arrays back, which cross the process boundary
+cheaply.  The worker builds its own :class:`Kinematics` and :class:`IkSolver`
+from the robot definition once, at start; if it dies, the service starts a new
+one and the request in flight gets an ``unavailable`` error.
+
+The functions below the service's class run in the worker.
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pinocchio as pin
 
+from armd.errors import RequestError
 from armd.kinematics.ik import IkOptions, IkSolver, IkTarget, Mode
 from armd.kinematics.linear import PathError, plan_linear
 from armd.kinematics.model import Kinematics
-from armd.robot import FloatArray, load_robot
+from armd.robot import FloatArray, Robot, load_robot
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -42,12 +54,85 @@ class IkQuery:
     weights: tuple[float, ...] | None = None
 
 
-_solvers: dict[str, IkSolver] = {}  # worker-process state: frame -> solver
+class KinematicsService:
+    """A worker process answering kinematics for one robot, restarted if it dies.
+
+    Args:
+        robot_path: the robot's ``robot.toml``, loaded again in the worker.
+    """
+
+    def __init__(self, robot_path: str) -> None:
+        self._robot_path = robot_path
+        self._pool = self._start()
+        self.restarts = 0  # times the worker died and was replaced
+
+    def _start(self) -> ProcessPoolExecutor:
+        context = multiprocessing.get_context("spawn")  # no fork of a threaded process
+        return ProcessPoolExecutor(1, mp_context=context, initializer=_init_worker,
+                                   initargs=(self._robot_path,))
+
+    def warm_up(self) -> Future[bool]:
+        """Start the worker now, so the first query does not pay for its imports."""
+        return self._pool.submit(_ping)
+
+    async def call(self, function: Callable[..., T], *args: Any) -> T:
+        """Run ``function(*args)`` in the worker and await its result.
+
+        ``function`` must be a module-level function (it is pickled by name).
+
+        Raises:
+            RequestError: ``unavailable`` when the worker died on the way; a new
+                worker is started, so the request may simply be sent again.
+        """
+        pool = self._pool
+        try:
+            future = pool.submit(function, *args)
+        except BrokenProcessPool:
+            pool = self._restart(pool)
+            future = pool.submit(function, *args)
+        try:
+            return await asyncio.wrap_future(future)
+        except BrokenProcessPool as exc:
+            self._restart(pool)
+            raise RequestError("unavailable", "the kinematics worker died while answering; "
+                               "a new one has been started: send the request again") from exc
+
+    def _restart(self, broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
+        """Replace ``broken`` (once, however many requests saw it break)."""
+        if self._pool is broken:
+            log.error("the kinematics worker died; starting a new one")
+            broken.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._start()
+            self.restarts += 1
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the worker (pending queries are cancelled)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+# -- in the worker process ------------------------------------------------------
+
+_solvers: dict[str, IkSolver] = {}  # frame -> solver ("" is the tool's)
 
 
 def _init_worker(robot_path: str) -> None:
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
+
+
+def _ping() -> bool:
+    return bool(_solvers)
+
+
+def worker_kinematics() -> Kinematics:
+    """The worker's kinematics (call in the worker only)."""
+    return _solvers[""].kinematics
+
+
+def worker_robot() -> Robot:
+    """The worker's robot definition (call in the worker only)."""
+    return _solvers[""].kinematics.robot
 
 
 def _solver(frame: str | None) -> IkSolver:
@@ -59,13 +144,12 @@ def _solver(frame: str | None) -> IkSolver:
     return _solvers[frame]
 
 
-def _solve(queries: list[IkQuery], frame: str | None) -> list[dict[str, Any]]:
+def solve_ik(queries: list[IkQuery], frame: str | None) -> list[dict[str, Any]]:
+    """Solve each query for ``frame`` (None: the tool), in order, as wire maps."""
     solver = _solver(frame)
     results = []
     for query in queries:
-        rotation = None
-        if query.quat_xyzw is not None:
-            rotation = pin.Quaternion(np.array(query.quat_xyzw)).normalized().matrix()
+        rotation = None if query.quat_xyzw is None else _rotation(query.quat_xyzw)
         weights = None if query.weights is None else np.array(query.weights)
         target = IkTarget(np.array(query.p), rotation, query.mode, weights)
         result = solver.solve(target, np.array(query.seed))
@@ -79,8 +163,9 @@ def _solve(queries: list[IkQuery], frame: str | None) -> list[dict[str, Any]]:
     return results
 
 
-def _fk(qs: list[tuple[float, ...]], frame: str | None) -> list[dict[str, Any]]:
-    kinematics = _solvers[""].kinematics
+def solve_fk(qs: list[tuple[float, ...]], frame: str | None) -> list[dict[str, Any]]:
+    """Pose of ``frame`` (None: the tool) for each joint vector [rad], as wire maps."""
+    kinematics = worker_kinematics()
     poses = []
     for q in qs:
         pose = kinematics.fk(np.array(q), frame)
@@ -88,10 +173,17 @@ def _fk(qs: list[tuple[float, ...]], frame: str | None) -> list[dict[str, Any]]:
     return poses
 
 
-def _plan_linear(start_q: tuple[float, ...], p: tuple[float, ...],
-                 quat_xyzw: tuple[float, ...] | None, mode: Mode, relative: bool,
-                 reference: str, speed: float, rate: float) -> dict[str, Any]:
-    kinematics = _solvers[""].kinematics
+def plan_line(start_q: tuple[float, ...], p: tuple[float, ...],
+              quat_xyzw: tuple[float, ...] | None, mode: Mode, relative: bool,
+              reference: str, speed: float, rate: float) -> dict[str, Any]:
+    """Plan a straight-line tool move (the fields of a validated ``LinearGoal``).
+
+    Returns:
+        ``{"error": why}``, or the plan: ``q`` (a numpy array, one row per
+        period: it crosses the process boundary as one buffer), ``dt``,
+        ``duration``, ``length``, ``angle`` and ``slowed``.
+    """
+    kinematics = worker_kinematics()
     robot = kinematics.robot
     q0 = np.array(start_q)
     p0, r0 = kinematics.placement(q0, kinematics.tool_id)
@@ -108,52 +200,10 @@ def _plan_linear(start_q: tuple[float, ...], p: tuple[float, ...],
                            robot.cartesian, speed, rate, robot.workspace)
     except PathError as exc:
         return {"error": str(exc)}
-    return {"q": plan.q.tolist(), "dt": plan.dt, "duration": plan.duration,
-            "length": plan.length, "angle": plan.angle}
+    return {"q": plan.q, "dt": plan.dt, "duration": plan.duration, "length": plan.length,
+            "angle": plan.angle, "slowed": getattr(plan, "slowed", 1.0)}
 
 
 def _rotation(quat_xyzw: tuple[float, ...]) -> FloatArray:
     matrix: FloatArray = pin.Quaternion(np.array(quat_xyzw)).normalized().matrix()
     return matrix
-
-
-def _ping() -> bool:
-    return bool(_solvers)
-
-
-class KinematicsService:
-    """A worker process answering FK and IK for one robot.
-
-    Args:
-        robot_path: the robot's ``robot.toml``, loaded again in the worker.
-    """
-
-    def __init__(self, robot_path: str) -> None:
-        context = multiprocessing.get_context("spawn")  # no fork of a threaded process
-        self._pool = ProcessPoolExecutor(1, mp_context=context, initializer=_init_worker,
-                                         initargs=(robot_path,))
-
-    def warm_up(self) -> Future[bool]:
-        """Start the worker now, so the first query does not pay for its imports."""
-        return self._pool.submit(_ping)
-
-    def ik(self, queries: list[IkQuery], frame: str | None = None) -> Future[list[dict[str, Any]]]:
-        """Solve IK for each query (in order)."""
-        return self._pool.submit(_solve, queries, frame)
-
-    def fk(self, qs: list[tuple[float, ...]], frame: str | None = None
-           ) -> Future[list[dict[str, Any]]]:
-        """Pose of ``frame`` (default the tool) for each joint vector [rad]."""
-        return self._pool.submit(_fk, qs, frame)
-
-    def plan_linear(self, start_q: tuple[float, ...], goal: Any, rate: float
-                    ) -> Future[dict[str, Any]]:
-        """Plan a straight-line move (a validated ``LinearGoal``) from ``start_q`` [rad]."""
-        return self._pool.submit(_plan_linear, start_q, goal.p, goal.quat_xyzw, goal.mode,
-                                 goal.relative, goal.reference, goal.speed, rate)
-
-    def close(self) -> None:
-        """Stop the worker (pending queries are cancelled)."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-

@@ -6,8 +6,10 @@ layer; the loop trusts their shape and checks only what depends on its state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
+
+from armd.robot import FloatArray
 
 
 class Mode(StrEnum):
@@ -62,13 +64,14 @@ class PathGoal:
     """Play back a joint path planned and checked beside the loop (a straight-line move).
 
     Attributes:
-        q: joint positions [rad], one row per control period; the first row must
-            be the commanded pose when the goal starts (the arm at rest).
+        q: joint positions [rad], shape (rows, dof), one row per control period;
+            the first row must be the commanded pose when the goal starts (the
+            arm at rest).  Not to be modified once submitted.
         dt: period of the rows [s].
         type: wire name of the request (``linear``).
     """
 
-    q: tuple[tuple[float, ...], ...]
+    q: FloatArray = field(repr=False)
     dt: float
     type: str = "linear"
 
