@@ -25,15 +25,33 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
 from armd.kinematics.model import Kinematics
+from armd.kinematics.wrist import SphericalWrist, within_limits
 from armd.robot import FloatArray
+
+
+def _gufunc_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
+    """NumPy's solve gufunc itself: np.linalg.solve's per-call checks cost more than a 6x6 solve.
+
+    It returns NaN instead of raising on a singular matrix; LM's damping keeps
+    the matrix regular and :meth:`IkSolver._attempt` stops on a NaN step.
+    """
+    try:
+        from numpy.linalg import _umath_linalg
+    except ImportError:  # pragma: no cover - another NumPy layout
+        return cast(Callable[[FloatArray, FloatArray], FloatArray], np.linalg.solve)
+    return cast(Callable[[FloatArray, FloatArray], FloatArray], _umath_linalg.solve1)
+
+
+_solve = _gufunc_solve()
 
 Mode = Literal["pose", "axis", "position"]
 MODES: tuple[Mode, ...] = ("pose", "axis", "position")
@@ -104,6 +122,114 @@ class IkResult(NamedTuple):
     reason: str
 
 
+#: One attempt's outcome: (q [rad], position error [m], orientation error [rad], iterations).
+_Attempt = tuple[FloatArray, float, float, int]
+
+
+class _Task:
+    """A target turned into the rows LM works on, with what can be computed once per solve."""
+
+    __slots__ = ("counted", "full_pose", "mode", "p", "rotation", "row_weights", "target",
+                 "wanted_axis", "weights")
+
+    def __init__(self, target: IkTarget) -> None:
+        self.target = target
+        self.mode = target.mode
+        self.p = np.asarray(target.p, dtype=float)
+        self.rotation = None if target.rotation is None else np.asarray(target.rotation,
+                                                                          dtype=float)
+        if self.mode != "position" and self.rotation is None:
+            raise ValueError(f"a {self.mode!r} target needs a rotation")
+        self.wanted_axis = None if self.rotation is None else self.rotation[:, 2].copy()
+        self.weights = _weights(target)
+        self.counted = (self.weights > 0).astype(float)
+        default = _weights(IkTarget(self.p, None, self.mode))
+        # None: the default weights, whose rows need no scaling.
+        self.row_weights = None if np.array_equal(self.weights, default) else self.weights
+        self.full_pose = self.mode == "pose" and self.row_weights is None
+
+    def rows(self, p: FloatArray, rotation: FloatArray,
+             jac: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
+        """Weighted error rows and Jacobian rows, and the position and orientation errors.
+
+        The errors are those of the rows that count (weight > 0), unweighted.
+        """
+        ep = self.p - p
+        if self.row_weights is None:
+            position_error = math.sqrt(ep @ ep)
+            if self.mode == "pose":
+                assert self.rotation is not None
+                eo = pin.log3(self.rotation @ rotation.T)
+                return np.concatenate((ep, eo)), jac, position_error, math.sqrt(eo @ eo)
+            if self.mode == "position":
+                return ep, jac[:3], position_error, 0.0
+            assert self.wanted_axis is not None
+            axis = rotation[:, 2]
+            eo = _rotation_between(axis, self.wanted_axis)
+            angular = jac[3:]
+            angular = angular - np.outer(axis, axis @ angular)  # turning about the axis is free
+            return (np.concatenate((ep, eo)), np.vstack((jac[:3], angular)), position_error,
+                    math.sqrt(eo @ eo))
+        e, jac = self._full_rows(ep, rotation, jac)
+        seen = e * self.counted
+        position_error = math.sqrt(seen[:3] @ seen[:3])
+        orientation_error = math.sqrt(seen[3:] @ seen[3:])
+        return self.weights * e, self.weights[:, None] * jac, position_error, orientation_error
+
+    def errors(self, p: FloatArray, rotation: FloatArray) -> tuple[float, float]:
+        """Position [m] and orientation [rad] errors over the rows that count."""
+        e, _ = self._full_rows(self.p - p, rotation, None)
+        return _errors(e, self.weights)
+
+    def _full_rows(self, ep: FloatArray, rotation: FloatArray,
+                   jac: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+        """All six error rows (target - current) and their Jacobian (empty if ``jac`` is None).
+
+        Rotation rows are world-frame rotation vectors: for ``pose`` the log of
+        the rotation still to go; for ``axis`` the shortest rotation turning the
+        tool's z axis onto the target's, with the Jacobian's angular rows
+        projected off the tool axis (turning about it changes nothing).
+        """
+        e = np.zeros(6)
+        e[:3] = ep
+        if self.mode == "pose":
+            assert self.rotation is not None
+            e[3:] = pin.log3(self.rotation @ rotation.T)
+        elif self.mode == "axis":
+            assert self.wanted_axis is not None
+            e[3:] = _rotation_between(rotation[:, 2], self.wanted_axis)
+        if jac is None:
+            return e, np.empty((0, 0))
+        if self.mode == "position":
+            return e, np.vstack((jac[:3], np.zeros_like(jac[3:])))
+        if self.mode == "axis":
+            axis = rotation[:, 2]
+            return e, np.vstack((jac[:3], jac[3:] - np.outer(axis, axis @ jac[3:])))
+        return e, jac
+
+
+class _Center:
+    """The wrist centre of a spherical wrist at a point: a 3-D task for the arm joints."""
+
+    __slots__ = ("p", "wrist")
+
+    def __init__(self, wrist: SphericalWrist, p: FloatArray) -> None:
+        self.wrist = wrist
+        self.p = p
+
+    def rows(self, p: FloatArray, rotation: FloatArray,
+             jac: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
+        """Error rows and Jacobian rows of the wrist centre, its error [m], and 0."""
+        center, rows = self.wrist.center_rows(p, rotation, jac)
+        e = self.p - center
+        return e, rows, math.sqrt(e @ e), 0.0
+
+    def errors(self, p: FloatArray, rotation: FloatArray) -> tuple[float, float]:
+        """The wrist centre's error [m], and 0."""
+        e = self.p - self.wrist.center(p, rotation)
+        return math.sqrt(e @ e), 0.0
+
+
 class IkSolver:
     """IK of one frame of a robot.
 
@@ -128,31 +254,51 @@ class IkSolver:
         self._rng = np.random.default_rng([seed, 0x1C])
         self._reach = self._estimate_reach()
         self._idle = self._joints_that_do_not_move_the_frame()
+        self._wrist = SphericalWrist.detect(kinematics, self.frame_id, ~self._idle)
+        self._diagonal = slice(None, None, len(self.lower) + 1)  # of a flattened dof x dof
 
     def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
         """Solve from ``seed_q`` [rad], restarting from new seeds if needed.
 
         Most failed attempts end with a joint pressed against a limit: the
-        attempt went down the wrong branch. Every other restart therefore keeps
-        the last attempt's joints and re-draws only those at a limit; the others
-        draw every joint afresh.
+        attempt went down the wrong branch.  With a spherical wrist and a full
+        pose to reach, a restart therefore places the wrist centre with the arm
+        joints alone (from the seed's arm first, then from random ones) and
+        tries every wrist solution within the limits, nearest the seed first.
+        Otherwise every other restart keeps the last attempt's joints and
+        re-draws only those at a limit; the others draw every joint afresh.
         """
         opts = self.options
         deadline = time.perf_counter() + opts.time_budget
+        task = _Task(target)
         start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
-        best = last = self._attempt(target, start)
+        decoupled = self._wrist is not None and task.full_pose
+        arms: list[FloatArray] = []  # arm solutions tried already
+        if decoupled:
+            best = last = self._wrist_attempt(task, start, start, arms)
+        else:
+            best = last = self._attempt(task, start)
         iterations, attempts = best[3], 1
         while (not self._converged(last) and attempts <= opts.max_restarts
                and time.perf_counter() < deadline):
-            seed = self._restart_seed(last[0], attempts)
-            seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
-            last = self._attempt(target, seed)
+            if decoupled:
+                last = self._wrist_attempt(task, self._fresh(start), start, arms)
+            else:
+                seed = self._restart_seed(last[0], attempts)
+                seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
+                last = self._attempt(task, seed)
             iterations += last[3]
             attempts += 1
             if _cost(last) < _cost(best):
                 best = last
         return self._result(target, last if self._converged(last) else best, iterations,
                             attempts)
+
+    def _fresh(self, start: FloatArray) -> FloatArray:
+        """A random configuration within the limits, idle joints as in ``start``."""
+        seed = self._rng.uniform(self.lower, self.upper)
+        seed[self._idle] = start[self._idle]
+        return seed
 
     def _restart_seed(self, q: FloatArray, attempts: int) -> FloatArray:
         fresh = self._rng.uniform(self.lower, self.upper)
@@ -163,6 +309,46 @@ class IkSolver:
         seed[at_limit] = fresh[at_limit]
         return seed
 
+    def _wrist_attempt(self, task: _Task, q: FloatArray, start: FloatArray,
+                       arms: list[FloatArray]) -> _Attempt:
+        """Place the wrist centre from ``q``'s arm, then try each wrist solution within limits.
+
+        ``arms`` holds the arm solutions already tried (their wrists did not
+        fit): one found again is not tried twice.
+        """
+        wrist = self._wrist
+        assert wrist is not None and task.rotation is not None
+        opts = self.options
+        center = _Center(wrist, wrist.center(task.p, task.rotation))
+        q, error, _, iterations = self._attempt(
+            center, q, position_tolerance=CENTER_TOLERANCE * opts.position_tolerance)
+        attempt: _Attempt | None = None
+        arm = q[wrist.arm]
+        if error <= CENTER_TOLERANCE * opts.position_tolerance and not any(
+                np.allclose(arm, known, atol=1e-6) for known in arms):
+            arms.append(arm)
+            near = start[wrist.wrist]
+            candidates = []
+            for angles in wrist.wrist_solutions(self.kinematics, self.frame_id, q, task.rotation):
+                fitted = within_limits(angles, self.lower[wrist.wrist], self.upper[wrist.wrist],
+                                       near)
+                if fitted is not None:
+                    candidates.append(fitted)
+            candidates.sort(key=lambda angles: float(np.sum((angles - near) ** 2)))
+            for angles in candidates:
+                trial = q.copy()
+                trial[wrist.wrist] = angles
+                polished = self._attempt(task, trial, max_iterations=POLISH_ITERATIONS)
+                iterations += polished[3]
+                if attempt is None or _cost(polished) < _cost(attempt):
+                    attempt = polished
+                if self._converged(polished):
+                    break
+        if attempt is None:
+            p, rotation = self.kinematics.placement(q, self.frame_id)
+            attempt = (q, *task.errors(p, rotation), 0)
+        return attempt[0], attempt[1], attempt[2], iterations
+
     def error(self, q: FloatArray, target: IkTarget) -> tuple[float, float]:
         """Position [m] and orientation [rad] errors of ``q`` against ``target``."""
         e, _ = self._residual(q, target, with_jacobian=False)
@@ -170,36 +356,69 @@ class IkSolver:
 
     # -- one LM run --------------------------------------------------------------
 
-    def _attempt(self, target: IkTarget, q: FloatArray) -> tuple[FloatArray, float, float, int]:
-        """LM from ``q``: returns (q, position error, orientation error, iterations)."""
+    def _attempt(self, task: _Task | _Center, q: FloatArray,
+                 position_tolerance: float | None = None,
+                 max_iterations: int | None = None) -> _Attempt:
+        """LM from ``q``: returns (q, position error, orientation error, iterations).
+
+        The loop is written for few NumPy calls per iteration (each costs about
+        a microsecond, as much as Pinocchio's FK and Jacobian together).  Joint
+        limits are an active set: a step that would cross a limit moves that
+        joint onto it, and the other joints are solved again for the error
+        that remains, instead of losing that part of the step to clipping.
+        """
         opts = self.options
-        weights = _weights(target)
-        counted = (weights > 0).astype(float)
-        column = weights[:, None]
-        diagonal = slice(None, None, len(q) + 1)  # the diagonal of a flattened dof x dof matrix
-        history: list[float] = []
-        for iteration in range(1, opts.max_iterations + 1):
-            e, jac = self._residual(q, target, with_jacobian=True)
-            seen = e * counted
-            position_error = math.sqrt(seen[:3] @ seen[:3])
-            orientation_error = math.sqrt(seen[3:] @ seen[3:])
-            if (position_error <= opts.position_tolerance
-                    and orientation_error <= opts.orientation_tolerance):
+        kinematics, frame_id = self.kinematics, self.frame_id
+        lower, upper = self.lower, self.upper
+        if position_tolerance is None:
+            position_tolerance = opts.position_tolerance
+        orientation_tolerance = opts.orientation_tolerance
+        if max_iterations is None:
+            max_iterations = opts.max_iterations
+        damping, min_damping, max_step = opts.damping, opts.min_damping, opts.max_step
+        diagonal = self._diagonal
+        best = math.inf
+        since_best = 0
+        for iteration in range(1, max_iterations + 1):
+            p, rotation, jac = kinematics.placement_and_jacobian(q, frame_id)
+            e, jac, position_error, orientation_error = task.rows(p, rotation, jac)
+            if position_error <= position_tolerance and orientation_error <= orientation_tolerance:
                 return q, position_error, orientation_error, iteration
-            history.append(position_error + 0.1 * orientation_error)
-            if _stalled(history):  # stuck in a local minimum or on a limit: restart sooner
-                return q, position_error, orientation_error, iteration
-            we = weights * e
-            wj = column * jac
-            normal = wj.T @ wj
-            normal.flat[diagonal] += opts.damping * float(we @ we) + opts.min_damping
-            step = np.linalg.solve(normal, wj.T @ we)
+            cost = position_error + 0.1 * orientation_error
+            if cost < (1.0 - STALL_PROGRESS) * best:
+                best, since_best = cost, 0
+            else:
+                since_best += 1
+                if since_best >= STALL_WINDOW:  # a local minimum or a limit: restart sooner
+                    return q, position_error, orientation_error, iteration
+            lam = damping * float(e @ e) + min_damping
+            jt = jac.T
+            normal = jt @ jac
+            normal.flat[diagonal] += lam
+            step = _solve(normal, jt @ e)
             norm = math.sqrt(step @ step)
-            if norm > opts.max_step:  # a trust region: linearisation holds only so far
-                step *= opts.max_step / norm
-            q = np.clip(q + step, self.lower, self.upper)
-        e, _ = self._residual(q, target, with_jacobian=False)
-        return (q, *_errors(e, weights), opts.max_iterations)
+            if norm > max_step:  # a trust region: linearisation holds only so far
+                step *= max_step / norm
+            moved = q + step
+            out = (moved < lower) | (moved > upper)
+            if out.any():
+                # Put the joints that crossed onto their limit, then solve the
+                # others for what is left of the error.
+                base = np.where(out, moved.clip(lower, upper), q)
+                free = jac * ~out
+                jt = free.T
+                normal = jt @ free
+                normal.flat[diagonal] += lam
+                step = _solve(normal, jt @ (e - jac @ (base - q)))
+                norm = math.sqrt(step @ step)
+                if norm > max_step:
+                    step *= max_step / norm
+                moved = (base + step).clip(lower, upper)
+            if not math.isfinite(norm):
+                break  # a NaN target or seed: report it as it is
+            q = moved
+        p, rotation = kinematics.placement(q, frame_id)
+        return (q, *task.errors(p, rotation), max_iterations)
 
     def _residual(
         self, q: FloatArray, target: IkTarget, with_jacobian: bool
@@ -320,6 +539,11 @@ def _weights(target: IkTarget) -> FloatArray:
         return np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
     return np.ones(6)
 
+
+#: A restart places the wrist centre this much closer than the position tolerance [-].
+CENTER_TOLERANCE = 0.01
+#: LM iterations that finish a closed-form wrist solution.
+POLISH_ITERATIONS = 10
 
 #: An attempt is abandoned when its error fell less than this fraction over
 #: :data:`STALL_WINDOW` iterations.
