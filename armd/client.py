@@ -51,7 +51,8 @@ class ArmState:
         q, dq: measured positions [rad] and velocities [rad/s].
         q_cmd, dq_cmd: commanded positions [rad] and velocities [rad/s].
         ee_p: tool position [m]; ee_quat_xyzw: tool orientation.
-        goal: latest goal ``{"id", "status"}`` or None.
+        goal: latest arm goal ``{"id", "status"}`` or None.
+        gripper_goal: latest gripper goal ``{"id", "status"}`` or None.
         faults: active faults.
         loop: loop timing (rate, ticks, missed, lateness and compute percentiles [µs]).
         raw: the whole message as received.
@@ -67,6 +68,7 @@ class ArmState:
     ee_p: FloatArray
     ee_quat_xyzw: FloatArray
     goal: dict[str, Any] | None
+    gripper_goal: dict[str, Any] | None
     faults: list[str]
     loop: dict[str, Any]
     raw: dict[str, Any] = field(repr=False)
@@ -78,7 +80,8 @@ class ArmState:
             t=m["t"], seq=m["seq"], mode=m["mode"], q=np.array(m["q"]), dq=np.array(m["dq"]),
             q_cmd=np.array(m["q_cmd"]), dq_cmd=np.array(m["dq_cmd"]),
             ee_p=np.array(m["ee"]["p"]), ee_quat_xyzw=np.array(m["ee"]["quat_xyzw"]),
-            goal=m["goal"], faults=m["faults"], loop=m["loop"], raw=m,
+            goal=m["goal"], gripper_goal=m.get("gripper_goal"), faults=m["faults"],
+            loop=m["loop"], raw=m,
         )
 
 
@@ -105,7 +108,7 @@ class GoalHandle:
             GoalFailed: it ended ``aborted``, ``preempted`` or ``canceled``.
             ArmdTimeout: it did not end within ``timeout`` [s].
         """
-        status, reason = self.arm._wait_goal(self.id, timeout)
+        status, reason = self.arm._wait_goal(self.id, timeout, gripper=self.type == "gripper")
         if status != "succeeded":
             raise GoalFailed(self.id, status, reason)
         return status
@@ -336,7 +339,13 @@ class Arm:
 
     def gripper(self, position: float | str, speed: float = 1.0, wait: bool = True,
                 timeout: float | None = 10.0) -> GoalHandle:
-        """Move the gripper to ``position`` [rad], or ``"open"`` / ``"close"`` it (arm at rest)."""
+        """Move the gripper to ``position`` [rad], or ``"open"`` / ``"close"`` it.
+
+        The gripper has its own trajectory: it moves whether or not the arm
+        does, and the arm's goal goes on.  A ``close`` stopped short by an
+        object succeeds (the status event says ``grasped``); any other gripper
+        goal stopped short is aborted as ``blocked``.
+        """
         goal: dict[str, Any] = {"type": "gripper", "speed": float(speed)}
         if isinstance(position, str):
             goal["command"] = position
@@ -372,7 +381,14 @@ class Arm:
     def send_goal(
         self, goal: dict[str, Any], wait: bool = True, timeout: float | None = 30.0
     ) -> GoalHandle:
-        """Submit any goal map; see :meth:`move_joints` for errors."""
+        """Submit any goal map; see :meth:`move_joints` for errors.
+
+        Pose and linear goals are planned before the daemon replies; they get a
+        ``plan_timeout`` inside this client's reply time-out, so a goal the
+        client stopped waiting for is never started.
+        """
+        if goal.get("type") in ("pose", "linear") and "plan_timeout" not in goal:
+            goal = {**goal, "plan_timeout": min(0.8 * self.timeout, 120.0)}
         reply = self._query(self.keys.goal, goal)
         handle = GoalHandle(self, int(reply["id"]), str(reply.get("type", goal.get("type"))))
         with self._lock:
@@ -463,13 +479,14 @@ class Arm:
         with self._lock:
             return self._goals.get(goal_id, ("accepted", ""))
 
-    def _wait_goal(self, goal_id: int, timeout: float | None) -> tuple[str, str]:
+    def _wait_goal(self, goal_id: int, timeout: float | None,
+                   gripper: bool = False) -> tuple[str, str]:
         """Wait for a terminal status, from events or, as a fallback, from state.
 
         Events are published without blocking the daemon's tick, so under
-        congestion one may be lost.  State always carries the latest goal: once a
-        newer goal has been there for :data:`SUPERSEDED_GRACE` without our goal's
-        final event, ours was replaced.
+        congestion one may be lost.  State always carries the latest goal (arm
+        and gripper goals separately): once a newer goal has been there for
+        :data:`SUPERSEDED_GRACE` without our goal's final event, ours was replaced.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         superseded_since: float | None = None
@@ -482,7 +499,9 @@ class Arm:
                     raise NotConnected(f"the daemon of arm {self.keys.arm!r} went away "
                                        f"while goal {goal_id} was {status}")
                 now = time.monotonic()
-                latest = None if self._state is None else self._state.goal
+                latest = None
+                if self._state is not None:
+                    latest = self._state.gripper_goal if gripper else self._state.goal
                 if latest is not None and latest["id"] > goal_id:
                     superseded_since = superseded_since or now
                     if now - superseded_since > SUPERSEDED_GRACE:

@@ -151,10 +151,11 @@ def test_so101_daemon_takes_pose_and_linear_goals() -> None:
             assert line.status == "succeeded"
             np.testing.assert_allclose(KIN.fk(arm.state().q_cmd).p, goal_p + np.array([0, 0, 0.03]),
                                        atol=1e-4)
-            arm.move_joints(np.array(SO101.home) + 0.3, speed=0.3, wait=False)
+            moving = arm.move_joints(np.array(SO101.home) + 0.3, speed=0.3, wait=False)
             time.sleep(0.2)
-            with pytest.raises(RequestError, match=r"the gripper moves while the arm is at rest"):
-                arm.gripper("close")
-            arm.stop(wait=True)
+            assert arm.gripper("close").status == "succeeded"  # while the arm moves
+            assert arm.state().mode == "moving"  # and the arm's goal went on
+            assert moving.wait(timeout=20) == "succeeded"
+            assert arm.state().gripper_goal["status"] == "succeeded"  # type: ignore[index]
     finally:
         assert daemon.stop()[0] == 0

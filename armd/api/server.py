@@ -26,7 +26,7 @@ from armd.api.validate import LinearGoal, PoseGoal, parse_goal
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
-from armd.loop import ControlLoop, Goal, JointGoal, Mode, PathGoal, StateSample
+from armd.loop import ControlLoop, Goal, GoalRef, JointGoal, Mode, PathGoal, StateSample
 from armd.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -48,8 +48,8 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "dq_cmd": sample.dq_cmd.tolist(),
         "ddq_cmd": sample.ddq_cmd.tolist(),
         "ee": {"p": sample.ee.p.tolist(), "quat_xyzw": sample.ee.quat_xyzw.tolist()},
-        "goal": None if sample.goal is None else {"id": sample.goal.id,
-                                                  "status": sample.goal.status},
+        "goal": _goal_to_wire(sample.goal),
+        "gripper_goal": _goal_to_wire(sample.gripper_goal),
         "faults": list(sample.faults),
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
@@ -60,6 +60,10 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
                            "max": loop.compute_us.max},
         },
     }
+
+
+def _goal_to_wire(goal: GoalRef | None) -> dict[str, Any] | None:
+    return None if goal is None else {"id": goal.id, "status": goal.status}
 
 
 def info_to_wire(

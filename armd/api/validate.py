@@ -14,7 +14,7 @@ from typing import Any
 from armd.errors import RequestError
 from armd.kinematics.ik import MODES
 from armd.kinematics.service import IkQuery
-from armd.loop.commands import Goal, HoldGoal, JointGoal, StopGoal
+from armd.loop.commands import Goal, GripperGoal, HoldGoal, JointGoal, StopGoal
 from armd.robot import Robot
 
 #: How long a pose or linear goal may take to plan and start, unless it says [s];
@@ -86,7 +86,7 @@ def parse_goal(
     if message.get("type") == "linear":
         return _linear_goal(message, robot)
     if message.get("type") == "gripper":
-        return _gripper_goal(message, robot, current_q)
+        return _gripper_goal(message, robot)
     kind = message.get("type")
     parser = _GOAL_PARSERS.get(kind) if isinstance(kind, str) else None
     if parser is None:
@@ -147,8 +147,8 @@ def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
                       _plan_timeout(message))
 
 
-def _gripper_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float, ...]) -> Goal:
-    """Move the gripper joint only; the arm's joints keep their commanded positions."""
+def _gripper_goal(message: dict[str, Any], robot: Robot) -> Goal:
+    """Move the gripper joint on its own, whatever the arm is doing."""
     _only_fields(message, "gripper", {"type", "position", "command", "speed"})
     gripper = robot.gripper
     if gripper is None:
@@ -156,8 +156,8 @@ def _gripper_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float,
     if ("position" in message) == ("command" in message):
         raise RequestError("invalid", "a gripper goal needs either 'position' [rad] or "
                            "'command': open or close")
+    command = message.get("command", "")
     if "command" in message:
-        command = message["command"]
         if command not in ("open", "close"):
             raise RequestError("invalid", f"command {command!r} is not one of open, close")
         position = gripper.open if command == "open" else gripper.closed
@@ -168,9 +168,7 @@ def _gripper_goal(message: dict[str, Any], robot: Robot, current_q: tuple[float,
     if not low <= position <= high:
         raise RequestError("out_of_range", f"position = {position:.6g} rad is outside the "
                            f"limits of the gripper ({gripper.joint}): [{low:.6g}, {high:.6g}] rad")
-    q = list(current_q)
-    q[index] = position
-    return JointGoal(tuple(q), _speed(message), type="gripper")
+    return GripperGoal(position, _speed(message), command)
 
 
 def _home_goal(message: dict[str, Any], robot: Robot) -> Goal:

@@ -77,6 +77,25 @@ class PathGoal:
 
 
 @dataclass(frozen=True)
+class GripperGoal:
+    """Move the gripper joint on its own trajectory, whatever the arm is doing.
+
+    Attributes:
+        position: target [rad], inside the gripper joint's limits.
+        speed: fraction of the gripper joint's limits, in (0, 1].
+        command: ``open`` or ``close`` when the request named one, else empty.
+            A ``close`` stopped short by an object succeeds (a grasp); any
+            other gripper goal stopped short is aborted.
+        type: wire name of the request.
+    """
+
+    position: float
+    speed: float = 1.0
+    command: str = ""
+    type: str = "gripper"
+
+
+@dataclass(frozen=True)
 class StopGoal:
     """Decelerate to rest (jerk-limited, at full limits), then stay idle."""
 
@@ -90,4 +109,4 @@ class HoldGoal:
     type: str = "hold"
 
 
-Goal = JointGoal | PathGoal | StopGoal | HoldGoal
+Goal = JointGoal | PathGoal | GripperGoal | StopGoal | HoldGoal

@@ -32,7 +32,17 @@ from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
 from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics, Pose
-from armd.loop.commands import Goal, GoalStatus, HoldGoal, JointGoal, Mode, PathGoal, StopGoal
+from armd.loop.commands import (
+    Goal,
+    GoalStatus,
+    GripperGoal,
+    HoldGoal,
+    JointGoal,
+    Mode,
+    PathGoal,
+    StopGoal,
+)
+from armd.loop.gripper import GripperChannel
 from armd.loop.stats import LoopReport, LoopStats
 from armd.robot import FloatArray, Robot
 from armd.trajectory import (
@@ -87,7 +97,8 @@ class StateSample(NamedTuple):
         q, dq: measured positions [rad] and velocities [rad/s].
         q_cmd, dq_cmd, ddq_cmd: commanded positions, velocities, accelerations.
         ee: tool-frame pose of the measured positions.
-        goal: the latest goal, or None.
+        goal: the latest arm goal, or None.
+        gripper_goal: the latest gripper goal, or None.
         faults: active fault descriptions.
         loop: timing report.
     """
@@ -102,6 +113,7 @@ class StateSample(NamedTuple):
     ddq_cmd: FloatArray
     ee: Pose
     goal: GoalRef | None
+    gripper_goal: GoalRef | None
     faults: tuple[str, ...]
     loop: LoopReport
 
@@ -120,6 +132,8 @@ class _GoalRecord:
     """A goal being tracked through its life cycle."""
 
     __slots__ = ("goal", "id", "reached_at", "status", "target")
+
+    goal: Goal
 
     def __init__(self, goal_id: int, goal: Goal) -> None:
         self.id = goal_id
@@ -173,8 +187,10 @@ class ControlLoop:
         self._requests: deque[Any] = deque()
         self._pending_goals = 0
         self._next_id = _first_goal_id()
-        self._goal: _GoalRecord | None = None
+        self._goal: _GoalRecord | None = None  # the arm's
         self._motion: Motion | PathMotion | None = None
+        self._gripper = None if robot.gripper is None else GripperChannel(robot)
+        self._gripper_goal: _GoalRecord | None = None
         self._rest_mode = Mode.IDLE  # where the current stop or hold ends
         self._setpoint = Setpoint.at_rest(np.zeros(robot.dof))
         self._bounds = (robot.lower, robot.upper)  # where a setpoint may go [rad]
@@ -263,7 +279,8 @@ class ControlLoop:
     def _finished(self) -> bool:
         if self._shutdown_at is None:
             return False
-        at_rest = self._motion is None and not self._requests
+        gripper_moving = self._gripper is not None and self._gripper.motion is not None
+        at_rest = self._motion is None and not gripper_moving and not self._requests
         timed_out = time.monotonic() - self._shutdown_at > self.config.shutdown_timeout
         return at_rest or timed_out
 
@@ -285,12 +302,13 @@ class ControlLoop:
             await self._try_recover(t, measured)
         self._apply_requests(t)  # also in fault: goals get their answer, stops succeed
         if self.mode is not Mode.FAULT:
-            setpoint = self._motion.sample(t) if self._motion is not None else self._setpoint
+            setpoint = self._current(t)
             if self._check(setpoint):
                 self._setpoint = setpoint
                 await self._write(setpoint)
             self._check_following(t)
             self._advance_goal(t)
+            self._advance_gripper(t)
         self._publish(t)
 
     async def _read(self, t: float) -> JointState | None:
@@ -356,22 +374,25 @@ class ControlLoop:
         self._requests.clear()
         self._pending_goals = 0
         for i, request in enumerate(batch):
-            later = batch[i + 1] if i + 1 < len(batch) else None
             if request is _STOP_REQUEST:
                 self._begin_stop(t, None, "stop requested")
-            elif isinstance(request.goal, JointGoal | PathGoal) and later is not None:
-                reason = ("stop requested" if later is _STOP_REQUEST
-                          else f"preempted by goal {later.id}")
-                status = GoalStatus.CANCELED if later is _STOP_REQUEST else GoalStatus.PREEMPTED
-                self._set_status(request, status, reason=reason)
-            else:
+                continue
+            later = _superseding(request, batch[i + 1:])
+            if later is None:
                 self._apply_goal(t, request)
+            elif later is _STOP_REQUEST:
+                self._set_status(request, GoalStatus.CANCELED, reason="stop requested")
+            else:
+                self._set_status(request, GoalStatus.PREEMPTED,
+                                 reason=f"preempted by goal {later.id}")
 
     def _apply_goal(self, t: float, record: _GoalRecord) -> None:
         goal = record.goal
-        if isinstance(goal, JointGoal | PathGoal) and self.mode is Mode.FAULT:
+        if isinstance(goal, JointGoal | PathGoal | GripperGoal) and self.mode is Mode.FAULT:
             self._set_status(record, GoalStatus.ABORTED, reason="the arm is in fault: "
                              + "; ".join(self.faults))
+        elif isinstance(goal, GripperGoal):
+            self._begin_gripper(t, record, goal)
         elif isinstance(goal, JointGoal):
             self._begin_joint_motion(t, record, goal)
         elif isinstance(goal, PathGoal):
@@ -385,17 +406,44 @@ class ControlLoop:
         except PlanningError as exc:
             self._set_status(record, GoalStatus.ABORTED, reason=str(exc))
             return
+        if goal.type != "pose":  # it names every joint: the gripper's too
+            self._release_gripper(f"preempted by goal {record.id}")
         self._activate(t, record, motion)
+
+    def _begin_gripper(self, t: float, record: _GoalRecord, goal: GripperGoal) -> None:
+        """Move the gripper on its own trajectory; the arm's motion goes on."""
+        assert self._gripper is not None  # the API refuses gripper goals without one
+        try:
+            motion = self._gripper.move(self._current(t), goal.position, t, goal.speed)
+        except PlanningError as exc:
+            self._set_status(record, GoalStatus.ABORTED, reason=str(exc))
+            return
+        previous = self._gripper_goal
+        if previous is not None and not previous.status.terminal:
+            self._set_status(previous, GoalStatus.PREEMPTED,
+                             reason=f"preempted by goal {record.id}")
+        self._gripper_goal = record
+        record.target = motion.target
+        self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6))
+
+    def _release_gripper(self, reason: str, status: GoalStatus = GoalStatus.PREEMPTED) -> None:
+        """The arm's motion drives the gripper joint again; a gripper goal still on ends."""
+        if self._gripper is not None:
+            self._gripper.release()
+        record = self._gripper_goal
+        if record is not None and not record.status.terminal:
+            self._set_status(record, status, reason=reason)
 
     def _begin_path(self, t: float, record: _GoalRecord, goal: PathGoal) -> None:
         """Play a precomputed path; it was planned from the commanded pose at rest."""
-        current = self._current(t)
-        start = np.array(goal.q[0])
-        if not current.is_at_rest() or np.max(np.abs(current.q - start)) > 1e-6:
+        current, arm = self._current(t), self._arm_joints()
+        start = goal.q[0]
+        at_rest = Setpoint(current.q[arm], current.dq[arm], current.ddq[arm]).is_at_rest()
+        if not at_rest or np.max(np.abs(current.q[arm] - start[arm])) > 1e-6:
             self._set_status(record, GoalStatus.ABORTED, reason="the arm moved while the path "
                              "was planned; send the move again from rest")
             return
-        self._activate(t, record, PathMotion(np.array(goal.q), t, goal.dt))
+        self._activate(t, record, PathMotion(goal.q, t, goal.dt))
 
     def _activate(self, t: float, record: _GoalRecord, motion: Motion | PathMotion) -> None:
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
@@ -412,6 +460,7 @@ class ControlLoop:
         else:
             self._replace_goal(record, GoalStatus.CANCELED, reason)
             self._set_status(record, GoalStatus.ACTIVE)
+        self._stop_gripper(t, reason)
         holding = record is not None and isinstance(record.goal, HoldGoal)
         self._rest_mode = Mode.HOLDING if holding else Mode.IDLE
         if self.mode is Mode.FAULT:  # the backend already holds the arm where it is
@@ -428,16 +477,26 @@ class ControlLoop:
         self._motion = self.planner.to_rest(current, t)
         self._set_mode(t, Mode.STOPPING)
 
+    def _stop_gripper(self, t: float, reason: str) -> None:
+        if self._gripper is not None:
+            self._gripper.stop(t)
+        record = self._gripper_goal
+        if record is not None and not record.status.terminal:
+            self._set_status(record, GoalStatus.CANCELED, reason=reason)
+
     def _check_following(self, t: float) -> None:
         """Abort a motion the arm does not follow (blocked, overloaded, a collision).
 
         The measured pose lagging the command by more than the robot's
-        ``following_tolerance`` ends the goal with a jerk-limited stop.
+        ``following_tolerance`` ends the goal with a jerk-limited stop.  The
+        gripper joint is not watched: an object it closes on stops it by design.
         """
         record = self._goal
         if self.mode is not Mode.MOVING or record is None or record.status.terminal:
             return
         error = np.abs(self._measured.q - self._setpoint.q)
+        if self._gripper is not None:
+            error[self._gripper.index] = 0.0
         i = int(np.argmax(error))
         if error[i] <= self.robot.following_tolerance:
             return
@@ -458,6 +517,8 @@ class ControlLoop:
             return
         self._motion = None
         self._setpoint = Setpoint.at_rest(motion.target)
+        if self._gripper is not None:  # a gripper on its own channel may still be moving
+            self._gripper.apply(self._setpoint, t)
         if self.mode is Mode.STOPPING:
             self._come_to_rest(t)
             return
@@ -472,6 +533,8 @@ class ControlLoop:
         """After a joint motion: succeed once measured positions are within tolerance."""
         assert record.target is not None and record.reached_at is not None
         error = np.abs(self._measured.q - record.target)
+        if self._gripper is not None and self._gripper.driving:
+            error[self._gripper.index] = 0.0  # the gripper's own goal settles it
         if np.all(error <= self.robot.goal_tolerance):
             self._set_status(record, GoalStatus.SUCCEEDED)
             self._set_mode(t, Mode.IDLE)
@@ -485,6 +548,28 @@ class ControlLoop:
             )
             self._set_mode(t, Mode.IDLE)
 
+    def _advance_gripper(self, t: float) -> None:
+        """A gripper goal succeeds within tolerance; stopped short, it grasped or was blocked."""
+        channel, record = self._gripper, self._gripper_goal
+        if channel is None:
+            return
+        if channel.advance(t) and record is not None and not record.status.terminal:
+            record.reached_at = t
+        if record is None or record.status.terminal or record.reached_at is None:
+            return
+        assert record.target is not None and isinstance(record.goal, GripperGoal)
+        error = float(abs(self._measured.q[channel.index] - record.target[0]))
+        if error <= self.robot.goal_tolerance:
+            self._set_status(record, GoalStatus.SUCCEEDED)
+        elif t - record.reached_at > self.robot.settle_time:
+            where = (f"stopped at {self._measured.q[channel.index]:.3f} rad, {error:.3f} rad "
+                     f"short of {record.target[0]:.3f} rad")
+            if record.goal.command == "close":
+                self._set_status(record, GoalStatus.SUCCEEDED, grasped=True,
+                                 reason=f"grasped: {where}")
+            else:
+                self._set_status(record, GoalStatus.ABORTED, reason=f"blocked: {where}")
+
     def _come_to_rest(self, t: float) -> None:
         record = self._goal
         if (record is not None and isinstance(record.goal, StopGoal | HoldGoal)
@@ -494,7 +579,21 @@ class ControlLoop:
 
     def _current(self, t: float) -> Setpoint:
         """The commanded state at loop time ``t``: where a new plan must start."""
-        return self._motion.sample(t) if self._motion is not None else self._setpoint
+        if self._motion is not None:
+            setpoint = self._motion.sample(t)
+        else:
+            setpoint = Setpoint(self._setpoint.q.copy(), self._setpoint.dq.copy(),
+                                self._setpoint.ddq.copy())
+        if self._gripper is not None:
+            self._gripper.apply(setpoint, t)
+        return setpoint
+
+    def _arm_joints(self) -> FloatArray:
+        """Mask of the joints the arm's motion drives (not a gripper on its own channel)."""
+        mask = np.ones(self.robot.dof, dtype=bool)
+        if self._gripper is not None and self._gripper.driving:
+            mask[self._gripper.index] = False
+        return mask
 
     # -- faults ----------------------------------------------------------------
 
@@ -506,6 +605,7 @@ class ControlLoop:
         log.error("fault: %s", reason)
         self.faults = (reason,)
         self._motion = None
+        self._release_gripper(reason, GoalStatus.ABORTED)
         self._setpoint = Setpoint.at_rest(self._measured.q)  # what backend.stop() commands
         self._set_bounds(self._setpoint.q)
         if self._goal is not None and not self._goal.status.terminal:
@@ -574,12 +674,40 @@ class ControlLoop:
         if self.stats.ticks % self.config.state_decimation:
             return
         self._seq += 1
-        goal = None if self._goal is None else GoalRef(self._goal.id, self._goal.status.value)
+        goal, gripper_goal = _goal_ref(self._goal), _goal_ref(self._gripper_goal)
         setpoint = self._setpoint
         self.sink.state(StateSample(
             t=t, seq=self._seq, mode=self.mode,
             q=self._measured.q, dq=self._measured.dq,
             q_cmd=setpoint.q, dq_cmd=setpoint.dq, ddq_cmd=setpoint.ddq,
-            ee=self.kinematics.fk(self._measured.q), goal=goal,
+            ee=self.kinematics.fk(self._measured.q), goal=goal, gripper_goal=gripper_goal,
             faults=self.faults, loop=self.stats.report,
         ))
+
+
+def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:
+    return None if record is None else GoalRef(record.id, record.status.value)
+
+
+def _superseding(record: _GoalRecord, later: list[Any]) -> Any:
+    """The first later request of the same tick that replaces ``record``, or None.
+
+    Planning a motion only to replace it within the tick would waste the tick:
+    an arm motion gives way to any later arm goal or stop, a gripper goal to a
+    later gripper goal, a stop, or a goal naming every joint.
+    """
+    goal = record.goal
+    if not isinstance(goal, JointGoal | PathGoal | GripperGoal):
+        return None
+    for request in later:
+        if request is _STOP_REQUEST:
+            return request
+        other = request.goal
+        if isinstance(goal, GripperGoal):
+            takes_gripper = (isinstance(other, GripperGoal | StopGoal | HoldGoal)
+                             or (isinstance(other, JointGoal) and other.type != "pose"))
+            if takes_gripper:
+                return request
+        elif not isinstance(other, GripperGoal):
+            return request
+    return None
