@@ -1,4 +1,4 @@
-"""Straight-line moves through the daemon: on the line, checked before they start."""
+"""Straight-line moves: on the line, within every joint limit, checked before they start."""
 
 from __future__ import annotations
 
@@ -7,15 +7,154 @@ import time
 import numpy as np
 import pinocchio as pin
 import pytest
+import ruckig
 
 from armd.client import Arm, ArmState
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
-from armd.robot import load_robot
+from armd.kinematics.ik import Mode
+from armd.kinematics.linear import LinearPlan, PathError, plan_linear
+from armd.robot import Robot, load_robot
+from armd.trajectory import PathMotion
 
 ROBOT = load_robot("desk6")
 KIN = Kinematics(ROBOT)
+SO101 = load_robot("so101")
+KINEMATICS = {"desk6": KIN, "so101": Kinematics(SO101)}
+#: Slack on the joint limits for finite-difference rates, as the planner allows.
+SLACK = 1.05
 
+
+def deviation(points: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Distance [m] of each point from the segment ``start``-``end``."""
+    direction = end - start
+    s = np.clip((points - start) @ direction / (direction @ direction), 0.0, 1.0)
+    return np.linalg.norm(points - (start + np.outer(s, direction)), axis=1)  # type: ignore[no-any-return]
+
+
+def plan(robot: Robot, q0: np.ndarray, step: np.ndarray, mode: Mode, speed: float
+         ) -> tuple[LinearPlan, np.ndarray]:
+    """Plan a line of the tool by ``step`` [m] from ``q0``, keeping its orientation (or axis)."""
+    kinematics = KINEMATICS[robot.name]
+    p0, r0 = kinematics.placement(q0, kinematics.tool_id)
+    goal_p = p0 + step
+    return plan_linear(kinematics, q0, goal_p, None if mode == "position" else r0, mode,
+                       robot.cartesian, speed, robot.rate, robot.workspace), goal_p
+
+
+def played(plan: LinearPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocity, acceleration and jerk of the joint stream the loop plays, tick by tick."""
+    motion = PathMotion(plan.q, 0.0, plan.dt)
+    setpoints = [motion.sample(k * plan.dt) for k in range(len(plan.q))]
+    dq = np.array([s.dq for s in setpoints])
+    ddq = np.array([s.ddq for s in setpoints])
+    return dq, ddq, np.diff(ddq, axis=0) / plan.dt
+
+
+def peak_ratios(plan: LinearPlan, robot: Robot) -> tuple[float, float, float]:
+    """Peak joint velocity, acceleration and jerk of the played stream, over the limits."""
+    dq, ddq, jerk = played(plan)
+    return (float(np.max(np.abs(dq) / robot.max_velocity)),
+            float(np.max(np.abs(ddq) / robot.max_acceleration)),
+            float(np.max(np.abs(jerk) / robot.max_jerk)))
+
+
+def off_line(plan: LinearPlan, robot: Robot, goal_p: np.ndarray) -> float:
+    """Largest distance [m] of the planned tool positions from the segment to ``goal_p``."""
+    kinematics = KINEMATICS[robot.name]
+    points = np.array([kinematics.placement(q, kinematics.tool_id)[0] for q in plan.q])
+    return float(deviation(points, points[0], goal_p).max())
+
+
+def cartesian_duration(robot: Robot, length: float) -> float:
+    """Time [s] of a rest-to-rest line of ``length`` [m] at the robot's Cartesian limits."""
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [length]
+    limits = robot.cartesian
+    inp.max_velocity, inp.max_acceleration = [limits.speed], [limits.acceleration]
+    inp.max_jerk = [limits.jerk]
+    trajectory = ruckig.Trajectory(1)
+    ruckig.Ruckig(1).calculate(inp, trajectory)
+    return float(trajectory.duration)
+
+
+def random_lines(robot: Robot, rng: np.random.Generator, count: int
+                 ) -> list[tuple[np.ndarray, np.ndarray, Mode, float]]:
+    """Lines of 2-20 cm from around home at speed 0.2-1: desk6 keeps its orientation; the
+    5-DOF SO-101 alternates position-only lines and tool-axis lines in its vertical plane."""
+    kinematics = KINEMATICS[robot.name]
+    lines: list[tuple[np.ndarray, np.ndarray, Mode, float]] = []
+    for i in range(count):
+        q0 = np.clip(np.array(robot.home) + rng.normal(0, 0.3, robot.dof), robot.lower,
+                     robot.upper)
+        step = rng.normal(size=3)
+        mode: Mode = "pose"
+        if robot.name == "so101":
+            mode = ("position", "axis")[i % 2]
+            if mode == "axis":  # the arm can keep its tool axis only in its own plane
+                p0 = kinematics.placement(q0, kinematics.tool_id)[0]
+                radial = np.array([p0[0], p0[1], 0.0]) / np.hypot(p0[0], p0[1])
+                step = step[0] * radial + step[2] * np.array([0.0, 0.0, 1.0])
+        step *= rng.uniform(0.02, 0.2) / np.linalg.norm(step)
+        lines.append((q0, step, mode, float(rng.uniform(0.2, 1.0))))
+    return lines
+
+
+@pytest.mark.parametrize("robot", [ROBOT, SO101], ids=["desk6", "so101"])
+def test_accepted_lines_stay_on_the_line_and_within_every_joint_limit(robot: Robot) -> None:
+    rng = np.random.default_rng({"desk6": 21, "so101": 22}[robot.name])
+    accepted = slowed = 0
+    for q0, step, mode, speed in random_lines(robot, rng, 30):
+        try:
+            line, goal_p = plan(robot, q0, step, mode, speed)
+        except PathError:
+            continue  # refusals: see the tests below
+        accepted += 1
+        slowed += line.slowed > 1.0
+        velocity, acceleration, jerk = peak_ratios(line, robot)
+        assert velocity <= SLACK and acceleration <= SLACK and jerk <= SLACK, (
+            f"{mode} line {step} at speed {speed:.2f}: peak velocity, acceleration and jerk "
+            f"at {velocity:.2f}, {acceleration:.2f} and {jerk:.2f} times the limits")
+        assert off_line(line, robot, goal_p) < 1e-6
+        assert line.slowed >= 1.0
+    assert accepted >= 12  # not a test of refusals
+    if robot.name == "desk6":
+        assert slowed >= 1  # some lines are too fast for a joint at the speed asked
+
+
+@pytest.mark.parametrize(("robot", "step", "mode"), [
+    (ROBOT, [0.1, 0.0, 0.0], "pose"),  # at speed 1 the elbow (j3) would need 2.1 rad/s
+    (SO101, [0.1, 0.0, 0.1], "axis"),  # within the velocity limits but not the acceleration's
+], ids=["desk6-velocity", "so101-acceleration"])
+def test_a_line_too_fast_for_a_joint_is_slowed_rather_than_refused(
+        robot: Robot, step: list[float], mode: Mode) -> None:
+    q0 = np.array(robot.home)
+    line, goal_p = plan(robot, q0, np.array(step), mode, 1.0)
+    assert 1.1 < line.slowed < 2.0
+    # the time law ran at speed 1 / slowed: the line takes longer than its Cartesian limits ask
+    assert line.duration > 1.1 * cartesian_duration(robot, float(np.linalg.norm(step)))
+    assert max(peak_ratios(line, robot)) <= SLACK
+    assert max(peak_ratios(line, robot)) > 0.9  # slowed just enough, not more
+    assert off_line(line, robot, goal_p) < 1e-6
+    end = KINEMATICS[robot.name].placement(line.q[-1], KINEMATICS[robot.name].tool_id)[0]
+    assert np.linalg.norm(end - goal_p) < 1e-9
+
+
+def test_a_line_within_the_limits_keeps_the_speed_asked() -> None:
+    line, _ = plan(ROBOT, np.array(ROBOT.home), np.array([0.0, 0.1, 0.0]), "pose", 1.0)
+    assert line.slowed == 1.0 and max(peak_ratios(line, ROBOT)) <= 1.0
+    assert line.duration == pytest.approx(cartesian_duration(ROBOT, 0.1), abs=line.dt)
+
+
+def test_a_joint_that_stops_dead_on_its_limit_is_refused_by_name() -> None:
+    # position-only SO-101 line on which shoulder_lift runs into its lower limit: it would
+    # stop within one tick however slow the line, so slowing down cannot help
+    q0 = np.array([-0.8, -1.18, 0.9, 0.62, 0.11, -0.05])
+    with pytest.raises(PathError) as refused:
+        plan(SO101, q0, np.array([-0.089, -0.066, 0.011]), "position", 0.7)
+    message = str(refused.value)
+    assert "joint shoulder_lift would need" in message and "rad/s^" in message
+    assert "position limit" in message and "% of the path" in message
 
 
 def follow(arm: Arm, **move: object) -> list[ArmState]:
@@ -29,12 +168,6 @@ def follow(arm: Arm, **move: object) -> list[ArmState]:
     finally:
         off()
     return states
-
-
-def deviation(points: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
-    direction = end - start
-    s = np.clip((points - start) @ direction / (direction @ direction), 0.0, 1.0)
-    return np.linalg.norm(points - (start + np.outer(s, direction)), axis=1)  # type: ignore[no-any-return]
 
 
 def test_linear_move_stays_within_a_millimetre_of_the_line(arm: Arm) -> None:
