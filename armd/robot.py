@@ -84,6 +84,8 @@ class CartesianLimits:
         angular_speed: tool angular speed [rad/s].
         angular_acceleration: [rad/s^2].
         angular_jerk: [rad/s^3].
+        path_tolerance: how far the measured tool may stray from a straight
+            line before the move is aborted [m].
     """
 
     speed: float = 0.2
@@ -92,6 +94,7 @@ class CartesianLimits:
     angular_speed: float = 1.5
     angular_acceleration: float = 6.0
     angular_jerk: float = 60.0
+    path_tolerance: float = 0.01
 
 
 @dataclass(frozen=True)

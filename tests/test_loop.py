@@ -14,7 +14,17 @@ import pytest
 from armd.backends.mock import MockBackend
 from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics
-from armd.loop import ControlLoop, HoldGoal, JointGoal, LoopConfig, Mode, StateSample, StopGoal
+from armd.kinematics.linear import plan_linear
+from armd.loop import (
+    ControlLoop,
+    HoldGoal,
+    JointGoal,
+    LoopConfig,
+    Mode,
+    PathGoal,
+    StateSample,
+    StopGoal,
+)
 from armd.robot import load_robot
 from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
 
@@ -276,3 +286,27 @@ def test_a_motion_the_arm_does_not_follow_is_aborted_with_a_stop() -> None:
     velocities = np.array([s.dq_cmd for s in sink.states])
     steps = np.abs(np.diff(velocities, axis=0))
     assert np.all(steps <= ROBOT.max_acceleration * np.diff(times)[:, None] * (1 + 1e-6) + 1e-9)
+
+
+def test_a_line_the_tool_strays_from_is_aborted_with_a_stop() -> None:
+    start = np.array(ROBOT.home)
+    p0, rotation = KINEMATICS.placement(start, KINEMATICS.tool_id)
+    p1 = p0 + np.array([0.0, 0.0, -0.1])
+    plan = plan_linear(KINEMATICS, start, p1, rotation, "pose", ROBOT.cartesian, 0.5, 500.0,
+                       ROBOT.workspace)
+
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        backend.stuck = {2: ROBOT.home[2]}  # the elbow blocked: the others carry on
+        goal = loop.submit(PathGoal(plan.q, plan.dt, np.array([p0, p1])))
+        while loop.mode is not Mode.IDLE or len(sink.goal_events(goal)) < 2:
+            await asyncio.sleep(0.01)
+        [_, aborted] = sink.goal_events(goal)
+        assert aborted["status"] == "aborted"
+        assert aborted["reason"].startswith("tracking failed: the tool is")
+        assert "mm off the line (path_tolerance 10 mm)" in aborted["reason"]
+
+    _, sink, _ = run_loop(script)
+    modes = [e["mode"] for e in sink.events if e["kind"] == "mode"]
+    assert modes == ["moving", "stopping", "idle"]
+    worst = max(abs(s.q[2] - s.q_cmd[2]) for s in sink.states)
+    assert worst < ROBOT.following_tolerance  # caught before a joint's own limit would

@@ -284,7 +284,7 @@ class ApiServer:
             raise RequestError("unreachable", f"the straight line cannot be followed: "
                                f"{plan['error']}", {"reason": plan["error"]})
         extra = {key: plan[key] for key in ("duration", "length", "slowed")}
-        return PathGoal(plan["q"], plan["dt"]), extra
+        return PathGoal(plan["q"], plan["dt"], plan["line"]), extra
 
     def _reply_accepted(self, query: zenoh.Query, goal_id: int, kind: str, **extra: Any) -> None:
         reply = {"id": goal_id, "status": "accepted", "type": kind, **extra}

@@ -181,7 +181,8 @@ def plan_line(start_q: tuple[float, ...], p: tuple[float, ...],
     Returns:
         ``{"error": why}``, or the plan: ``q`` (a numpy array, one row per
         period: it crosses the process boundary as one buffer), ``dt``,
-        ``duration``, ``length``, ``angle`` and ``slowed``.
+        ``duration``, ``length``, ``angle``, ``slowed`` and ``line`` (the
+        tool's start and end positions [m]).
     """
     kinematics = worker_kinematics()
     robot = kinematics.robot
@@ -201,7 +202,8 @@ def plan_line(start_q: tuple[float, ...], p: tuple[float, ...],
     except PathError as exc:
         return {"error": str(exc)}
     return {"q": plan.q, "dt": plan.dt, "duration": plan.duration, "length": plan.length,
-            "angle": plan.angle, "slowed": getattr(plan, "slowed", 1.0)}
+            "angle": plan.angle, "slowed": plan.slowed,
+            "line": np.array([p0, goal_p])}
 
 
 def _rotation(quat_xyzw: tuple[float, ...]) -> FloatArray:

@@ -68,11 +68,15 @@ class PathGoal:
             the first row must be the commanded pose when the goal starts (the
             arm at rest).  Not to be modified once submitted.
         dt: period of the rows [s].
+        line: start and end of the tool's straight line [m], shape (2, 3), or
+            None; the measured tool straying further from it than the robot's
+            ``path_tolerance`` aborts the goal.
         type: wire name of the request (``linear``).
     """
 
     q: FloatArray = field(repr=False)
     dt: float
+    line: FloatArray | None = None
     type: str = "linear"
 
 

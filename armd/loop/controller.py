@@ -498,13 +498,30 @@ class ControlLoop:
         if self._gripper is not None:
             error[self._gripper.index] = 0.0
         i = int(np.argmax(error))
-        if error[i] <= self.robot.following_tolerance:
+        reason = ""
+        if error[i] > self.robot.following_tolerance:
+            reason = (f"tracking failed: joint {self.robot.joint_names[i]} is {error[i]:.3f} "
+                      f"rad from its command (tolerance {self.robot.following_tolerance} rad)")
+        elif isinstance(record.goal, PathGoal) and record.goal.line is not None:
+            reason = self._off_the_line(record.goal.line)
+        if not reason:
             return
-        reason = (f"tracking failed: joint {self.robot.joint_names[i]} is {error[i]:.3f} rad "
-                  f"from its command (tolerance {self.robot.following_tolerance} rad)")
         log.warning("goal %d aborted: %s", record.id, reason)
         self._set_status(record, GoalStatus.ABORTED, reason=reason)
         self._begin_stop(t, None, reason)
+
+    def _off_the_line(self, line: FloatArray) -> str:
+        """Why the measured tool is too far from a straight line's segment, or ''."""
+        p = self.kinematics.fk(self._measured.q).p
+        start, direction = line[0], line[1] - line[0]
+        squared = float(direction @ direction)
+        along = 0.0 if squared < 1e-18 else min(max((p - start) @ direction / squared, 0.0), 1.0)
+        off = float(np.linalg.norm(p - start - along * direction))
+        tolerance = self.robot.cartesian.path_tolerance
+        if off <= tolerance:
+            return ""
+        return (f"tracking failed: the tool is {1000 * off:.1f} mm off the line "
+                f"(path_tolerance {1000 * tolerance:g} mm)")
 
     def _advance_goal(self, t: float) -> None:
         motion = self._motion
