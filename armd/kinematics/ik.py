@@ -167,8 +167,8 @@ class _Task:
             axis = rotation[:, 2]
             eo = _rotation_between(axis, self.wanted_axis)
             angular = jac[3:]
-            angular = angular - np.outer(axis, axis @ angular)  # turning about the axis is free
-            return (np.concatenate((ep, eo)), np.vstack((jac[:3], angular)), position_error,
+            angular = angular - axis[:, None] * (axis @ angular)  # turning about the axis is free
+            return (np.concatenate((ep, eo)), np.concatenate((jac[:3], angular)), position_error,
                     math.sqrt(eo @ eo))
         e, jac = self._full_rows(ep, rotation, jac)
         seen = e * self.counted
@@ -562,15 +562,20 @@ def _cost(attempt: tuple[FloatArray, float, float, int]) -> float:
 
 
 def _rotation_between(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Rotation vector [rad] of the shortest rotation turning unit vector ``a`` onto ``b``."""
-    cross = np.cross(a, b)
-    sin, cos = float(np.linalg.norm(cross)), float(a @ b)
+    """Rotation vector [rad] of the shortest rotation turning unit vector ``a`` onto ``b``.
+
+    In plain floats: ``np.cross`` alone costs more than a whole FK.
+    """
+    ax, ay, az = a.tolist()
+    bx, by, bz = b.tolist()
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    sin, cos = math.sqrt(cx * cx + cy * cy + cz * cz), ax * bx + ay * by + az * bz
     if sin < 1e-12:
         if cos > 0:
             return np.zeros(3)
-        other = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        other = np.array([1.0, 0.0, 0.0]) if abs(ax) < 0.9 else np.array([0.0, 1.0, 0.0])
         perpendicular = np.cross(a, other)
         half_turn: FloatArray = np.pi * perpendicular / np.linalg.norm(perpendicular)
         return half_turn
-    rotation: FloatArray = cross / sin * np.arctan2(sin, cos)
-    return rotation
+    scale = math.atan2(sin, cos) / sin
+    return np.array((cx * scale, cy * scale, cz * scale))
