@@ -62,7 +62,7 @@ def test_the_wrist_solutions_reach_the_rotation_and_include_the_original() -> No
     for _ in range(200):
         q = rng.uniform(robot.lower, robot.upper)
         p, rotation = DESK6.placement(q, DESK6.tool_id)
-        solutions = wrist.wrist_solutions(DESK6, DESK6.tool_id, q, rotation)
+        solutions = wrist.wrist_solutions(q[wrist.arm], rotation, float(q[wrist.wrist[0]]))
         assert 1 <= len(solutions) <= 2
         for angles in solutions:
             trial = q.copy()
@@ -73,6 +73,35 @@ def test_the_wrist_solutions_reach_the_rotation_and_include_the_original() -> No
         wrapped = [np.abs((angles - q[wrist.wrist] + np.pi) % (2 * np.pi) - np.pi).max()
                    for angles in solutions]
         assert min(wrapped) < 1e-6
+
+
+def test_desk6_has_a_closed_form_arm_whose_solutions_include_the_original() -> None:
+    wrist = SphericalWrist.detect(DESK6, DESK6.tool_id, _moving(DESK6))
+    assert wrist is not None and wrist.shoulder is not None
+    np.testing.assert_allclose(wrist.shoulder, [0.0, 0.0, 0.1], atol=1e-12)
+    rng = np.random.default_rng(5)
+    robot = DESK6.robot
+    for _ in range(200):
+        q = rng.uniform(robot.lower, robot.upper)
+        p, rotation = DESK6.placement(q, DESK6.tool_id)
+        center = wrist.center(p, rotation)
+        arms = wrist.arm_solutions(center, 0.0)
+        assert 1 <= len(arms) <= 4
+        for arm in arms:
+            np.testing.assert_allclose(wrist.arm_center(arm), center, atol=1e-9)
+        assert min(np.abs((arm - q[wrist.arm] + np.pi) % (2 * np.pi) - np.pi).max()
+                   for arm in arms) < 1e-6
+        seed = rng.uniform(robot.lower, robot.upper)
+        found = wrist.solutions(p, rotation, seed, robot.lower, robot.upper)
+        assert found, "the sampled configuration is one of the solutions"
+        distances = [np.linalg.norm(x - seed) for x in found]
+        assert distances == sorted(distances)
+        assert min(np.abs(x - q).max() for x in found) < 1e-6
+        for x in found:
+            assert np.all(x >= robot.lower) and np.all(x <= robot.upper)
+            p_out, r_out = DESK6.placement(x, DESK6.tool_id)
+            np.testing.assert_allclose(p_out, p, atol=1e-9)
+            np.testing.assert_allclose(r_out, rotation, atol=1e-9)
 
 
 def test_within_limits_shifts_by_whole_turns_towards_the_reference() -> None:

@@ -272,20 +272,26 @@ class IkSolver:
         deadline = time.perf_counter() + opts.time_budget
         task = _Task(target)
         start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
-        decoupled = self._wrist is not None and task.full_pose
+        wrist = self._wrist if task.full_pose else None
         arms: list[FloatArray] = []  # arm solutions tried already
-        if decoupled:
+        if wrist is not None and wrist.shoulder is not None:
+            best = last = self._closed_form_attempt(task, start)
+        elif wrist is not None:
             best = last = self._wrist_attempt(task, start, start, arms)
         else:
             best = last = self._attempt(task, start)
         iterations, attempts = best[3], 1
+        from_seed = wrist is not None  # LM from the seed itself is still to be tried
         while (not self._converged(last) and attempts <= opts.max_restarts
                and time.perf_counter() < deadline):
-            if decoupled:
+            if wrist is not None and attempts % 3 != 1:
                 last = self._wrist_attempt(task, self._fresh(start), start, arms)
-            else:
-                seed = self._restart_seed(last[0], attempts)
-                seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
+            else:  # also with a wrist, now and then: a pose out of reach still gets its nearest
+                if from_seed:
+                    seed, from_seed = start, False
+                else:
+                    seed = self._restart_seed(last[0], attempts)
+                    seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
                 last = self._attempt(task, seed)
             iterations += last[3]
             attempts += 1
@@ -309,6 +315,28 @@ class IkSolver:
         seed[at_limit] = fresh[at_limit]
         return seed
 
+    def _closed_form_attempt(self, task: _Task, start: FloatArray) -> _Attempt:
+        """Every closed-form solution within the limits, nearest ``start`` first, each checked.
+
+        Each is finished by LM (it converges at once unless rounding put it
+        just outside a tolerance).
+        """
+        wrist = self._wrist
+        assert wrist is not None and task.rotation is not None
+        attempt: _Attempt | None = None
+        iterations = 0
+        for q in wrist.solutions(task.p, task.rotation, start, self.lower, self.upper):
+            polished = self._attempt(task, q, max_iterations=POLISH_ITERATIONS)
+            iterations += polished[3]
+            if attempt is None or _cost(polished) < _cost(attempt):
+                attempt = polished
+            if self._converged(polished):
+                break
+        if attempt is None:  # out of reach within the limits
+            p, rotation = self.kinematics.placement(start, self.frame_id)
+            attempt = (start, *task.errors(p, rotation), 0)
+        return attempt[0], attempt[1], attempt[2], iterations
+
     def _wrist_attempt(self, task: _Task, q: FloatArray, start: FloatArray,
                        arms: list[FloatArray]) -> _Attempt:
         """Place the wrist centre from ``q``'s arm, then try each wrist solution within limits.
@@ -329,7 +357,7 @@ class IkSolver:
             arms.append(arm)
             near = start[wrist.wrist]
             candidates = []
-            for angles in wrist.wrist_solutions(self.kinematics, self.frame_id, q, task.rotation):
+            for angles in wrist.wrist_solutions(arm, task.rotation, float(near[0])):
                 fitted = within_limits(angles, self.lower[wrist.wrist], self.upper[wrist.wrist],
                                        near)
                 if fitted is not None:
