@@ -1,14 +1,21 @@
 """Inverse kinematics: damped least squares (Levenberg–Marquardt) with restarts.
 
 One solve runs LM from the seed (the current pose, so the answer is the
-nearest continuation of the arm), then, if that fails, from random seeds
+nearest continuation of the arm), then, if that fails, from other seeds
 inside the joint limits until a time budget runs out.  Each step solves
 
     (Jᵀ W J + λ I) Δq = Jᵀ W e,     λ = λ0 · ‖W e‖² + λ_min
 
 with the error-dependent damping of Sugihara's LM: large steps far from the
 target, Gauss–Newton speed close to it, and no blow-up at singularities.
-Joint limits are kept by projecting every step back into the box.
+Joint limits are an active set: a joint whose step would cross its limit is
+put on it and the step of the others is solved again without it.
+
+A chain with a spherical wrist (found in the model, see
+:mod:`armd.kinematics.wrist`) solves full poses differently: with a shoulder
+whose first two axes meet, every closed-form solution within the limits is
+tried, nearest the seed first; otherwise each attempt places the wrist centre
+with the arm joints (a 3-D LM) and tries the closed-form wrist solutions.
 
 Modes:
     ``pose`` (6-D): position and full orientation.
@@ -154,8 +161,8 @@ class _Task:
 
         The errors are those of the rows that count (weight > 0), unweighted.
         """
-        ep = self.p - p
         if self.row_weights is None:
+            ep = self.p - p
             position_error = math.sqrt(ep @ ep)
             if self.mode == "pose":
                 assert self.rotation is not None
@@ -170,7 +177,7 @@ class _Task:
             angular = angular - axis[:, None] * (axis @ angular)  # turning about the axis is free
             return (np.concatenate((ep, eo)), np.concatenate((jac[:3], angular)), position_error,
                     math.sqrt(eo @ eo))
-        e, jac = self._full_rows(ep, rotation, jac)
+        e, jac = self.full_rows(p, rotation, jac)
         seen = e * self.counted
         position_error = math.sqrt(seen[:3] @ seen[:3])
         orientation_error = math.sqrt(seen[3:] @ seen[3:])
@@ -178,11 +185,11 @@ class _Task:
 
     def errors(self, p: FloatArray, rotation: FloatArray) -> tuple[float, float]:
         """Position [m] and orientation [rad] errors over the rows that count."""
-        e, _ = self._full_rows(self.p - p, rotation, None)
+        e, _ = self.full_rows(p, rotation, None)
         return _errors(e, self.weights)
 
-    def _full_rows(self, ep: FloatArray, rotation: FloatArray,
-                   jac: FloatArray | None) -> tuple[FloatArray, FloatArray]:
+    def full_rows(self, p: FloatArray, rotation: FloatArray,
+                  jac: FloatArray | None) -> tuple[FloatArray, FloatArray]:
         """All six error rows (target - current) and their Jacobian (empty if ``jac`` is None).
 
         Rotation rows are world-frame rotation vectors: for ``pose`` the log of
@@ -191,7 +198,7 @@ class _Task:
         projected off the tool axis (turning about it changes nothing).
         """
         e = np.zeros(6)
-        e[:3] = ep
+        e[:3] = self.p - p
         if self.mode == "pose":
             assert self.rotation is not None
             e[3:] = pin.log3(self.rotation @ rotation.T)
@@ -262,11 +269,13 @@ class IkSolver:
 
         Most failed attempts end with a joint pressed against a limit: the
         attempt went down the wrong branch.  With a spherical wrist and a full
-        pose to reach, a restart therefore places the wrist centre with the arm
-        joints alone (from the seed's arm first, then from random ones) and
-        tries every wrist solution within the limits, nearest the seed first.
+        pose to reach, the first attempt is therefore the closed form (or the
+        wrist-centre search from the seed's arm), and restarts place the wrist
+        centre from random arms, with now and then a plain LM restart (from
+        the seed first) so that a pose out of reach still gets its nearest.
         Otherwise every other restart keeps the last attempt's joints and
         re-draws only those at a limit; the others draw every joint afresh.
+        Joints that do not move the frame keep their seed values throughout.
         """
         opts = self.options
         deadline = time.perf_counter() + opts.time_budget
@@ -379,8 +388,8 @@ class IkSolver:
 
     def error(self, q: FloatArray, target: IkTarget) -> tuple[float, float]:
         """Position [m] and orientation [rad] errors of ``q`` against ``target``."""
-        e, _ = self._residual(q, target, with_jacobian=False)
-        return _errors(e, _weights(target))
+        p, rotation = self.kinematics.placement(q, self.frame_id)
+        return _Task(target).errors(p, rotation)
 
     # -- one LM run --------------------------------------------------------------
 
@@ -448,39 +457,6 @@ class IkSolver:
         p, rotation = kinematics.placement(q, frame_id)
         return (q, *task.errors(p, rotation), max_iterations)
 
-    def _residual(
-        self, q: FloatArray, target: IkTarget, with_jacobian: bool
-    ) -> tuple[FloatArray, FloatArray]:
-        """Error (target - current) as 6 rows, and its Jacobian in the same rows.
-
-        Rotation rows are world-frame rotation vectors: for ``pose`` the log of
-        the rotation still to go; for ``axis`` the shortest rotation turning the
-        tool's z axis onto the target's, with the Jacobian's angular rows
-        projected off the tool axis (turning about it changes nothing).
-        """
-        if with_jacobian:
-            p, rotation, jac = self.kinematics.placement_and_jacobian(q, self.frame_id)
-        else:
-            p, rotation = self.kinematics.placement(q, self.frame_id)
-        e = np.zeros(6)
-        e[:3] = target.p - p
-        projector = None
-        if target.mode == "pose":
-            assert target.rotation is not None
-            e[3:] = pin.log3(target.rotation @ rotation.T)
-        elif target.mode == "axis":
-            assert target.rotation is not None
-            axis, wanted = rotation[:, 2], target.rotation[:, 2]
-            e[3:] = _rotation_between(axis, wanted)
-            projector = np.eye(3) - np.outer(axis, axis)
-        if not with_jacobian:
-            return e, np.empty((0, 0))
-        if target.mode == "position":
-            jac = np.vstack([jac[:3], np.zeros_like(jac[3:])])
-        elif projector is not None:
-            jac = np.vstack([jac[:3], projector @ jac[3:]])
-        return e, jac
-
     # -- outcomes ----------------------------------------------------------------
 
     def _converged(self, attempt: tuple[FloatArray, float, float, int]) -> bool:
@@ -519,7 +495,8 @@ class IkSolver:
         The rank expected is the task's (6, 5 or 3) or the number of joints that
         move the frame, whichever is smaller (a gripper joint moves no tool frame).
         """
-        _, jac = self._residual(q, target, with_jacobian=True)
+        p, rotation, jac = self.kinematics.placement_and_jacobian(q, self.frame_id)
+        _, jac = _Task(target).full_rows(p, rotation, jac)
         return rank_lost(jac, {"pose": 6, "axis": 5, "position": 3}[target.mode], 1e-3)
 
     def _joints_that_do_not_move_the_frame(self) -> npt.NDArray[np.bool_]:
@@ -573,16 +550,10 @@ CENTER_TOLERANCE = 0.01
 #: LM iterations that finish a closed-form wrist solution.
 POLISH_ITERATIONS = 10
 
-#: An attempt is abandoned when its error fell less than this fraction over
-#: :data:`STALL_WINDOW` iterations.
-STALL_PROGRESS = 0.05
+#: An attempt is abandoned when its error (position + 0.1 m/rad x orientation)
+#: has not fallen below this fraction of its best for :data:`STALL_WINDOW` iterations.
+STALL_PROGRESS = 0.05  # [-]
 STALL_WINDOW = 6
-
-
-def _stalled(history: list[float]) -> bool:
-    if len(history) <= STALL_WINDOW:
-        return False
-    return history[-1] > (1.0 - STALL_PROGRESS) * history[-1 - STALL_WINDOW]
 
 
 def _cost(attempt: tuple[FloatArray, float, float, int]) -> float:
