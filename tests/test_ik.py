@@ -96,3 +96,45 @@ def test_budget_and_restarts_are_bounded() -> None:
     result = solver.solve(IkTarget(np.array([2.0, 0.0, 0.3]), None, "position"),
                           np.array(ROBOT.home))
     assert result.attempts == 4 and not result.success
+
+
+def test_desk6_full_poses_are_solved_in_closed_form_in_one_attempt() -> None:
+    rng = np.random.default_rng(21)
+    for _ in range(200):
+        p, rotation = KIN.placement(random_q(rng), KIN.tool_id)
+        seed = random_q(rng)
+        result = SOLVER.solve(IkTarget(p, rotation), seed)
+        assert result.success and result.attempts == 1
+
+
+def test_the_wrist_centre_search_solves_without_the_closed_form_arm() -> None:
+    solver = IkSolver(Kinematics(ROBOT))
+    assert solver._wrist is not None
+    solver._wrist.shoulder = None  # as for a shoulder whose axes do not meet
+    rng = np.random.default_rng(22)
+    solved = 0
+    for _ in range(150):
+        p, rotation = KIN.placement(random_q(rng), KIN.tool_id)
+        result = solver.solve(IkTarget(p, rotation), random_q(rng))
+        solved += result.success
+        if result.success:
+            p_out, r_out = KIN.placement(result.q, KIN.tool_id)
+            assert np.linalg.norm(p_out - p) <= OPTS.position_tolerance
+            assert np.linalg.norm(pin.log3(rotation @ r_out.T)) <= OPTS.orientation_tolerance
+    assert solved >= 148
+
+
+def test_so101_axis_goals_keep_the_gripper_and_are_solved() -> None:
+    robot = load_robot("so101")
+    kinematics = Kinematics(robot)
+    solver = IkSolver(Kinematics(robot))
+    rng = np.random.default_rng(23)
+    solved = 0
+    for _ in range(150):
+        goal = rng.uniform(robot.lower, robot.upper)
+        p, rotation = kinematics.placement(goal, kinematics.tool_id)
+        seed = rng.uniform(robot.lower, robot.upper)
+        result = solver.solve(IkTarget(p, rotation, "axis"), seed)
+        assert result.q[5] == seed[5]  # the gripper moves no tool frame: kept from the seed
+        solved += result.success
+    assert solved >= 147

@@ -270,9 +270,9 @@ class IkSolver:
         Most failed attempts end with a joint pressed against a limit: the
         attempt went down the wrong branch.  With a spherical wrist and a full
         pose to reach, the first attempt is therefore the closed form (or the
-        wrist-centre search from the seed's arm), and restarts place the wrist
-        centre from random arms, with now and then a plain LM restart (from
-        the seed first) so that a pose out of reach still gets its nearest.
+        wrist-centre search from the seed's arm), then if need be LM from the
+        seed; restarts place the wrist centre from random arms, with every
+        third a plain LM restart, so that a pose out of reach still gets its nearest.
         Otherwise every other restart keeps the last attempt's joints and
         re-draws only those at a limit; the others draw every joint afresh.
         Joints that do not move the frame keep their seed values throughout.
@@ -283,24 +283,25 @@ class IkSolver:
         start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
         wrist = self._wrist if task.full_pose else None
         arms: list[FloatArray] = []  # arm solutions tried already
-        if wrist is not None and wrist.shoulder is not None:
-            best = last = self._closed_form_attempt(task, start)
-        elif wrist is not None:
-            best = last = self._wrist_attempt(task, start, start, arms)
+        if wrist is not None:
+            if wrist.shoulder is not None:
+                best = last = self._closed_form_attempt(task, start)
+            else:
+                best = last = self._wrist_attempt(task, start, start, arms)
+            if not self._converged(last):  # LM from the seed, as without a wrist
+                lm = self._attempt(task, start)
+                last = lm if self._converged(lm) or _cost(lm) < _cost(last) else last
+                best = last = (*last[:3], best[3] + lm[3])
         else:
             best = last = self._attempt(task, start)
         iterations, attempts = best[3], 1
-        from_seed = wrist is not None  # LM from the seed itself is still to be tried
         while (not self._converged(last) and attempts <= opts.max_restarts
                and time.perf_counter() < deadline):
-            if wrist is not None and attempts % 3 != 1:
+            if wrist is not None and attempts % 3 != 0:
                 last = self._wrist_attempt(task, self._fresh(start), start, arms)
             else:  # also with a wrist, now and then: a pose out of reach still gets its nearest
-                if from_seed:
-                    seed, from_seed = start, False
-                else:
-                    seed = self._restart_seed(last[0], attempts)
-                    seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
+                seed = self._restart_seed(last[0], attempts)
+                seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
                 last = self._attempt(task, seed)
             iterations += last[3]
             attempts += 1
