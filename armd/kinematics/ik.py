@@ -84,7 +84,7 @@ class IkOptions:
     max_iterations: int = 60
     time_budget: float = 0.02
     max_restarts: int = 50
-    damping: float = 1e-3
+    damping: float = 1e-2
     min_damping: float = 1e-9
     max_step: float = 1.0
 
@@ -554,7 +554,7 @@ POLISH_ITERATIONS = 10
 #: An attempt is abandoned when its error (position + 0.1 m/rad x orientation)
 #: has not fallen below this fraction of its best for :data:`STALL_WINDOW` iterations.
 STALL_PROGRESS = 0.05  # [-]
-STALL_WINDOW = 6
+STALL_WINDOW = 4
 
 
 def _cost(attempt: tuple[FloatArray, float, float, int]) -> float:
