@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, NamedTuple, cast
+from typing import Any, Literal, NamedTuple, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -53,9 +53,10 @@ def _gufunc_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
     """
     try:
         from numpy.linalg import _umath_linalg
-    except ImportError:  # pragma: no cover - another NumPy layout
-        return cast(Callable[[FloatArray, FloatArray], FloatArray], np.linalg.solve)
-    return cast(Callable[[FloatArray, FloatArray], FloatArray], _umath_linalg.solve1)
+        solve: Any = _umath_linalg.solve1
+    except (ImportError, AttributeError):  # pragma: no cover - another NumPy layout
+        solve = np.linalg.solve
+    return cast(Callable[[FloatArray, FloatArray], FloatArray], solve)
 
 
 _solve = _gufunc_solve()
