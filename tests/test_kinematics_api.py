@@ -107,10 +107,10 @@ def test_bad_kinematics_queries_are_answered(arm: Arm, leaf: str, payload: bytes
 def test_heavy_ik_runs_beside_the_loop_without_delaying_it(arm: Arm) -> None:
     before = arm.state()
     started = time.monotonic()
-    results = arm.ik_batch([{"p": UNREACHABLE}] * 60, timeout=60)  # ~20 ms of restarts each
+    results = arm.ik_batch([{"p": UNREACHABLE}] * 200, timeout=60)  # ~8 ms of restarts each
     busy = time.monotonic() - started
     after = arm.state()
-    assert len(results) == 60 and busy > 0.5  # it really worked the solver
+    assert len(results) == 200 and busy > 0.5  # it really worked the solver
     ticks = after.loop["ticks"] - before.loop["ticks"]
     missed = after.loop["missed"] - before.loop["missed"]
     assert ticks >= 0.8 * busy * 500  # the loop kept ticking all along

@@ -71,12 +71,12 @@ def test_a_goal_planned_for_longer_than_its_plan_timeout_is_not_started(arm: Arm
 
 
 def test_a_pose_goal_is_served_while_a_long_ik_batch_runs(arm: Arm) -> None:
-    batch = in_background(arm.ik_batch, [{"p": [2.0, 0.0, 0.3]}] * 150, 60)  # ~3 s of restarts
+    batch = in_background(arm.ik_batch, [{"p": [2.0, 0.0, 0.3]}] * 400, 60)  # ~3 s of restarts
     time.sleep(0.3)
     target = KIN.fk(np.array(ROBOT.home) + 0.2)
     arm.move_pose(target.p, target.quat_xyzw, wait=False)  # answered between the batch's slices
     assert not batch.done()
-    assert len(batch.result(timeout=60)) == 150
+    assert len(batch.result(timeout=60)) == 400
 
 
 def test_big_batches_are_validated_and_encoded_off_the_loop(arm: Arm) -> None:
