@@ -21,6 +21,40 @@ class BackendError(ArmdError, RuntimeError):
     """The backend (simulation or hardware) failed to read or write."""
 
 
+class BusError(BackendError):
+    """A serial servo bus failed: no port, no answer, a bad packet, a servo alarm."""
+
+
+class BusTimeout(BusError, TimeoutError):
+    """A servo did not answer (completely) within the time its packet needs."""
+
+
+class PacketError(BusError, ValueError):
+    """Bytes that are not a valid packet (bad checksum, impossible length, wrong instruction).
+
+    Attributes:
+        consumed: bytes of the input the bad packet took, so a reader can skip them.
+    """
+
+    def __init__(self, message: str, consumed: int = 0) -> None:
+        super().__init__(message)
+        self.consumed = consumed
+
+
+class ServoAlarm(BusError):
+    """A servo reported error bits (overheat, overload, voltage...).
+
+    Attributes:
+        servo_id: the servo.
+        bits: its error byte.
+    """
+
+    def __init__(self, message: str, servo_id: int, bits: int) -> None:
+        super().__init__(message)
+        self.servo_id = servo_id
+        self.bits = bits
+
+
 class RequestError(ArmdError, ValueError):
     """A request to the daemon was refused.
 

@@ -1,0 +1,1 @@
+"""Serial servo buses: protocol codecs (pure), the bus client, the emulator."""

@@ -1,0 +1,361 @@
+"""Feetech SCS/STS serial-bus protocol: packets and registers, bytes in, values out.
+
+Every packet is ``FF FF id length body... checksum``. ``length`` counts the
+bytes after it (instruction or error byte, parameters, checksum); the checksum
+is the low byte of the inverted sum of id, length and body.  An instruction
+packet's first body byte is the instruction; a status packet's is the servo's
+error bits.  STS servos (STS3215 of the SO-101) send 16-bit values low byte
+first and count 4096 ticks per turn; SCS servos send them high byte first and
+count 1024.  Some registers are sign-magnitude: one bit (15 for positions and
+speeds, 10 for load, 11 for the homing offset) carries the sign.
+
+Nothing here touches a port: the bus client (:mod:`armd.bus.client`) and the
+emulator (:mod:`armd.bus.emulator`) share these codecs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+from typing import Literal
+
+from armd.errors import PacketError
+
+HEADER = b"\xff\xff"
+#: Id every servo obeys and none answers (SYNC_WRITE, SYNC_READ requests).
+BROADCAST_ID = 0xFE
+#: Highest id a servo may have.
+MAX_ID = 0xFD
+#: Shortest packet: header, id, length, one body byte, checksum.
+MIN_PACKET = 6
+
+
+class Instruction(IntEnum):
+    """Instruction byte of a request."""
+
+    PING = 0x01
+    READ = 0x02
+    WRITE = 0x03
+    REG_WRITE = 0x04
+    ACTION = 0x05
+    RESET = 0x06
+    SYNC_READ = 0x82
+    SYNC_WRITE = 0x83
+
+
+class ServoError(IntFlag):
+    """Error bits of a status packet."""
+
+    VOLTAGE = 0x01
+    ANGLE_SENSOR = 0x02
+    OVERHEAT = 0x04
+    OVERCURRENT = 0x08
+    OVERLOAD = 0x20
+
+    def describe(self) -> str:
+        """The set bits as words (``overheat, overload``), or ``none``."""
+        names = [flag.name.lower().replace("_", " ") for flag in ServoError
+                 if flag in self and flag.name is not None]
+        unknown = int(self) & ~sum(int(flag) for flag in ServoError)
+        if unknown:
+            names.append(f"unknown bits 0x{unknown:02x}")
+        return ", ".join(names) or "none"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """What differs between the servo families.
+
+    Attributes:
+        name: ``sts`` or ``scs``.
+        byteorder: of 16-bit values.
+        ticks_per_turn: position resolution [ticks/rev].
+    """
+
+    name: str
+    byteorder: Literal["little", "big"]
+    ticks_per_turn: int
+
+
+STS = Protocol("sts", "little", 4096)
+SCS = Protocol("scs", "big", 1024)
+PROTOCOLS = {p.name: p for p in (STS, SCS)}
+
+
+@dataclass(frozen=True)
+class Register:
+    """One entry of the control table.
+
+    Attributes:
+        name: what it holds.
+        address: first byte.
+        size: 1 or 2 bytes.
+        sign_bit: the bit holding the sign of a sign-magnitude value, or None.
+        eeprom: kept across power cycles (written only with the lock open).
+    """
+
+    name: str
+    address: int
+    size: int
+    sign_bit: int | None = None
+    eeprom: bool = False
+
+    @property
+    def limits(self) -> tuple[int, int]:
+        """Smallest and largest value the register holds."""
+        if self.sign_bit is None:
+            return 0, (1 << (8 * self.size)) - 1
+        largest = (1 << self.sign_bit) - 1
+        return -largest, largest
+
+
+def _table(*registers: Register) -> dict[str, Register]:
+    return {r.name: r for r in registers}
+
+
+#: The STS control table entries that matter for an arm (SCS shares these addresses).
+REGISTERS = _table(
+    Register("model_number", 3, 2, eeprom=True),
+    Register("id", 5, 1, eeprom=True),
+    Register("baud_rate", 6, 1, eeprom=True),
+    Register("return_delay", 7, 1, eeprom=True),
+    Register("min_position_limit", 9, 2, eeprom=True),
+    Register("max_position_limit", 11, 2, eeprom=True),
+    Register("max_temperature", 13, 1, eeprom=True),
+    Register("max_voltage", 14, 1, eeprom=True),
+    Register("min_voltage", 15, 1, eeprom=True),
+    Register("max_torque", 16, 2, eeprom=True),
+    Register("homing_offset", 31, 2, sign_bit=11, eeprom=True),
+    Register("operating_mode", 33, 1, eeprom=True),
+    Register("torque_enable", 40, 1),
+    Register("acceleration", 41, 1),
+    Register("goal_position", 42, 2, sign_bit=15),
+    Register("goal_time", 44, 2),
+    Register("goal_speed", 46, 2, sign_bit=15),
+    Register("torque_limit", 48, 2),
+    Register("lock", 55, 1),
+    Register("present_position", 56, 2, sign_bit=15),
+    Register("present_speed", 58, 2, sign_bit=15),
+    Register("present_load", 60, 2, sign_bit=10),
+    Register("present_voltage", 62, 1),
+    Register("present_temperature", 63, 1),
+    Register("status", 65, 1),
+    Register("moving", 66, 1),
+    Register("present_current", 69, 2),
+)
+
+#: Model numbers of common servos.
+MODELS = {777: "STS3215", 1284: "STS3250", 2825: "STS3095", 5: "SCS0009", 4: "SCS15"}
+
+#: Baud-rate register value -> baud rate [bit/s] (STS and SCS alike).
+BAUD_RATES = {0: 1_000_000, 1: 500_000, 2: 250_000, 3: 128_000, 4: 115_200, 5: 76_800,
+              6: 57_600, 7: 38_400}
+
+
+# -- values --------------------------------------------------------------------
+
+
+def encode_value(register: Register, value: int, protocol: Protocol = STS) -> bytes:
+    """The register's bytes for ``value`` (sign-magnitude where the register is).
+
+    Raises:
+        ValueError: ``value`` does not fit the register.
+    """
+    low, high = register.limits
+    if not low <= value <= high:
+        raise ValueError(f"{register.name} = {value} does not fit [{low}, {high}]")
+    raw = value
+    if register.sign_bit is not None and value < 0:
+        raw = -value | (1 << register.sign_bit)
+    return raw.to_bytes(register.size, _order(protocol, register.size))
+
+
+def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> int:
+    """The value held in the register's ``data`` bytes."""
+    if len(data) != register.size:
+        raise PacketError(f"{register.name} takes {register.size} bytes, got {len(data)}")
+    raw = int.from_bytes(data, _order(protocol, register.size))
+    if register.sign_bit is None:
+        return raw
+    magnitude = raw & ((1 << register.sign_bit) - 1)
+    return -magnitude if raw & (1 << register.sign_bit) else magnitude
+
+
+def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict[str, int]:
+    """Every register of :data:`REGISTERS` wholly inside ``data``, read from ``first``."""
+    values = {}
+    for register in REGISTERS.values():
+        offset = register.address - first.address
+        if offset >= 0 and offset + register.size <= len(data):
+            values[register.name] = decode_value(
+                register, data[offset:offset + register.size], protocol)
+    return values
+
+
+def _order(protocol: Protocol, size: int) -> Literal["little", "big"]:
+    return protocol.byteorder if size > 1 else "little"
+
+
+# -- packets -------------------------------------------------------------------
+
+
+def checksum(body: bytes) -> int:
+    """Low byte of the inverted sum of id, length, instruction/error and parameters."""
+    return ~sum(body) & 0xFF
+
+
+def packet(servo_id: int, first: int, params: bytes = b"") -> bytes:
+    """A whole packet: header, id, length, ``first`` (instruction or error), params, checksum."""
+    if not 0 <= servo_id <= BROADCAST_ID:
+        raise ValueError(f"servo id {servo_id} is outside 0..{BROADCAST_ID}")
+    if len(params) > 250:
+        raise ValueError(f"{len(params)} parameter bytes do not fit a packet (250 at most)")
+    body = bytes((servo_id, len(params) + 2, first)) + params
+    return HEADER + body + bytes((checksum(body),))
+
+
+def ping(servo_id: int) -> bytes:
+    """PING: the servo answers with an empty status."""
+    return packet(servo_id, Instruction.PING)
+
+
+def read(servo_id: int, address: int, length: int) -> bytes:
+    """READ ``length`` bytes from ``address``."""
+    return packet(servo_id, Instruction.READ, bytes((address, length)))
+
+
+def write(servo_id: int, address: int, data: bytes) -> bytes:
+    """WRITE ``data`` at ``address`` (a status follows unless broadcast)."""
+    return packet(servo_id, Instruction.WRITE, bytes((address,)) + data)
+
+
+def sync_write(address: int, length: int, data: Mapping[int, bytes]) -> bytes:
+    """SYNC_WRITE: ``length`` bytes at ``address`` for each id in ``data``; no reply."""
+    params = bytearray((address, length))
+    for servo_id, chunk in data.items():
+        if len(chunk) != length:
+            raise ValueError(f"servo {servo_id}: {len(chunk)} bytes, expected {length}")
+        params.append(servo_id)
+        params += chunk
+    return packet(BROADCAST_ID, Instruction.SYNC_WRITE, bytes(params))
+
+
+def sync_read(address: int, length: int, ids: Iterable[int]) -> bytes:
+    """SYNC_READ: each servo in ``ids`` answers in turn with ``length`` bytes from ``address``."""
+    return packet(BROADCAST_ID, Instruction.SYNC_READ, bytes((address, length, *ids)))
+
+
+@dataclass(frozen=True)
+class Request:
+    """A decoded instruction packet (what a servo, or the emulator, receives).
+
+    Attributes:
+        servo_id: addressee (or :data:`BROADCAST_ID`).
+        instruction: what to do.
+        params: its parameters.
+    """
+
+    servo_id: int
+    instruction: Instruction
+    params: bytes
+
+
+@dataclass(frozen=True)
+class Status:
+    """A decoded status packet (a servo's answer).
+
+    Attributes:
+        servo_id: who answered.
+        error: its error bits.
+        params: the data read (empty for PING and WRITE).
+    """
+
+    servo_id: int
+    error: ServoError
+    params: bytes
+
+
+def status(servo_id: int, error: ServoError | int = 0, params: bytes = b"") -> bytes:
+    """Encode a status packet (the emulator's answer)."""
+    return packet(servo_id, int(error), params)
+
+
+def split_packet(buffer: bytes | bytearray) -> tuple[tuple[int, int, bytes] | None, int]:
+    """Find the first whole packet in ``buffer``.
+
+    Returns:
+        ((id, first body byte, params) or None if no whole packet yet, bytes
+        consumed).  Bytes before a header are consumed as noise.
+
+    Raises:
+        PacketError: a packet with a bad checksum or an impossible length; the
+            bytes consumed are in ``exc.consumed``, so a reader can skip them.
+    """
+    start = bytes(buffer).find(HEADER)
+    if start < 0:  # keep a trailing FF: it may start the next header
+        keep = 1 if buffer[-1:] == b"\xff" else 0
+        return None, len(buffer) - keep
+    while start + 2 < len(buffer) and buffer[start + 2] == 0xFF:
+        start += 1  # FF FF FF...: the header is the last two
+    if len(buffer) < start + 4:
+        return None, start
+    servo_id, length = buffer[start + 2], buffer[start + 3]
+    if length < 2:
+        raise PacketError(f"length byte {length} is too short (2 at least)", start + 4)
+    end = start + 4 + length
+    if len(buffer) < end:
+        return None, start
+    body = bytes(buffer[start + 2:end - 1])
+    expected = checksum(body)
+    if buffer[end - 1] != expected:
+        raise PacketError(f"bad checksum from id {servo_id}: got 0x{buffer[end - 1]:02x}, "
+                          f"expected 0x{expected:02x}", end)
+    return (servo_id, body[2], body[3:]), end
+
+
+def parse_status(data: bytes) -> Status:
+    """Decode exactly one status packet.
+
+    Raises:
+        PacketError: not exactly one whole, valid packet.
+    """
+    found, used = split_packet(data)
+    if found is None or used != len(data) or not data.startswith(HEADER):
+        raise PacketError(f"not one whole status packet: {data.hex(' ')}")
+    servo_id, error, params = found
+    return Status(servo_id, ServoError(error), params)
+
+
+def parse_request(data: bytes) -> Request:
+    """Decode exactly one instruction packet.
+
+    Raises:
+        PacketError: not exactly one whole, valid packet, or an unknown instruction.
+    """
+    found, used = split_packet(data)
+    if found is None or used != len(data) or not data.startswith(HEADER):
+        raise PacketError(f"not one whole instruction packet: {data.hex(' ')}")
+    servo_id, instruction, params = found
+    try:
+        return Request(servo_id, Instruction(instruction), params)
+    except ValueError:
+        raise PacketError(f"unknown instruction 0x{instruction:02x} for id {servo_id}") from None
+
+
+def sync_write_items(params: bytes) -> tuple[int, int, dict[int, bytes]]:
+    """Split SYNC_WRITE parameters into (address, length, {id: data}).
+
+    Raises:
+        PacketError: the parameters do not divide into whole entries.
+    """
+    if len(params) < 2:
+        raise PacketError("SYNC_WRITE needs an address and a length")
+    address, length = params[0], params[1]
+    entries = params[2:]
+    if length == 0 or len(entries) % (length + 1):
+        raise PacketError(f"SYNC_WRITE entries of {length} bytes do not divide "
+                          f"{len(entries)} bytes")
+    items = {entries[i]: bytes(entries[i + 1:i + 1 + length])
+             for i in range(0, len(entries), length + 1)}
+    return address, length, items
