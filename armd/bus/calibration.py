@@ -1,0 +1,251 @@
+"""Calibration of one physical arm: servo ticks <-> joint radians.
+
+Each joint has a servo id, an offset (the ticks read when the joint is at the
+model's zero), a direction (+1 when ticks grow with the joint angle, -1 when
+the servo is mounted the other way) and the range of ticks the joint can
+physically reach.  Then
+
+    q = direction * (ticks - offset) * 2π / ticks_per_turn.
+
+A calibration belongs to an arm, not to its robot definition: two SO-101s
+differ by how their horns were fitted.  It lives in a JSON file per arm
+(:func:`default_path`); a LeRobot SO-101 calibration (``id``, ``drive_mode``,
+``homing_offset``, ``range_min``, ``range_max`` per motor) can be imported,
+its zero being the middle of each range, as LeRobot's is.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from armd.errors import ConfigError
+from armd.robot import FloatArray
+
+FORMAT = "armd-calibration"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class JointCalibration:
+    """How one joint's servo counts.
+
+    Attributes:
+        servo_id: the servo's bus id.
+        offset: ticks at the joint's zero [ticks] (may be fractional).
+        direction: +1 or -1.
+        range: lowest and highest ticks the joint reaches [ticks].
+        homing_offset: the servo's homing-offset register this calibration
+            assumes (LeRobot writes one into each servo), or None.
+    """
+
+    servo_id: int
+    offset: float
+    direction: int
+    range: tuple[int, int]
+    homing_offset: int | None = None
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The calibration of one arm.
+
+    Attributes:
+        arm: the physical arm's name.
+        robot: the robot definition it was made for.
+        ticks_per_turn: servo resolution [ticks/rev].
+        joints: per joint name.
+        source: how it was made (``armd calibrate``, ``lerobot``...).
+    """
+
+    arm: str
+    robot: str
+    ticks_per_turn: int
+    joints: dict[str, JointCalibration] = field(default_factory=dict)
+    source: str = "armd calibrate"
+
+    def mapping(self, joint_names: Sequence[str]) -> TickMap:
+        """Vectorised conversion for these joints, in this order.
+
+        Raises:
+            ConfigError: a joint has no calibration.
+        """
+        missing = [name for name in joint_names if name not in self.joints]
+        if missing:
+            raise ConfigError(f"the calibration of arm {self.arm!r} has no joint "
+                              f"{', '.join(missing)} (it has {', '.join(self.joints)})")
+        rows = [self.joints[name] for name in joint_names]
+        return TickMap(
+            ids=tuple(j.servo_id for j in rows),
+            offset=np.array([j.offset for j in rows], dtype=float),
+            scale=np.array([j.direction for j in rows], dtype=float)
+            * (2 * math.pi / self.ticks_per_turn),
+            low=np.array([j.range[0] for j in rows], dtype=float),
+            high=np.array([j.range[1] for j in rows], dtype=float),
+        )
+
+
+@dataclass(frozen=True)
+class TickMap:
+    """Ticks <-> radians for a list of joints.
+
+    Attributes:
+        ids: servo ids, in joint order.
+        offset: ticks at zero [ticks].
+        scale: radians per tick, signed by direction [rad/tick].
+        low, high: calibrated tick range [ticks].
+    """
+
+    ids: tuple[int, ...]
+    offset: FloatArray
+    scale: FloatArray
+    low: FloatArray
+    high: FloatArray
+
+    def to_radians(self, ticks: FloatArray) -> FloatArray:
+        """Joint positions [rad] of servo positions [ticks]."""
+        q: FloatArray = (ticks - self.offset) * self.scale
+        return q
+
+    def speed_to_radians(self, ticks_per_second: FloatArray) -> FloatArray:
+        """Joint velocities [rad/s] of servo speeds [ticks/s]."""
+        dq: FloatArray = ticks_per_second * self.scale
+        return dq
+
+    def to_ticks(self, q: FloatArray) -> FloatArray:
+        """Servo positions [ticks] (unrounded) of joint positions [rad]."""
+        ticks: FloatArray = self.offset + q / self.scale
+        return ticks
+
+    def range_radians(self) -> tuple[FloatArray, FloatArray]:
+        """The calibrated range as joint positions [rad]: (lower, upper)."""
+        ends = np.stack([self.to_radians(self.low), self.to_radians(self.high)])
+        return ends.min(axis=0), ends.max(axis=0)
+
+
+def default_path(arm: str) -> Path:
+    """Where the calibration of ``arm`` is kept.
+
+    ``$ARMD_CALIBRATION_DIR``, else systemd's ``$STATE_DIRECTORY/calibration``,
+    else ``~/.local/state/armd/calibration``; the file is ``<arm>.json``.
+    """
+    if os.environ.get("ARMD_CALIBRATION_DIR"):
+        folder = Path(os.environ["ARMD_CALIBRATION_DIR"])
+    elif os.environ.get("STATE_DIRECTORY"):
+        folder = Path(os.environ["STATE_DIRECTORY"].split(":")[0]) / "calibration"
+    else:
+        folder = Path.home() / ".local" / "state" / "armd" / "calibration"
+    return folder / f"{arm}.json"
+
+
+def save(calibration: Calibration, path: Path) -> None:
+    """Write ``calibration`` as JSON (atomically: a crash never leaves half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    message = {
+        "format": FORMAT, "version": VERSION, "arm": calibration.arm,
+        "robot": calibration.robot, "ticks_per_turn": calibration.ticks_per_turn,
+        "source": calibration.source,
+        "joints": {name: _joint_to_json(j) for name, j in calibration.joints.items()},
+    }
+    partial = path.with_suffix(path.suffix + ".tmp")
+    partial.write_text(json.dumps(message, indent=2) + "\n")
+    partial.replace(path)
+
+
+def load(path: Path, ticks_per_turn: int = 4096) -> Calibration:
+    """Read an armd calibration, or import a LeRobot one (recognised by its fields).
+
+    Args:
+        path: the JSON file.
+        ticks_per_turn: resolution assumed for a LeRobot file [ticks/rev].
+
+    Raises:
+        ConfigError: missing, unreadable, or wrong fields (the message names them).
+    """
+    try:
+        message = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"no calibration at {path}: run `armd calibrate` or pass "
+                          f"--calibration FILE (an armd or LeRobot JSON file)") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"cannot read the calibration {path}: {exc}") from exc
+    if not isinstance(message, dict):
+        raise ConfigError(f"{path}: a calibration is a JSON object")
+    if message.get("format") == FORMAT:
+        return _from_armd(message, path)
+    return from_lerobot(message, arm=path.stem, ticks_per_turn=ticks_per_turn, where=str(path))
+
+
+def from_lerobot(motors: Mapping[str, Any], arm: str, robot: str = "so101",
+                 ticks_per_turn: int = 4096, where: str = "the LeRobot calibration"
+                 ) -> Calibration:
+    """A calibration from LeRobot's per-motor map.
+
+    Its zero is the middle of each motor's range (LeRobot's convention), its
+    direction -1 where ``drive_mode`` is 1.
+
+    Raises:
+        ConfigError: a motor entry lacks a field or has a wrong value.
+    """
+    joints = {}
+    for name, entry in motors.items():
+        fields = ("id", "drive_mode", "homing_offset", "range_min", "range_max")
+        values = _ints(entry, fields, f"{where}: motor {name!r}")
+        low, high = values["range_min"], values["range_max"]
+        if values["drive_mode"] not in (0, 1) or not low < high:
+            raise ConfigError(f"{where}: motor {name!r} needs drive_mode 0 or 1 and "
+                              f"range_min < range_max, got {dict(entry)}")
+        joints[name] = JointCalibration(values["id"], (low + high) / 2,
+                                        -1 if values["drive_mode"] else 1, (low, high),
+                                        values["homing_offset"])
+    if not joints:
+        raise ConfigError(f"{where}: no motors")
+    return Calibration(arm, robot, ticks_per_turn, joints, source="lerobot")
+
+
+def _from_armd(message: dict[str, Any], path: Path) -> Calibration:
+    where = str(path)
+    try:
+        joints = {}
+        for name, entry in message["joints"].items():
+            values = _ints(entry, ("id", "direction"), f"{where}: joint {name!r}")
+            low, high = (int(x) for x in entry["range"])
+            if values["direction"] not in (-1, 1) or not low < high:
+                raise ConfigError(f"{where}: joint {name!r} needs direction 1 or -1 and "
+                                  f"range [low, high] with low < high, got {entry}")
+            homing = entry.get("homing_offset")
+            joints[name] = JointCalibration(values["id"], float(entry["offset"]),
+                                            values["direction"], (low, high),
+                                            None if homing is None else int(homing))
+        return Calibration(str(message["arm"]), str(message["robot"]),
+                           int(message["ticks_per_turn"]), joints,
+                           str(message.get("source", "armd calibrate")))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: not a valid armd calibration ({exc!r})") from exc
+
+
+def _joint_to_json(joint: JointCalibration) -> dict[str, Any]:
+    entry: dict[str, Any] = {"id": joint.servo_id, "offset": joint.offset,
+                             "direction": joint.direction, "range": list(joint.range)}
+    if joint.homing_offset is not None:
+        entry["homing_offset"] = joint.homing_offset
+    return entry
+
+
+def _ints(entry: Any, names: Sequence[str], where: str) -> dict[str, int]:
+    if not isinstance(entry, Mapping):
+        raise ConfigError(f"{where} must be a JSON object")
+    values = {}
+    for name in names:
+        value = entry.get(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {name} must be an integer, got {value!r}")
+        values[name] = value
+    return values
