@@ -116,6 +116,32 @@ class Servo:
     armature: float = 0.005
 
 
+#: Servo protocols a bus map may name.
+BUS_PROTOCOLS = ("sts", "scs", "pwm")
+
+
+@dataclass(frozen=True)
+class Bus:
+    """How the robot's servos hang on a serial bus (the ``[bus]`` table).
+
+    Attributes:
+        protocol: ``sts`` (Feetech STS, e.g. STS3215), ``scs`` (Feetech SCS) or
+            ``pwm`` (a PWM-serial controller of hobby servos, write-only).
+        baud: bus rate [bit/s].
+        ids: servo id of each joint, in joint order.
+        latency: allowance per reply for return delay and adapter latency [s].
+        retries: attempts after the first for a failed transaction.
+        health_every: read temperature and voltage every this many bus cycles.
+    """
+
+    protocol: str
+    baud: int
+    ids: tuple[int, ...]
+    latency: float = 0.005
+    retries: int = 2
+    health_every: int = 25
+
+
 @dataclass(frozen=True)
 class Gripper:
     """A gripper driven as one of the robot's joints.
@@ -151,6 +177,7 @@ class Robot:
         cartesian: limits of straight-line moves.
         servo: the simulated servo for URDF models.
         gripper: the gripper, if the robot has one.
+        bus: its servo bus map, if it can run on real servos.
         package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
@@ -169,6 +196,7 @@ class Robot:
     cartesian: CartesianLimits = CartesianLimits()
     servo: Servo = Servo()
     gripper: Gripper | None = None
+    bus: Bus | None = None
     package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
@@ -292,6 +320,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         servo=_parse_table(raw.get("servo", {}), Servo(), f"{where}: [servo]"),
         package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
         gripper=_parse_gripper(raw.get("gripper"), joints, where),
+        bus=_parse_bus(raw.get("bus"), len(joints), where),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -358,6 +387,38 @@ def _parse_gripper(table: Any, joints: tuple[Joint, ...], where: str) -> Gripper
 def _parse_cartesian(table: Any, where: str) -> CartesianLimits:
     limits: CartesianLimits = _parse_table(table, CartesianLimits(), f"{where}: [cartesian]")
     return limits
+
+
+def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:
+    if table is None:
+        return None
+    here = f"{where}: [bus]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    known = set(Bus.__dataclass_fields__)
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
+    protocol = table.get("protocol")
+    if protocol not in BUS_PROTOCOLS:
+        raise ConfigError(f"{here}: protocol must be one of {', '.join(BUS_PROTOCOLS)}, "
+                          f"got {protocol!r}")
+    ids = table.get("ids")
+    if (not isinstance(ids, list) or len(ids) != dof
+            or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= 253
+                       for i in ids) or len(set(ids)) != len(ids)):
+        raise ConfigError(f"{here}: ids must be {dof} distinct servo ids 0..253 in joint "
+                          f"order, got {ids!r}")
+    numbers: dict[str, Any] = {}
+    for name, kind in (("baud", int), ("retries", int), ("health_every", int),
+                       ("latency", float)):
+        if name in table:
+            value = table[name]
+            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+                raise ConfigError(f"{here}: {name} must be a number >= 0, got {value!r}")
+            numbers[name] = kind(value)
+    numbers.setdefault("baud", 115_200 if protocol == "pwm" else 1_000_000)
+    return Bus(protocol=protocol, ids=tuple(ids), **numbers)
 
 
 def _parse_table(table: Any, default: Any, here: str) -> Any:
