@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
@@ -15,7 +16,13 @@ from pathlib import Path
 from armd.backends import BACKENDS
 from armd.errors import ArmdError, ConfigError
 
-SUBCOMMANDS = ("bench",)
+#: Tool subcommands -> the module whose ``main(argv) -> int`` runs them.
+SUBCOMMANDS = {
+    "bench": "armd.bench",
+    "scan": "armd.bus.scan",
+    "calibrate": "armd.bus.calibrate",
+    "emulate": "armd.bus.emulator",
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -23,10 +30,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
-        if args and args[0] == "bench":
-            from armd.bench import main as bench_main
-
-            return bench_main(args[1:])
+        if args and args[0] in SUBCOMMANDS:
+            tool = importlib.import_module(SUBCOMMANDS[args[0]])
+            return int(tool.main(args[1:]))
         return _run_daemon(args)
     except ArmdError as exc:
         print(f"armd: error: {exc}", file=sys.stderr)
