@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from armd.backends import BACKENDS
-from armd.errors import ArmdError, ConfigError
+from armd.errors import ArmdError
 
 #: Tool subcommands -> the module whose ``main(argv) -> int`` runs them.
 SUBCOMMANDS = {
@@ -43,10 +43,9 @@ def _run_daemon(args: list[str]) -> int:
     from armd.daemon import DaemonOptions, run_daemon
 
     ns = daemon_parser().parse_args(args)
-    if ns.backend == "serial":
-        raise ConfigError("the serial backend is not available yet; use --backend sim or mock")
     options = DaemonOptions(
-        robot=ns.robot, backend=ns.backend, port=ns.port, rate=ns.rate, name=ns.name,
+        robot=ns.robot, backend=ns.backend, port=ns.port, calibration=ns.calibration,
+        rate=ns.rate, name=ns.name,
         listen=tuple(ns.listen) if ns.listen else None, connect=tuple(ns.connect),
         zenoh_config=ns.zenoh_config, state_decimation=ns.state_decimation,
         viewer=ns.viewer, initial_q=tuple(ns.initial_q) if ns.initial_q else None,
@@ -61,9 +60,13 @@ def daemon_parser() -> argparse.ArgumentParser:
         prog="armd", description="Run the arm control daemon in the foreground. "
         f"Tools: armd {{{','.join(SUBCOMMANDS)}}} --help.")
     p.add_argument("--robot", default="desk6", help="robot name under robots/ or a robot.toml path")
-    p.add_argument("--backend", default="sim", choices=[*BACKENDS, "serial"],
-                   help="sim (MuJoCo, default), mock (ideal tracking) or serial")
+    p.add_argument("--backend", default="sim", choices=BACKENDS,
+                   help="sim (MuJoCo, default), mock (ideal tracking) or serial (servo bus)")
     p.add_argument("--port", help="serial device (serial backend)")
+    p.add_argument("--calibration", metavar="FILE",
+                   help="the arm's calibration (armd or LeRobot JSON; default: the arm's file "
+                   "under ~/.local/state/armd/calibration), or 'nominal' (servo zero at "
+                   "mid-turn: the emulator)")
     p.add_argument("--rate", type=float, help="control loop rate [Hz] (default: the robot's)")
     p.add_argument("--name", help="arm name: key prefix armd/<name>/ (default: the robot's name)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",

@@ -44,6 +44,7 @@ class DaemonOptions:
     robot: str = "desk6"
     backend: str = "sim"
     port: str | None = None
+    calibration: str | None = None
     rate: float | None = None
     name: str | None = None
     listen: tuple[str, ...] | None = None
@@ -63,7 +64,8 @@ async def run_daemon(options: DaemonOptions) -> int:
     keys = Keys(options.name or robot.name)
     rate = _check_options(options, robot)
     kinematics = Kinematics(robot)
-    backend = make_backend(options.backend, robot, options.initial_q, options.viewer)
+    backend = make_backend(options.backend, robot, options.initial_q, options.viewer,
+                           options.port, options.calibration)
     session = _open(options, keys)
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)

@@ -51,6 +51,7 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "goal": _goal_to_wire(sample.goal),
         "gripper_goal": _goal_to_wire(sample.gripper_goal),
         "faults": list(sample.faults),
+        "backend": sample.backend,
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,

@@ -8,16 +8,27 @@ from armd.backends.base import Backend, JointState
 from armd.errors import ConfigError
 from armd.robot import Robot
 
-BACKENDS = ("sim", "mock")
+BACKENDS = ("sim", "mock", "serial")
 
 
 def make_backend(
-    kind: str, robot: Robot, initial_q: Sequence[float] | None = None, viewer: bool = False
+    kind: str, robot: Robot, initial_q: Sequence[float] | None = None, viewer: bool = False,
+    port: str | None = None, calibration: str | None = None,
 ) -> Backend:
     """Build the backend named on the command line.
 
+    Args:
+        kind: ``sim``, ``mock`` or ``serial``.
+        robot: the robot.
+        initial_q: start pose of a simulated arm [rad].
+        viewer: open the MuJoCo viewer (sim).
+        port: the serial device (serial).
+        calibration: the arm's calibration file, ``nominal``, or None for the
+            arm's default file (serial).
+
     Raises:
-        ConfigError: unknown kind; the message lists the valid ones.
+        ConfigError: unknown kind (the message lists the valid ones), or what
+            the chosen backend needs is missing.
     """
     if kind == "sim":
         from armd.backends.sim import SimBackend
@@ -29,7 +40,26 @@ def make_backend(
         from armd.backends.mock import MockBackend
 
         return MockBackend(robot.home if initial_q is None else initial_q)
+    if kind == "serial":
+        return _serial_backend(robot, port, calibration, initial_q)
     raise ConfigError(f"unknown backend {kind!r}; valid backends: {', '.join(BACKENDS)}")
+
+
+def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
+                    initial_q: Sequence[float] | None) -> Backend:
+    from pathlib import Path
+
+    from armd.backends.serial import BusBackend, nominal_calibration
+    from armd.bus import calibration as calibrations
+
+    if port is None:
+        raise ConfigError("--backend serial needs --port DEVICE (`armd scan` lists the ports)")
+    if initial_q is not None:
+        raise ConfigError("--initial-q is for simulated arms; a real arm starts where it is")
+    if calibration == "nominal":
+        return BusBackend(robot, port, nominal_calibration(robot))
+    path = calibrations.default_path(robot.name) if calibration is None else Path(calibration)
+    return BusBackend(robot, port, calibrations.load(path))
 
 
 __all__ = ["BACKENDS", "Backend", "JointState", "make_backend"]

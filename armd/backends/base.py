@@ -7,7 +7,7 @@ knows whether a simulation, a test double or a servo bus is underneath.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from armd.robot import FloatArray
 
@@ -64,3 +64,7 @@ class Backend(ABC):
     @abstractmethod
     def close(self) -> None:
         """Release the arm and its resources; idempotent."""
+
+    def report(self) -> dict[str, Any] | None:
+        """Health the backend wants in state (a servo bus: per-servo temperature, errors)."""
+        return None

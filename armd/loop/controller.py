@@ -101,6 +101,7 @@ class StateSample(NamedTuple):
         gripper_goal: the latest gripper goal, or None.
         faults: active fault descriptions.
         loop: timing report.
+        backend: the backend's own health report (a servo bus's), or None.
     """
 
     t: float
@@ -116,6 +117,7 @@ class StateSample(NamedTuple):
     gripper_goal: GoalRef | None
     faults: tuple[str, ...]
     loop: LoopReport
+    backend: dict[str, Any] | None = None
 
 
 class LoopSink(Protocol):
@@ -698,7 +700,7 @@ class ControlLoop:
             q=self._measured.q, dq=self._measured.dq,
             q_cmd=setpoint.q, dq_cmd=setpoint.dq, ddq_cmd=setpoint.ddq,
             ee=self.kinematics.fk(self._measured.q), goal=goal, gripper_goal=gripper_goal,
-            faults=self.faults, loop=self.stats.report,
+            faults=self.faults, loop=self.stats.report, backend=self.backend.report(),
         ))
 
 

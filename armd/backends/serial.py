@@ -1,0 +1,294 @@
+"""The real arm on a Feetech STS/SCS servo bus.
+
+Each tick is one SYNC_READ of present position and speed (and, every
+``health_every`` cycles, load, voltage and temperature in the same contiguous
+read) and one SYNC_WRITE of goal positions.  A servo missing from the
+SYNC_READ is asked again on its own within the tick, up to the bus's retries;
+one that still does not answer, one that reports error bits, or a port that
+vanished is a :class:`BackendError` naming the servo and why, which puts the
+loop in fault.  The port is then re-opened in the background; once it works,
+the servos are read again and commanded where they are, so nothing jumps, and
+motion resumes only on a new goal.
+
+Start-up reads every servo before commanding any: the first goal position
+written is where each servo already is, then torque is switched on.  Closing
+leaves torque on, holding the arm: a gravity-loaded arm must never drop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from typing import Any
+
+import numpy as np
+
+from armd.backends.base import Backend, JointState
+from armd.bus.calibration import Calibration, TickMap
+from armd.bus.client import BusClient
+from armd.bus.feetech import PROTOCOLS, ServoError
+from armd.errors import BackendError, BusError, ConfigError, ServoAlarm
+from armd.robot import Bus, FloatArray, Robot
+
+log = logging.getLogger(__name__)
+
+#: Wait between attempts to re-open a vanished port [s].
+REOPEN_INTERVAL = 0.5
+#: Bytes of the per-tick read from present_position: position and speed (2 each), load.
+FAST_READ = 6
+#: ... and with voltage and temperature.
+HEALTH_READ = 8
+
+
+class ServoHealth:
+    """What state reports about one servo.
+
+    Attributes:
+        id: bus id.
+        joint: joint name.
+        temperature: [°C], None until read.
+        voltage: [V], None until read.
+        load: signed fraction of full load [-1, 1].
+        errors: error bits last reported (``none`` when fine).
+        timeouts: replies that did not come.
+    """
+
+    __slots__ = ("errors", "id", "joint", "load", "temperature", "timeouts", "voltage")
+
+    def __init__(self, servo_id: int, joint: str) -> None:
+        self.id = servo_id
+        self.joint = joint
+        self.temperature: float | None = None
+        self.voltage: float | None = None
+        self.load = 0.0
+        self.errors = "none"
+        self.timeouts = 0
+
+    def to_wire(self) -> dict[str, Any]:
+        """The servo's map in state."""
+        return {"id": self.id, "joint": self.joint, "temperature": self.temperature,
+                "voltage": self.voltage, "load": self.load, "errors": self.errors,
+                "timeouts": self.timeouts}
+
+
+class BusBackend(Backend):
+    """A robot's joints on one Feetech bus.
+
+    Args:
+        robot: the robot; its ``[bus]`` map gives protocol, baud rate and ids.
+        port: the serial device.
+        calibration: this arm's calibration (ticks <-> radians).
+
+    Raises:
+        ConfigError: the robot has no STS/SCS bus map, or the calibration does
+            not match it.
+    """
+
+    kind = "serial"
+
+    def __init__(self, robot: Robot, port: str, calibration: Calibration) -> None:
+        bus = _sts_or_scs(robot)
+        self.robot = robot
+        self.bus = bus
+        self.calibration = calibration
+        self.map = _checked_map(robot, bus, calibration)
+        self.client = BusClient(port, bus.baud, PROTOCOLS[bus.protocol], bus.latency, bus.retries)
+        self.health = [ServoHealth(i, name) for i, name in zip(self.map.ids, robot.joint_names,
+                                                                  strict=True)]
+        self._cycle = 0
+        self._last = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
+        self._last_ticks: FloatArray | None = None
+        self._reopening: asyncio.Task[None] | None = None
+
+    # -- Backend ---------------------------------------------------------------
+
+    async def connect(self) -> JointState:  # noqa: D102
+        await self._open()
+        return self._last
+
+    async def read(self, t: float) -> JointState:  # noqa: D102
+        if not self.client.is_open:
+            self._reopen_in_background()
+            raise BackendError(f"{self.client.port} is gone; re-opening it in the background")
+        self._cycle += 1
+        health = self._cycle % self.bus.health_every == 0
+        values = await self._read_all(HEALTH_READ if health else FAST_READ)
+        ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
+        speed = np.array([values[i]["present_speed"] for i in self.map.ids], dtype=float)
+        self._last_ticks = ticks
+        self._last = JointState(self.map.to_radians(ticks), self.map.speed_to_radians(speed))
+        return self._last
+
+    async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
+        goal = self._goal_ticks(q)
+        try:
+            self.client.sync_write("goal_position", dict(zip(self.map.ids, goal, strict=True)))
+        except BusError as exc:
+            raise BackendError(str(exc)) from exc
+
+    def stop(self) -> None:  # noqa: D102
+        ticks = self._last_ticks
+        if ticks is None or not self.client.is_open:
+            return
+        with contextlib.suppress(Exception):  # the stop path never raises
+            hold = [round(float(x)) for x in ticks]
+            self.client.sync_write("goal_position", dict(zip(self.map.ids, hold, strict=True)))
+
+    def close(self) -> None:  # noqa: D102
+        if self._reopening is not None:
+            self._reopening.cancel()
+            self._reopening = None
+        self.client.close()
+
+    def report(self) -> dict[str, Any]:
+        """Bus and per-servo health for state."""
+        return {"port": self.client.port, "baud": self.bus.baud, "open": self.client.is_open,
+                **self.client.stats(), "servos": [h.to_wire() for h in self.health]}
+
+    # -- start-up and recovery -------------------------------------------------
+
+    async def _open(self) -> None:
+        """Open the port, find every servo, read them, command them where they are."""
+        try:
+            await self.client.open()
+        except BusError as exc:
+            raise BackendError(f"{exc}; `armd scan` lists the ports and what answers") from exc
+        try:
+            await self._check_servos()
+            values = await self._read_all(HEALTH_READ)
+            ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
+            self._last_ticks = ticks
+            self._last = JointState(self.map.to_radians(ticks), np.zeros(self.robot.dof))
+            hold = dict(zip(self.map.ids, (int(x) for x in ticks), strict=True))
+            self.client.sync_write("goal_position", hold)  # first command: where it is
+            self.client.sync_write("torque_enable", dict.fromkeys(self.map.ids, 1))
+        except BaseException:
+            self.client.close()
+            raise
+
+    async def _check_servos(self) -> None:
+        """Ping every servo; check the homing offsets a LeRobot calibration assumes."""
+        for health in self.health:
+            try:
+                await self.client.ping(health.id)
+            except BusError as exc:
+                raise BackendError(
+                    f"servo {health.id} ({health.joint}) does not answer on {self.client.port} "
+                    f"at {self.bus.baud} baud: check its power and cable, the baud rate and "
+                    f"its id (`armd scan`)") from exc
+            expected = self.calibration.joints[health.joint].homing_offset
+            if expected is not None:
+                values, _ = await self.client.read(health.id, "homing_offset", 2)
+                if values["homing_offset"] != expected:
+                    raise ConfigError(
+                        f"servo {health.id} ({health.joint}) has homing offset "
+                        f"{values['homing_offset']}, the calibration expects {expected}: this "
+                        f"calibration was made for another arm or the servo was re-homed")
+
+    def _reopen_in_background(self) -> None:
+        if self._reopening is None or self._reopening.done():
+            self._reopening = asyncio.get_running_loop().create_task(self._reopen())
+
+    async def _reopen(self) -> None:
+        """Try to re-open the port until it works (the loop keeps its fault meanwhile)."""
+        self.client.close()
+        while True:
+            await asyncio.sleep(REOPEN_INTERVAL)
+            try:
+                await self._open()
+            except (BackendError, ConfigError) as exc:
+                log.debug("re-opening %s failed: %s", self.client.port, exc)
+                continue
+            log.warning("%s is back; servos read and holding where they are", self.client.port)
+            return
+
+    # -- per tick ----------------------------------------------------------------
+
+    async def _read_all(self, length: int) -> dict[int, dict[str, int]]:
+        """Present state of every servo: one SYNC_READ, then single reads for the missing.
+
+        Raises:
+            BackendError: a servo did not answer after the retries, reported error
+                bits, or the port failed.
+        """
+        try:
+            answers = await self.client.sync_read("present_position", length, self.map.ids)
+            for health in self.health:
+                if health.id not in answers:
+                    health.timeouts += 1
+                    answers[health.id] = await self._read_one(health, length)
+        except BusError as exc:
+            raise BackendError(str(exc)) from exc
+        values = {}
+        for health in self.health:
+            registers, status = answers[health.id]
+            self._note(health, registers, status.error)
+            values[health.id] = registers
+        return values
+
+    async def _read_one(self, health: ServoHealth, length: int) -> tuple[dict[str, int], Any]:
+        try:
+            return await self.client.read(health.id, "present_position", length)
+        except BusError as exc:
+            raise BackendError(f"servo {health.id} ({health.joint}) did not answer: {exc}") from exc
+
+    def _note(self, health: ServoHealth, registers: dict[str, int], error: ServoError) -> None:
+        health.errors = error.describe()
+        if "present_load" in registers:
+            health.load = registers["present_load"] / 1000.0
+        if "present_voltage" in registers:
+            health.voltage = registers["present_voltage"] / 10.0
+        if "present_temperature" in registers:
+            health.temperature = float(registers["present_temperature"])
+        if error:
+            raise ServoAlarm(f"servo {health.id} ({health.joint}) reports {health.errors}",
+                             health.id, int(error))
+
+    def _goal_ticks(self, q: FloatArray) -> list[int]:
+        """Goal positions [ticks], never beyond the calibrated range."""
+        ticks = np.clip(np.rint(self.map.to_ticks(q)), self.map.low, self.map.high)
+        return [int(x) for x in ticks]
+
+
+def nominal_calibration(robot: Robot) -> Calibration:
+    """Servo zero at mid-turn, ticks growing with the angle, the whole turn usable.
+
+    Right for the emulator and for servos set up that way; a real arm needs its
+    own calibration.
+
+    Raises:
+        ConfigError: the robot has no STS/SCS bus map.
+    """
+    from armd.bus.calibration import JointCalibration
+
+    bus = _sts_or_scs(robot)
+    turn = PROTOCOLS[bus.protocol].ticks_per_turn
+    joints = {name: JointCalibration(i, turn / 2, 1, (0, turn - 1))
+              for name, i in zip(robot.joint_names, bus.ids, strict=True)}
+    return Calibration(robot.name, robot.name, turn, joints, source="nominal")
+
+
+def _sts_or_scs(robot: Robot) -> Bus:
+    bus = robot.bus
+    if bus is None or bus.protocol not in PROTOCOLS:
+        found = "no [bus] table" if bus is None else f"a {bus.protocol!r} bus"
+        raise ConfigError(f"robot {robot.name} has {found}; the serial backend needs a [bus] "
+                          f"table with protocol sts or scs")
+    return bus
+
+
+def _checked_map(robot: Robot, bus: Bus, calibration: Calibration) -> TickMap:
+    """The calibration's tick map, checked against the bus map and the joint limits."""
+    mapping = calibration.mapping(robot.joint_names)
+    if mapping.ids != bus.ids:
+        raise ConfigError(f"the calibration of {calibration.arm!r} names servo ids "
+                          f"{list(mapping.ids)}, the bus map of {robot.name} {list(bus.ids)}")
+    low, high = mapping.range_radians()
+    for name, lo, hi, limit_lo, limit_hi in zip(robot.joint_names, low, high, robot.lower,
+                                                 robot.upper, strict=True):
+        if limit_lo < lo - 1e-9 or limit_hi > hi + 1e-9:
+            log.warning("joint %s: limits [%.3f, %.3f] rad reach beyond the calibrated range "
+                        "[%.3f, %.3f] rad; goals are clamped to the range", name, limit_lo,
+                        limit_hi, lo, hi)
+    return mapping
