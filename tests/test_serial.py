@@ -1,0 +1,179 @@
+"""The serial backend through the daemon, against the STS bus emulator on a pty.
+
+The daemon runs as a subprocess exactly as on a real arm (``--backend serial
+--port <pty>``); the emulator runs in this process and injects the faults.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from armd.bus.emulator import VirtualBus
+from armd.bus.feetech import ServoError
+from armd.client import Arm, ArmState
+from armd.errors import NotConnected
+from armd.robot import load_robot
+from tests.conftest import REPO, free_port
+
+SO101 = load_robot("so101")
+IDS = list(SO101.bus.ids)  # type: ignore[union-attr]
+#: Where the arm is at power-on: away from home, in ticks (nominal: 2048 = 0 rad).
+START_TICKS = {1: 2300, 2: 1700, 3: 2600, 4: 2048, 5: 1900, 6: 2100}
+TICK = 2 * np.pi / 4096
+GOAL = [0.3, -0.2, 0.4, 0.2, -0.3, 0.5]
+
+
+class SerialDaemon:
+    """An emulated so101 bus and a daemon driving it."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.bus = VirtualBus(IDS, initial_ticks=START_TICKS, link=tmp / "ttyARM").start()
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        command = [sys.executable, "-m", "armd.cli", "--robot", "so101", "--backend", "serial",
+                   "--port", self.bus.port, "--calibration", "nominal", "--listen", self.endpoint]
+        self.process = subprocess.Popen(command, cwd=REPO, text=True, stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.arm = self._connect()
+
+    def _connect(self) -> Arm:
+        deadline = time.monotonic() + 30
+        while True:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"armd exited: {self.process.communicate()[1]}")
+            try:
+                return Arm("so101", self.endpoint, timeout=5.0)
+            except NotConnected:
+                if time.monotonic() > deadline:
+                    raise
+            time.sleep(0.1)
+
+    def close(self) -> tuple[int, str]:
+        self.arm.close()
+        self.process.send_signal(signal.SIGTERM)
+        _, err = self.process.communicate(timeout=15)
+        self.bus.stop()
+        return self.process.returncode, err
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SerialDaemon]:
+    daemon = SerialDaemon(tmp_path_factory.mktemp("bus"))
+    yield daemon
+    code, err = daemon.close()
+    assert code == 0, err
+
+
+def wait_for(arm: Arm, check: Callable[[ArmState], bool], timeout: float = 10.0) -> ArmState:
+    """The first state that passes ``check``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        state = arm.state()
+        if check(state):
+            return state
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no such state within {timeout} s; last: {state.mode} "
+                                 f"{state.faults}")
+
+
+def recovered(serial: SerialDaemon) -> None:
+    """Clear every injected fault and wait until the loop is out of fault."""
+    serial.bus.clear_faults()
+    wait_for(serial.arm, lambda s: s.mode != "fault", timeout=15)
+
+
+def test_start_up_holds_the_arm_where_it_is_then_goals_are_reached(
+        serial: SerialDaemon) -> None:
+    state = serial.arm.state()
+    expected = np.array([START_TICKS[i] - 2048 for i in IDS]) * TICK
+    np.testing.assert_allclose(state.q, expected, atol=2 * TICK)  # read, not assumed
+    np.testing.assert_allclose(state.q_cmd, state.q, atol=2 * TICK)  # commanded where it is
+    time.sleep(0.3)
+    for servo in IDS:
+        assert abs(serial.bus.position(servo) - START_TICKS[servo]) <= 2  # nothing moved
+    assert serial.arm.move_joints(GOAL, speed=0.6, timeout=20).status == "succeeded"
+    state = serial.arm.state()
+    np.testing.assert_allclose(state.q, GOAL, atol=SO101.goal_tolerance)
+    for servo, q in zip(IDS, GOAL, strict=True):
+        assert abs(serial.bus.position(servo) - (2048 + q / TICK)) <= 30
+    servos = state.raw["backend"]["servos"]
+    assert [s["id"] for s in servos] == IDS
+    assert all(s["errors"] == "none" and s["voltage"] == pytest.approx(12.0, abs=1)
+               for s in servos)
+
+
+def test_a_lost_reply_or_a_corrupted_one_is_retried_within_the_tick(
+        serial: SerialDaemon) -> None:
+    before = serial.arm.state().raw["backend"]
+    serial.bus.drop_replies(3, count=1)
+    serial.bus.corrupt_replies(4, count=1)
+    time.sleep(0.5)
+    after = serial.arm.state()
+    assert after.mode != "fault" and not after.faults
+    assert after.raw["backend"]["corrupted"] > before["corrupted"]
+    assert after.raw["backend"]["timeouts"] > before["timeouts"]
+
+
+def fault_of(serial: SerialDaemon, inject: Callable[[], Any]) -> ArmState:
+    """Inject a fault; return the first state in fault; check the other joints held."""
+    arm = serial.arm
+    arm.move_joints(SO101.home, speed=0.3, wait=False)  # in motion when it strikes
+    time.sleep(0.3)
+    inject()
+    state = wait_for(arm, lambda s: s.mode == "fault")
+    held = arm.state().q_cmd
+    time.sleep(0.3)
+    np.testing.assert_allclose(arm.state().q_cmd, held, atol=1e-9)  # holding, not moving
+    return state
+
+
+@pytest.mark.parametrize(("inject", "words"), [
+    (lambda bus: bus.remove(3), ["servo 3 (elbow_flex) did not answer"]),
+    (lambda bus: bus.set_error(2, ServoError.OVERHEAT), ["servo 2 (shoulder_lift)", "overheat"]),
+    (lambda bus: bus.reply_delay(0.05), ["did not answer"]),
+])
+def test_a_servo_fault_names_the_servo_holds_and_recovers_without_moving(
+        serial: SerialDaemon, inject: Callable[[VirtualBus], Any], words: list[str]) -> None:
+    state = fault_of(serial, lambda: inject(serial.bus))
+    assert all(word in state.faults[0] for word in words), state.faults
+    recovered(serial)
+    after = wait_for(serial.arm, lambda s: s.mode == "idle")
+    np.testing.assert_allclose(after.q_cmd, after.q, atol=3 * TICK)  # restarts where it is
+    assert serial.arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
+
+
+def test_the_port_vanishing_and_returning(serial: SerialDaemon) -> None:
+    state = fault_of(serial, serial.bus.vanish)
+    assert "gone" in state.faults[0] or "closed" in state.faults[0], state.faults
+    time.sleep(1.0)
+    assert serial.arm.state().mode == "fault"  # nothing to talk to: still in fault
+    serial.bus.reappear()
+    after = wait_for(serial.arm, lambda s: s.mode == "idle", timeout=15)
+    np.testing.assert_allclose(after.q_cmd, after.q, atol=3 * TICK)
+    assert serial.arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
+
+
+def test_no_port_and_no_calibration_are_clear_errors(tmp_path: Path) -> None:
+    base = [sys.executable, "-m", "armd.cli", "--robot", "so101", "--backend", "serial",
+            "--listen", f"tcp/127.0.0.1:{free_port()}"]
+    cases = [
+        ([], "--backend serial needs --port"),
+        (["--port", str(tmp_path / "nothing"), "--calibration", "nominal"], "cannot open"),
+        (["--port", "/dev/null", "--calibration", str(tmp_path / "none.json")],
+         "no calibration at"),
+    ]
+    for extra, words in cases:
+        run = subprocess.run([*base, *extra], cwd=REPO, capture_output=True, text=True,
+                             timeout=60)
+        assert run.returncode == 2, run.stderr
+        assert words in run.stderr
