@@ -177,3 +177,16 @@ def test_no_port_and_no_calibration_are_clear_errors(tmp_path: Path) -> None:
                              timeout=60)
         assert run.returncode == 2, run.stderr
         assert words in run.stderr
+
+
+def test_a_bus_slower_than_the_loop_runs_every_other_tick_and_says_so(
+        serial: SerialDaemon) -> None:
+    assert serial.arm.state().raw["backend"]["every"] == 1
+    serial.bus.reply_delay(0.004)  # a tick is 4 ms at 250 Hz: replies now take all of it
+    slow = wait_for(serial.arm, lambda s: s.raw["backend"]["every"] >= 2)
+    assert slow.mode != "fault"  # slower, not broken
+    assert slow.raw["backend"]["rate"] <= 0.6 * 250
+    assert serial.arm.move_joints(SO101.home, speed=0.5, timeout=30).status == "succeeded"
+    serial.bus.clear_faults()
+    fast = wait_for(serial.arm, lambda s: s.raw["backend"]["every"] == 1, timeout=15)
+    assert fast.raw["backend"]["rate"] > 0.8 * 250

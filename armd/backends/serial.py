@@ -20,6 +20,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
+import time
 from typing import Any
 
 import numpy as np
@@ -35,6 +37,8 @@ log = logging.getLogger(__name__)
 
 #: Wait between attempts to re-open a vanished port [s].
 REOPEN_INTERVAL = 0.5
+#: Share of a tick a bus cycle may take before the bus is read every other tick (or rarer).
+BUS_SHARE = 0.8
 #: Bytes of the per-tick read from present_position: position and speed (2 each), load.
 FAST_READ = 6
 #: ... and with voltage and temperature.
@@ -96,7 +100,12 @@ class BusBackend(Backend):
         self.client = BusClient(port, bus.baud, PROTOCOLS[bus.protocol], bus.latency, bus.retries)
         self.health = [ServoHealth(i, name) for i, name in zip(self.map.ids, robot.joint_names,
                                                                   strict=True)]
-        self._cycle = 0
+        self._cycle = 0  # bus cycles (reads) done
+        self._ticks = 0  # read() calls
+        self.every = 1  # bus cycles happen every this many ticks
+        self._cycle_time = 0.0  # smoothed duration of a bus cycle [s]
+        self._period = 0.0  # smoothed time between ticks [s]
+        self._last_t: float | None = None
         self._last = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
         self._last_ticks: FloatArray | None = None
         self._reopening: asyncio.Task[None] | None = None
@@ -111,6 +120,11 @@ class BusBackend(Backend):
         if not self.client.is_open:
             self._reopen_in_background()
             raise BackendError(f"{self.client.port} is gone; re-opening it in the background")
+        self._note_period(t)
+        self._ticks += 1
+        if self._ticks % self.every:
+            return self._last  # the bus cannot keep up with every tick: see report()
+        started = time.monotonic()
         self._cycle += 1
         health = self._cycle % self.bus.health_every == 0
         values = await self._read_all(HEALTH_READ if health else FAST_READ)
@@ -118,9 +132,12 @@ class BusBackend(Backend):
         speed = np.array([values[i]["present_speed"] for i in self.map.ids], dtype=float)
         self._last_ticks = ticks
         self._last = JointState(self.map.to_radians(ticks), self.map.speed_to_radians(speed))
+        self._note_cycle(time.monotonic() - started)
         return self._last
 
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
+        if self._ticks % self.every:
+            return  # between bus cycles
         goal = self._goal_ticks(q)
         try:
             self.client.sync_write("goal_position", dict(zip(self.map.ids, goal, strict=True)))
@@ -143,8 +160,33 @@ class BusBackend(Backend):
 
     def report(self) -> dict[str, Any]:
         """Bus and per-servo health for state."""
+        rate = 0.0 if self._period <= 0 else 1.0 / (self._period * self.every)
         return {"port": self.client.port, "baud": self.bus.baud, "open": self.client.is_open,
-                **self.client.stats(), "servos": [h.to_wire() for h in self.health]}
+                "rate": round(rate, 1), "every": self.every,
+                "cycle_us": round(self._cycle_time * 1e6, 1), **self.client.stats(),
+                "servos": [h.to_wire() for h in self.health]}
+
+    def _note_period(self, t: float) -> None:
+        if self._last_t is not None and t > self._last_t:
+            step = t - self._last_t
+            self._period = step if self._period == 0 else 0.95 * self._period + 0.05 * step
+        self._last_t = t
+
+    def _note_cycle(self, duration: float) -> None:
+        """Read the bus every ``every`` ticks when a cycle takes more than its share of one."""
+        smooth = self._cycle_time
+        self._cycle_time = duration if smooth == 0 else 0.9 * smooth + 0.1 * duration
+        if self._period <= 0 or self._cycle < 20:
+            return
+        every = max(1, math.ceil(self._cycle_time / (BUS_SHARE * self._period)))
+        if every < self.every and self._cycle_time * 1.25 > BUS_SHARE * self._period * every:
+            return  # hysteresis: slow down at once, speed up only with margin
+        if every != self.every:
+            self.every = every
+            log.warning("a bus cycle takes %.2f ms, %.0f %% of a tick: the bus runs every %d "
+                        "ticks (%.0f Hz)", self._cycle_time * 1e3,
+                        100 * self._cycle_time / self._period, every,
+                        1 / (self._period * every))
 
     # -- start-up and recovery -------------------------------------------------
 
