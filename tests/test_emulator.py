@@ -184,6 +184,32 @@ def test_broadcast_write_is_obeyed_silently(bus: VirtualBus, port: serial.Serial
     assert [bus.read_register(i, "acceleration") for i in (1, 2, 3)] == [7, 7, 7]
 
 
+def test_broadcast_ping_is_answered_by_all(bus: VirtualBus, port: serial.Serial) -> None:
+    bus.remove(2)
+    assert ask(port, feetech.ping(feetech.BROADCAST_ID), 2) == [(1, 0, b""), (3, 0, b"")]
+
+
+def test_response_level_zero_silences_writes(port: serial.Serial) -> None:
+    write_value(port, 1, "lock", 0)
+    port.write(feetech.write(1, 8, b"\x00"))  # response status level 0: PING and READ only
+    assert silent(port)  # executed first, so even this write goes unanswered
+    port.write(feetech.write(1, REGISTERS["acceleration"].address, b"\x03"))
+    assert silent(port)
+    assert read_value(port, 1, "acceleration") == 3
+
+
+def test_scs_servos_are_big_endian_with_1024_ticks() -> None:
+    with VirtualBus([1], protocol=feetech.SCS, model=5, initial_ticks={1: 700}) as bus, \
+            serial.Serial(bus.port, 1_000_000, timeout=0.02) as port:
+        first = REGISTERS["model_number"]
+        [(_, _, data)] = ask(port, feetech.read(1, first.address, 2))
+        assert data == b"\x00\x05"
+        register = REGISTERS["present_position"]
+        [(_, _, data)] = ask(port, feetech.read(1, register.address, 2))
+        assert feetech.decode_value(register, data, feetech.SCS) == 700
+        assert bus.read_register(1, "max_position_limit") == 1023
+
+
 def test_reg_write_waits_for_action(bus: VirtualBus, port: serial.Serial) -> None:
     address = REGISTERS["acceleration"].address
     assert ask(port, feetech.packet(2, feetech.Instruction.REG_WRITE, bytes((address, 9)))) == [

@@ -23,6 +23,10 @@ Deliberate choices, where real hardware varies:
   needs distinct return delays for that; ``armd scan`` relies on unicast).
 * SYNC_READ replies follow the order of the ids in the request; an absent
   servo leaves a gap.
+* A servo whose response status level (address 8) is 0 answers only PING and
+  READ, judged after the request runs (so the WRITE that sets it is silent).
+* The return delay register (address 7) is kept but not timed; use
+  :meth:`VirtualBus.reply_delay` for slow replies.
 * A request whose bytes stop arriving for :data:`STALE_S` is dropped, as a
   servo's receive timeout would (much shorter on hardware).
 
@@ -153,7 +157,7 @@ class _Servo:
         self.set("max_position_limit", self.turn - 1)
         self.set("lock", LOCK_AT_POWER_ON)
         self.set("goal_position", self.position)
-        self.refresh(0.0)
+        self.refresh()
 
     # -- registers ----------------------------------------------------------
 
@@ -221,6 +225,7 @@ class _Servo:
         the position limits): it never speeds up beyond the top speed, and it
         brakes in time to stop on the goal.
         """
+        before = self.raw, self.speed
         if self.get("torque_enable") and not self.blocked and self.get("torque_limit") > 0:
             offset, goal = self.get("homing_offset"), self._goal()
             top, acceleration = self._limits()
@@ -234,13 +239,14 @@ class _Servo:
             self.raw = (position + offset) % self.turn
         else:
             self.speed = 0.0
-        self.refresh(dt)
+        if (self.raw, self.speed) != before:  # at rest the registers already hold the truth
+            self.refresh()
 
     def push(self, ticks: float) -> None:
         """Move the shaft by hand by ``ticks`` (torque on: the servo comes back)."""
         self.raw = (self.raw + ticks) % self.turn
 
-    def refresh(self, dt: float) -> None:
+    def refresh(self) -> None:
         """Write present position, speed, load, moving, temperature and status registers."""
         torque = bool(self.get("torque_enable"))
         error = self._goal() - self._frame() if torque else 0.0
@@ -411,7 +417,7 @@ class VirtualBus:
             self._advance()
             servo = self._servo(servo_id)
             servo.set(name, value)
-            servo.refresh(0.0)
+            servo.refresh()
 
     def push(self, servo_id: int, ticks: int) -> None:
         """Turn a servo's shaft by hand by ``ticks`` [ticks].
@@ -424,7 +430,7 @@ class VirtualBus:
             self._advance()
             servo = self._servo(servo_id)
             servo.push(ticks)
-            servo.refresh(0.0)
+            servo.refresh()
 
     def block(self, servo_id: int, blocked: bool = True) -> None:
         """Jam a servo's shaft (an obstacle): it stops moving and its load rises."""
@@ -433,6 +439,7 @@ class VirtualBus:
             servo = self._servo(servo_id)
             servo.blocked = blocked
             servo.speed = 0.0
+            servo.refresh()
 
     # -- faults ---------------------------------------------------------------
 
@@ -469,7 +476,7 @@ class VirtualBus:
         with self._lock:
             servo = self._servo(servo_id)
             servo.error = int(bits) & 0xFF
-            servo.refresh(0.0)
+            servo.refresh()
 
     def reply_delay(self, seconds: float) -> None:
         """Hold every reply back by ``seconds`` [s] (0: answer at once)."""
@@ -508,7 +515,7 @@ class VirtualBus:
                 servo.present = True
                 servo.blocked = False
                 servo.error = 0
-                servo.refresh(0.0)
+                servo.refresh()
 
     # -- internals: the pty -----------------------------------------------------
 
@@ -653,7 +660,7 @@ class VirtualBus:
                 else:
                     servo.pending = (params[0], bytes(params[1:]))
                     servo.memory[ASYNC_FLAG] = 1
-                servo.refresh(0.0)
+                servo.refresh()
             return _acknowledge(targets, unicast)
         if instruction == Instruction.ACTION:
             for servo in targets:
@@ -661,7 +668,7 @@ class VirtualBus:
                     servo.write(*servo.pending)
                     servo.pending = None
                     servo.memory[ASYNC_FLAG] = 0
-                    servo.refresh(0.0)
+                    servo.refresh()
             return _acknowledge(targets, unicast)
         if instruction == Instruction.SYNC_WRITE and not unicast:
             self._sync_write(params)
@@ -677,7 +684,7 @@ class VirtualBus:
         for servo_id, data in items.items():
             for servo in self._addressed(servo_id):
                 servo.write(address, data)
-                servo.refresh(0.0)
+                servo.refresh()
 
     def _sync_read(self, address: int, length: int,
                    ids: bytes) -> list[tuple[_Servo, bytes]]:
