@@ -12,7 +12,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -85,8 +85,7 @@ def write_value(port: serial.Serial, servo_id: int, name: str, value: int) -> Re
     return reply
 
 
-def wait_for(condition: object, timeout: float = 5.0) -> None:
-    assert callable(condition)
+def wait_for(condition: Callable[[], bool], timeout: float = 5.0) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         assert time.monotonic() < deadline, "condition not met in time"
