@@ -45,7 +45,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_scan_finds_servos_at_the_first_rate(bus: VirtualBus) -> None:
     bus.set_error(6, ServoError.OVERHEAT)
-    result = asyncio.run(scan.scan_port(bus.port, timeout=0.05))
+    result = asyncio.run(scan.scan_port(bus.port))
     assert result.error == ""
     assert result.baud == 1_000_000 and result.tried == (1_000_000,)
     assert result.pty
@@ -77,8 +77,7 @@ def test_printed_table_and_comparison(bus: VirtualBus) -> None:
 
 def test_extra_ids_are_named(bus: VirtualBus) -> None:
     bus.restore(REMOVED)
-    results = asyncio.run(scan.scan(
-        [bus.port], ids=range(8), timeout=0.05))
+    results = asyncio.run(scan.scan([bus.port], ids=range(8)))
     assert scan.compare(results, (1, 2, 3)) == ([], [4, 5, 6])
 
 

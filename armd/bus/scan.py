@@ -33,6 +33,10 @@ DEFAULT_BAUDS = (1_000_000, 500_000, 115_200, 57_600)
 DEFAULT_IDS = tuple(range(21))
 #: Time a ping may take to be answered (return delay, adapter latency) [s].
 DEFAULT_TIMEOUT = 0.02
+#: Once a servo answered, silent ids are pinged again with this many times the timeout.
+SLOW_REPLY = 5
+#: ... but never more than this [s] (unless the timeout itself is longer).
+SLOW_REPLY_CAP = 0.1
 
 Print = Callable[[str], None]
 NO_ERROR = ServoError(0)
@@ -216,18 +220,29 @@ async def scan_port(port: str, bauds: Sequence[int] = DEFAULT_BAUDS,
 
 
 async def _ping_all(bus: BusClient, ids: Sequence[int]) -> dict[int, ServoError]:
-    """Ping each id; once one answered, ping the silent ones again (a late reply)."""
+    """Ping each id; once one answered, ping the silent ones again, waiting longer.
+
+    The second pass (:data:`SLOW_REPLY` times the deadline, at most
+    :data:`SLOW_REPLY_CAP`) finds a servo whose reply was late (a slow
+    adapter, a busy host) without slowing the common case, where nothing
+    answers at a wrong baud rate.
+    """
     found: dict[int, ServoError] = {}
-    for attempt in range(2):
-        for servo_id in ids:
-            if servo_id in found:
-                continue
-            try:
-                found[servo_id] = (await bus.ping(servo_id)).error
-            except TimeoutError:
-                continue
-        if not found or attempt:
-            break
+    latency = bus.latency
+    try:
+        for attempt in range(2):
+            for servo_id in ids:
+                if servo_id in found:
+                    continue
+                try:
+                    found[servo_id] = (await bus.ping(servo_id)).error
+                except TimeoutError:
+                    continue
+            if not found or attempt:
+                break
+            bus.latency = max(latency, min(latency * SLOW_REPLY, SLOW_REPLY_CAP))
+    finally:
+        bus.latency = latency
     return found
 
 

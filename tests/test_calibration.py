@@ -1,0 +1,431 @@
+"""``armd calibrate`` against the STS emulator on a real pty; LeRobot import; calibration files."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from armd.bus import calibrate, calibration
+from armd.bus.calibration import Calibration, JointCalibration
+from armd.bus.emulator import VirtualBus
+from armd.errors import ConfigError
+from armd.robot import Robot, load_robot
+from tests.conftest import REPO
+
+IDS = (1, 2, 3, 4, 5, 6)
+#: The zero pose of the test arm [ticks], by id.
+ZERO = {1: 2000, 2: 2100, 3: 1900, 4: 2048, 5: 2048, 6: 1500}
+#: The range each joint is moved through [ticks], by id.  wrist_flex (4) is narrower than
+#: the model's limits (+-1.658 rad = +-1081 ticks): the only joint that must be warned about.
+RANGES = {1: (700, 3300), 2: (900, 3300), 3: (790, 3010), 4: (900, 3100), 5: (200, 3950),
+          6: (1380, 2900)}
+
+Step = Callable[[str], Awaitable[str]]
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return load_robot("so101")
+
+
+@pytest.fixture
+def bus() -> Iterator[VirtualBus]:
+    with VirtualBus(IDS) as virtual:
+        yield virtual
+
+
+def move_to(bus: VirtualBus, servo_id: int, ticks: int) -> None:
+    """Turn a servo by hand to ``ticks`` (the emulator's push is relative)."""
+    bus.push(servo_id, ticks - bus.position(servo_id))
+
+
+async def seen_by_client(bus: VirtualBus, requests: int = 2, timeout: float = 10.0) -> None:
+    """Wait until the emulator has received ``requests`` more packets.
+
+    The sampler sends one SYNC_READ at a time, so once two more have arrived, the answer
+    to the first (which saw the state at the time of the call) has been recorded.
+    """
+    target = bus.requests + requests
+    deadline = time.monotonic() + timeout
+    while bus.requests < target:
+        assert time.monotonic() < deadline, "the sampler stopped reading"
+        await asyncio.sleep(0.005)
+
+
+class Script:
+    """A scripted user: each prompt runs the next step and returns what it types."""
+
+    def __init__(self, steps: list[Step]) -> None:
+        self.steps = steps
+        self.prompts: list[str] = []
+
+    async def __call__(self, prompt: str) -> str:
+        self.prompts.append(prompt)
+        assert self.steps, f"unexpected prompt {prompt!r}"
+        return await self.steps.pop(0)(prompt)
+
+
+def zero_pose(bus: VirtualBus, zero: dict[int, int] = ZERO) -> Step:
+    async def step(prompt: str) -> str:
+        assert "Enter" in prompt
+        for servo_id, ticks in zero.items():
+            move_to(bus, servo_id, ticks)
+        return ""
+    return step
+
+
+def sweep(bus: VirtualBus, servo_id: int, *positions: int, also: dict[int, int] | None = None,
+          answer: str = "") -> Step:
+    """Move one joint through ``positions`` [ticks] (default: its range, via its zero)."""
+    low, high = RANGES[servo_id]
+    path = positions or (low, ZERO[servo_id], high, ZERO[servo_id])
+
+    async def step(prompt: str) -> str:
+        assert "whole range" in prompt
+        for other, ticks in (also or {}).items():
+            move_to(bus, other, ticks)
+        for ticks in path:
+            move_to(bus, servo_id, ticks)
+            await seen_by_client(bus)
+        return answer
+    return step
+
+
+def typed(answer: str) -> Step:
+    async def step(prompt: str) -> str:
+        return answer
+    return step
+
+
+def full_script(bus: VirtualBus) -> list[Step]:
+    return [zero_pose(bus), *(sweep(bus, i) for i in IDS)]
+
+
+def run_main(args: list[str], script: Script) -> tuple[int, str]:
+    lines: list[str] = []
+    code = calibrate.main(args, ask=script, out=lines.append)
+    return code, "\n".join(lines)
+
+
+# -- (a) the interactive flow ------------------------------------------------------
+
+
+def test_interactive_calibration(bus: VirtualBus, robot: Robot, tmp_path: Path) -> None:
+    out = tmp_path / "arm7.json"
+    script = Script(full_script(bus))
+    code, text = run_main(["--port", bus.port, "--name", "arm7", "--out", str(out)], script)
+    assert code == 0, text
+    assert not script.steps
+    assert [p.split(" through")[0] for p in script.prompts[1:]] == [
+        f"Move {name}" for name in robot.joint_names]
+    loaded = calibration.load(out)
+    assert (loaded.arm, loaded.robot, loaded.ticks_per_turn) == ("arm7", "so101", 4096)
+    for name, servo_id in zip(robot.joint_names, IDS, strict=True):
+        joint = loaded.joints[name]
+        assert joint.servo_id == servo_id
+        assert joint.offset == ZERO[servo_id]
+        assert joint.range == RANGES[servo_id]
+        assert joint.direction == 1 and joint.homing_offset == 0
+    ticks = loaded.mapping(robot.joint_names)
+    at_zero = ticks.to_radians(np.array([bus.position(i) for i in IDS], dtype=float))
+    np.testing.assert_allclose(at_zero, 0.0, atol=1e-9)
+    lifted = ticks.to_radians(np.array([ZERO[i] + 1024 for i in IDS], dtype=float))
+    np.testing.assert_allclose(lifted, np.pi / 2)
+    warned = [line for line in text.splitlines() if line.startswith("warning:")]
+    assert len(warned) == 1 and "wrist_flex" in warned[0]
+    assert "offset [ticks]" in text and "wrist_roll" in text
+    assert "torque is still OFF" in text
+    assert all(bus.read_register(i, "torque_enable") == 0 for i in IDS)
+
+
+def test_torque_is_turned_off_and_a_bad_range_is_measured_again(
+        bus: VirtualBus, robot: Robot, tmp_path: Path) -> None:
+    for servo_id in IDS:
+        bus.write_register(servo_id, "torque_enable", 1)
+    out = tmp_path / "cal.json"
+    steps = full_script(bus)
+    # far too small a move, and the elbow knocked away from its zero pose meanwhile
+    steps.insert(1, sweep(bus, 1, ZERO[1] - 20, ZERO[1] + 20, also={3: 2800}))
+    steps.insert(4, sweep(bus, 3, 3500))  # so its range misses the zero pose
+    script = Script(steps)
+    code, text = run_main(["--port", bus.port, "--out", str(out),
+                           "--invert", "elbow_flex"], script)
+    assert code == 0, text
+    assert "shoulder_pan: moved only 3.5 deg" in text
+    assert "does not hold its zero pose (1900 ticks)" in text
+    assert "again" in script.prompts[2] and "again" in script.prompts[5]
+    loaded = calibration.load(out)
+    assert loaded.joints["shoulder_pan"].range == RANGES[1]
+    assert loaded.joints["elbow_flex"].direction == -1
+    ticks = loaded.mapping(["elbow_flex"])
+    assert float(ticks.to_radians(np.array([ZERO[3] + 100.0]))[0]) < 0
+
+
+def test_keep_accepts_a_range_that_failed_its_check(bus: VirtualBus, tmp_path: Path) -> None:
+    steps = full_script(bus)
+    steps[1:2] = [sweep(bus, 1, ZERO[1] - 20, ZERO[1] + 20), typed("keep")]
+    code, text = run_main(["--port", bus.port, "--out", str(tmp_path / "c.json")],
+                          Script(steps))
+    assert code == 0, text
+    assert calibration.load(tmp_path / "c.json").joints["shoulder_pan"].range == (1980, 2020)
+
+
+def test_missing_servo_is_named(bus: VirtualBus, tmp_path: Path) -> None:
+    bus.remove(3)
+    out = tmp_path / "cal.json"
+    code, text = run_main(["--port", bus.port, "--out", str(out)], Script([]))
+    assert code == 1
+    assert "no answer from servo id 3 (elbow_flex)" in text and "armd scan" in text
+    assert not out.exists()
+
+
+def test_quit_writes_nothing(bus: VirtualBus, tmp_path: Path) -> None:
+    out = tmp_path / "cal.json"
+    code, text = run_main(["--port", bus.port, "--out", str(out)],
+                          Script([zero_pose(bus), typed("quit")]))
+    assert code == 1 and "not saved" in text
+    assert not out.exists()
+
+
+def test_invert_names_a_joint(bus: VirtualBus) -> None:
+    with pytest.raises(ConfigError, match="elbow: not a joint of so101"):
+        calibrate.main(["--port", bus.port, "--invert", "elbow"], ask=Script([]),
+                       out=lambda _: None)
+
+
+def test_port_is_required(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="--port"):
+        calibrate.main(["--out", str(tmp_path / "x.json")])
+
+
+class Terminal:
+    """A subprocess's stdout read in a thread, to wait for its prompts."""
+
+    def __init__(self, process: subprocess.Popen[str]) -> None:
+        self.process = process
+        self.text = ""
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.process.stdout is not None
+        while chunk := self.process.stdout.read(1):
+            with self._lock:
+                self.text += chunk
+
+    def wait_for(self, needle: str, count: int, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.text.count(needle) < count:
+            assert time.monotonic() < deadline, f"no {needle!r} #{count} in:\n{self.text}"
+            time.sleep(0.01)
+
+    def type(self, line: str) -> None:
+        assert self.process.stdin is not None
+        self.process.stdin.write(line + "\n")
+        self.process.stdin.flush()
+
+
+def test_cli_reads_the_terminal(bus: VirtualBus, tmp_path: Path) -> None:
+    """The real command line, answering on stdin: input never stops the sampling."""
+    out = tmp_path / "cal.json"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "armd.cli", "calibrate", "--port", bus.port, "--out", str(out)],
+        cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    terminal = Terminal(process)
+    try:
+        terminal.wait_for("press Enter: ", 1)
+        for servo_id, ticks in ZERO.items():
+            move_to(bus, servo_id, ticks)
+        terminal.type("")
+        for n, servo_id in enumerate(IDS, start=2):
+            terminal.wait_for("press Enter: ", n)
+            high = RANGES[servo_id][1]
+            for ticks in (ZERO[servo_id] + (high - ZERO[servo_id]) // 2, high):
+                before = bus.requests
+                move_to(bus, servo_id, ticks)
+                while bus.requests < before + 2:  # sampled while the prompt waits
+                    time.sleep(0.005)
+            terminal.type("")
+        assert process.wait(timeout=30) == 0, terminal.text + process.communicate()[1]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    loaded = calibration.load(out)
+    for name, servo_id in zip(load_robot("so101").joint_names, IDS, strict=True):
+        assert loaded.joints[name].offset == ZERO[servo_id]
+        assert loaded.joints[name].range == (ZERO[servo_id], RANGES[servo_id][1])
+    assert "torque is still OFF" in terminal.text
+
+
+# -- (b) LeRobot import ----------------------------------------------------------------
+
+LEROBOT_SO101 = {
+    "shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": -1470,
+                     "range_min": 758, "range_max": 3292},
+    "shoulder_lift": {"id": 2, "drive_mode": 0, "homing_offset": 157,
+                      "range_min": 612, "range_max": 3401},
+    "elbow_flex": {"id": 3, "drive_mode": 0, "homing_offset": 1105,
+                   "range_min": 882, "range_max": 3100},
+    "wrist_flex": {"id": 4, "drive_mode": 0, "homing_offset": -1093,
+                   "range_min": 850, "range_max": 3236},
+    "wrist_roll": {"id": 5, "drive_mode": 0, "homing_offset": 1614,
+                   "range_min": 142, "range_max": 3987},
+    "gripper": {"id": 6, "drive_mode": 0, "homing_offset": 1407,
+                "range_min": 2037, "range_max": 3521},
+}
+
+
+def write_json(path: Path, message: Any) -> Path:
+    path.write_text(json.dumps(message, indent=4))
+    return path
+
+
+def run_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "armd.cli", "calibrate", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=60,
+                          env={**os.environ, **(env or {})})
+
+
+def test_import_lerobot_cli(tmp_path: Path, robot: Robot) -> None:
+    source = write_json(tmp_path / "my_awesome_follower_arm.json", LEROBOT_SO101)
+    result = run_cli("--import-lerobot", str(source), "--name", "follower",
+                     env={"ARMD_CALIBRATION_DIR": str(tmp_path / "state")})
+    assert result.returncode == 0, result.stdout + result.stderr
+    out = tmp_path / "state" / "follower.json"
+    assert f"to {out}" in result.stdout and "model limits [rad]" in result.stdout
+    message = json.loads(out.read_text())
+    assert message["format"] == "armd-calibration" and message["source"] == "lerobot"
+    assert list(message["joints"]) == list(robot.joint_names)
+    loaded = calibration.load(out)
+    assert (loaded.arm, loaded.robot) == ("follower", "so101")
+    pan = loaded.joints["shoulder_pan"]
+    assert pan == JointCalibration(1, (758 + 3292) / 2, 1, (758, 3292), -1470)
+    direct = calibration.load(source)
+    assert direct.joints == loaded.joints
+    middle = np.array([(m["range_min"] + m["range_max"]) / 2 for m in LEROBOT_SO101.values()])
+    ticks = loaded.mapping(robot.joint_names)
+    np.testing.assert_allclose(ticks.to_radians(middle), 0.0, atol=1e-12)
+
+
+def test_import_replaces_a_previous_file_keeping_a_backup(tmp_path: Path) -> None:
+    source = write_json(tmp_path / "lr.json", LEROBOT_SO101)
+    out = tmp_path / "cal.json"
+    out.write_text("old")
+    lines: list[str] = []
+    assert calibrate.main(["--import-lerobot", str(source), "--out", str(out)],
+                          out=lines.append) == 0
+    assert (tmp_path / "cal.json.bak").read_text() == "old"
+    assert calibration.load(out).source == "lerobot"
+
+
+# -- (c) bad files ---------------------------------------------------------------------
+
+
+def lerobot_with(motor: str, **changes: Any) -> dict[str, Any]:
+    message = json.loads(json.dumps(LEROBOT_SO101))
+    for key, value in changes.items():
+        if value is None:
+            del message[motor][key]
+        else:
+            message[motor][key] = value
+    return message
+
+
+@pytest.mark.parametrize(("changes", "pattern"), [
+    ({"range_max": None}, r"motor 'gripper': range_max must be an integer, got None"),
+    ({"drive_mode": 2}, r"motor 'gripper' needs drive_mode 0 or 1"),
+    ({"id": "6"}, r"motor 'gripper': id must be an integer, got '6'"),
+    ({"range_min": 3600}, r"range_min < range_max"),
+])
+def test_bad_lerobot_files_name_the_field(tmp_path: Path, changes: dict[str, Any],
+                                          pattern: str) -> None:
+    path = write_json(tmp_path / "bad.json", lerobot_with("gripper", **changes))
+    with pytest.raises(ConfigError, match=pattern):
+        calibration.load(path)
+
+
+def test_bad_armd_files(tmp_path: Path) -> None:
+    good = tmp_path / "good.json"
+    calibration.save(Calibration("a", "so101", 4096, {
+        "shoulder_pan": JointCalibration(1, 2048.0, 1, (100, 4000))}), good)
+    message = json.loads(good.read_text())
+    message["joints"]["shoulder_pan"]["direction"] = 2
+    with pytest.raises(ConfigError, match="direction 1 or -1"):
+        calibration.load(write_json(tmp_path / "dir.json", message))
+    del message["joints"]["shoulder_pan"]["range"]
+    with pytest.raises(ConfigError, match="range"):
+        calibration.load(write_json(tmp_path / "range.json", message))
+    with pytest.raises(ConfigError, match="no calibration at"):
+        calibration.load(tmp_path / "absent.json")
+    (tmp_path / "garbage.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="cannot read"):
+        calibration.load(tmp_path / "garbage.json")
+
+
+def test_lerobot_names_must_match_the_robot(tmp_path: Path, robot: Robot) -> None:
+    message = json.loads(json.dumps(LEROBOT_SO101))
+    message["jaw"] = message.pop("gripper")
+    path = write_json(tmp_path / "koch.json", message)
+    with pytest.raises(ConfigError, match="unknown jaw; missing gripper"):
+        calibrate.import_lerobot(robot, path, "arm")
+    result = run_cli("--import-lerobot", str(path), "--out", str(tmp_path / "out.json"))
+    assert result.returncode == 2
+    assert "unknown jaw; missing gripper" in result.stderr
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_lerobot_ids_must_match_the_bus_map(tmp_path: Path, robot: Robot) -> None:
+    path = write_json(tmp_path / "ids.json", lerobot_with("gripper", id=7))
+    with pytest.raises(ConfigError, match="gripper has id 7, the bus map says 6"):
+        calibrate.import_lerobot(robot, path, "arm")
+
+
+# -- (d) files and the tick map ----------------------------------------------------------
+
+
+def random_calibration(rng: np.random.Generator, names: tuple[str, ...]) -> Calibration:
+    joints = {}
+    for i, name in enumerate(names):
+        low = int(rng.integers(0, 2000))
+        high = int(rng.integers(low + 1, 4096))
+        offset = float(rng.uniform(low, high))
+        homing = None if rng.random() < 0.5 else int(rng.integers(-2047, 2048))
+        joints[name] = JointCalibration(i + 1, offset, int(rng.choice([-1, 1])), (low, high),
+                                        homing)
+    return Calibration("arm", "so101", 4096, joints)
+
+
+def test_save_load_round_trip(tmp_path: Path, robot: Robot) -> None:
+    rng = np.random.default_rng(7)
+    for n in range(20):
+        original = random_calibration(rng, robot.joint_names)
+        path = tmp_path / f"{n}.json"
+        calibration.save(original, path)
+        assert calibration.load(path) == original
+
+
+def test_tick_map_is_invertible(robot: Robot) -> None:
+    rng = np.random.default_rng(1234)
+    for _ in range(200):
+        ticks = random_calibration(rng, robot.joint_names).mapping(robot.joint_names)
+        q = rng.uniform(robot.lower, robot.upper)
+        np.testing.assert_allclose(ticks.to_radians(ticks.to_ticks(q)), q, atol=1e-12)
+        raw = rng.uniform(0, 4095, size=robot.dof)
+        np.testing.assert_allclose(ticks.to_ticks(ticks.to_radians(raw)), raw, atol=1e-9)
+        low, high = ticks.range_radians()
+        assert np.all(low < high)
+        np.testing.assert_allclose(np.abs(high - low),
+                                   (ticks.high - ticks.low) * 2 * np.pi / 4096)
