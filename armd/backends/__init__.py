@@ -49,6 +49,7 @@ def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
                     initial_q: Sequence[float] | None) -> Backend:
     from pathlib import Path
 
+    from armd.backends.pwm import TICKS_PER_TURN, PwmBackend, nominal_pwm_calibration
     from armd.backends.serial import BusBackend, nominal_calibration
     from armd.bus import calibration as calibrations
 
@@ -56,10 +57,14 @@ def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
         raise ConfigError("--backend serial needs --port DEVICE (`armd scan` lists the ports)")
     if initial_q is not None:
         raise ConfigError("--initial-q is for simulated arms; a real arm starts where it is")
+    pulses = robot.bus is not None and robot.bus.protocol == "pwm"
     if calibration == "nominal":
-        return BusBackend(robot, port, nominal_calibration(robot))
-    path = calibrations.default_path(robot.name) if calibration is None else Path(calibration)
-    return BusBackend(robot, port, calibrations.load(path))
+        nominal = nominal_pwm_calibration if pulses else nominal_calibration
+        chosen = nominal(robot)
+    else:
+        path = calibrations.default_path(robot.name) if calibration is None else Path(calibration)
+        chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096)
+    return (PwmBackend if pulses else BusBackend)(robot, port, chosen)
 
 
 __all__ = ["BACKENDS", "Backend", "JointState", "make_backend"]

@@ -326,11 +326,16 @@ def _checked_map(robot: Robot, bus: Bus, calibration: Calibration) -> TickMap:
     if mapping.ids != bus.ids:
         raise ConfigError(f"the calibration of {calibration.arm!r} names servo ids "
                           f"{list(mapping.ids)}, the bus map of {robot.name} {list(bus.ids)}")
+    warn_outside_range(robot, mapping)
+    return mapping
+
+
+def warn_outside_range(robot: Robot, mapping: TickMap) -> None:
+    """Log each joint whose limits reach beyond what its servo was calibrated to reach."""
     low, high = mapping.range_radians()
     for name, lo, hi, limit_lo, limit_hi in zip(robot.joint_names, low, high, robot.lower,
                                                  robot.upper, strict=True):
         if limit_lo < lo - 1e-9 or limit_hi > hi + 1e-9:
             log.warning("joint %s: limits [%.3f, %.3f] rad reach beyond the calibrated range "
-                        "[%.3f, %.3f] rad; goals are clamped to the range", name, limit_lo,
+                        "[%.3f, %.3f] rad; commands are clamped to the range", name, limit_lo,
                         limit_hi, lo, hi)
-    return mapping

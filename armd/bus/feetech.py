@@ -289,8 +289,10 @@ def split_packet(buffer: bytes | bytearray) -> tuple[tuple[int, int, bytes] | No
         consumed).  Bytes before a header are consumed as noise.
 
     Raises:
-        PacketError: a packet with a bad checksum or an impossible length; the
-            bytes consumed are in ``exc.consumed``, so a reader can skip them.
+        PacketError: a packet with a bad checksum or an impossible length.
+            ``exc.consumed`` reaches just past its header, so a reader skips
+            it and looks for the next header inside it: a false ``FF FF`` in
+            noise never swallows the real packets after it.
     """
     start = bytes(buffer).find(HEADER)
     if start < 0:  # keep a trailing FF: it may start the next header
@@ -302,7 +304,7 @@ def split_packet(buffer: bytes | bytearray) -> tuple[tuple[int, int, bytes] | No
         return None, start
     servo_id, length = buffer[start + 2], buffer[start + 3]
     if length < 2:
-        raise PacketError(f"length byte {length} is too short (2 at least)", start + 4)
+        raise PacketError(f"length byte {length} is too short (2 at least)", start + 2)
     end = start + 4 + length
     if len(buffer) < end:
         return None, start
@@ -310,7 +312,7 @@ def split_packet(buffer: bytes | bytearray) -> tuple[tuple[int, int, bytes] | No
     expected = checksum(body)
     if buffer[end - 1] != expected:
         raise PacketError(f"bad checksum from id {servo_id}: got 0x{buffer[end - 1]:02x}, "
-                          f"expected 0x{expected:02x}", end)
+                          f"expected 0x{expected:02x}", start + 2)
     return (servo_id, body[2], body[3:]), end
 
 
