@@ -429,3 +429,13 @@ def test_tick_map_is_invertible(robot: Robot) -> None:
         assert np.all(low < high)
         np.testing.assert_allclose(np.abs(high - low),
                                    (ticks.high - ticks.low) * 2 * np.pi / 4096)
+
+
+def test_a_range_across_the_servo_wrap_is_refused(bus: VirtualBus, tmp_path: Path) -> None:
+    steps = full_script(bus)
+    steps.insert(5, sweep(bus, 5, 300, 3900, 100, 4000, 2048))  # jumps of most of a turn
+    script = Script(steps)
+    code, text = run_main(["--port", bus.port, "--out", str(tmp_path / "c.json")], script)
+    assert code == 0, text
+    assert "wrist_roll: the position jumped across the servo's 0/4095 wrap" in text
+    assert calibration.load(tmp_path / "c.json").joints["wrist_roll"].range == RANGES[5]
