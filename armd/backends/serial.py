@@ -109,6 +109,7 @@ class BusBackend(Backend):
         self._last = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
         self._last_ticks: FloatArray | None = None
         self._reopening: asyncio.Task[None] | None = None
+        self._ready = False  # opened, servos checked and holding: ticks may use the bus
 
     # -- Backend ---------------------------------------------------------------
 
@@ -117,7 +118,8 @@ class BusBackend(Backend):
         return self._last
 
     async def read(self, t: float) -> JointState:  # noqa: D102
-        if not self.client.is_open:
+        if not self._ready or not self.client.is_open:  # never beside a re-open's traffic
+            self._ready = False
             self._reopen_in_background()
             raise BackendError(f"{self.client.port} is gone; re-opening it in the background")
         self._note_period(t)
@@ -205,6 +207,7 @@ class BusBackend(Backend):
             hold = dict(zip(self.map.ids, (int(x) for x in ticks), strict=True))
             self.client.sync_write("goal_position", hold)  # first command: where it is
             self.client.sync_write("torque_enable", dict.fromkeys(self.map.ids, 1))
+            self._ready = True
         except BaseException:
             self.client.close()
             raise
@@ -230,6 +233,7 @@ class BusBackend(Backend):
 
     def _reopen_in_background(self) -> None:
         if self._reopening is None or self._reopening.done():
+            self._ready = False
             self._reopening = asyncio.get_running_loop().create_task(self._reopen())
 
     async def _reopen(self) -> None:
