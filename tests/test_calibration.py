@@ -315,9 +315,11 @@ def test_import_lerobot_cli(tmp_path: Path, robot: Robot) -> None:
     assert pan == JointCalibration(1, (758 + 3292) / 2, 1, (758, 3292), -1470)
     direct = calibration.load(source)
     assert direct.joints == loaded.joints
-    middle = np.array([(m["range_min"] + m["range_max"]) / 2 for m in LEROBOT_SO101.values()])
+    # zero: mid-range for the joints (LeRobot's degrees), the closed end for the gripper
+    zero = np.array([m["range_min"] if name == "gripper" else (m["range_min"] + m["range_max"]) / 2
+                     for name, m in LEROBOT_SO101.items()])
     ticks = loaded.mapping(robot.joint_names)
-    np.testing.assert_allclose(ticks.to_radians(middle), 0.0, atol=1e-12)
+    np.testing.assert_allclose(ticks.to_radians(zero), 0.0, atol=1e-12)
 
 
 def test_import_replaces_a_previous_file_keeping_a_backup(tmp_path: Path) -> None:

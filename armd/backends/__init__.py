@@ -63,7 +63,7 @@ def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
         chosen = nominal(robot)
     else:
         path = calibrations.default_path(robot.name) if calibration is None else Path(calibration)
-        chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096)
+        chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096, robot.name)
     return (PwmBackend if pulses else BusBackend)(robot, port, chosen)
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -159,12 +159,13 @@ def save(calibration: Calibration, path: Path) -> None:
     partial.replace(path)
 
 
-def load(path: Path, ticks_per_turn: int = 4096) -> Calibration:
+def load(path: Path, ticks_per_turn: int = 4096, robot: str = "so101") -> Calibration:
     """Read an armd calibration, or import a LeRobot one (recognised by its fields).
 
     Args:
         path: the JSON file.
         ticks_per_turn: resolution assumed for a LeRobot file [ticks/rev].
+        robot: the robot a LeRobot file is for (an armd file names its own).
 
     Raises:
         ConfigError: missing, unreadable, or wrong fields (the message names them).
@@ -180,16 +181,20 @@ def load(path: Path, ticks_per_turn: int = 4096) -> Calibration:
         raise ConfigError(f"{path}: a calibration is a JSON object")
     if message.get("format") == FORMAT:
         return _from_armd(message, path)
-    return from_lerobot(message, arm=path.stem, ticks_per_turn=ticks_per_turn, where=str(path))
+    return from_lerobot(message, arm=path.stem, robot=robot, ticks_per_turn=ticks_per_turn,
+                        where=str(path))
 
 
 def from_lerobot(motors: Mapping[str, Any], arm: str, robot: str = "so101",
-                 ticks_per_turn: int = 4096, where: str = "the LeRobot calibration"
-                 ) -> Calibration:
+                 ticks_per_turn: int = 4096, where: str = "the LeRobot calibration",
+                 zero_at_start: Collection[str] = ("gripper",)) -> Calibration:
     """A calibration from LeRobot's per-motor map.
 
-    Its zero is the middle of each motor's range (LeRobot's convention), its
-    direction -1 where ``drive_mode`` is 1.
+    A joint's zero is the middle of its motor's range (LeRobot's convention
+    for joints in degrees), its direction -1 where ``drive_mode`` is 1.  The
+    motors in ``zero_at_start`` (the gripper, which LeRobot scales 0..100 from
+    closed) have their zero at the start of the range instead, as the SO-101
+    model's gripper is closed at 0 rad.
 
     Raises:
         ConfigError: a motor entry lacks a field or has a wrong value.
@@ -202,8 +207,10 @@ def from_lerobot(motors: Mapping[str, Any], arm: str, robot: str = "so101",
         if values["drive_mode"] not in (0, 1) or not low < high:
             raise ConfigError(f"{where}: motor {name!r} needs drive_mode 0 or 1 and "
                               f"range_min < range_max, got {dict(entry)}")
-        joints[name] = JointCalibration(values["id"], (low + high) / 2,
-                                        -1 if values["drive_mode"] else 1, (low, high),
+        direction = -1 if values["drive_mode"] else 1
+        start = low if direction == 1 else high
+        offset = start if name in zero_at_start else (low + high) / 2
+        joints[name] = JointCalibration(values["id"], offset, direction, (low, high),
                                         values["homing_offset"])
     if not joints:
         raise ConfigError(f"{where}: no motors")
@@ -212,9 +219,16 @@ def from_lerobot(motors: Mapping[str, Any], arm: str, robot: str = "so101",
 
 def _from_armd(message: dict[str, Any], path: Path) -> Calibration:
     where = str(path)
+    missing = [key for key in ("arm", "robot", "ticks_per_turn", "joints") if key not in message]
+    if missing:
+        raise ConfigError(f"{where}: an armd calibration needs {', '.join(missing)}")
     try:
         joints = {}
         for name, entry in message["joints"].items():
+            absent = [key for key in ("id", "offset", "direction", "range")
+                      if not isinstance(entry, dict) or key not in entry]
+            if absent:
+                raise ConfigError(f"{where}: joint {name!r} is missing {', '.join(absent)}")
             values = _ints(entry, ("id", "direction"), f"{where}: joint {name!r}")
             low, high = (int(x) for x in entry["range"])
             if values["direction"] not in (-1, 1) or not low < high:
