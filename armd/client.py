@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -115,6 +115,80 @@ class GoalHandle:
 
     def __repr__(self) -> str:
         return f"GoalHandle(id={self.id}, type={self.type!r}, status={self.status!r})"
+
+
+class Streamer:
+    """Streams targets to the arm: joint positions, joint velocities or a tool twist.
+
+    Use it as a context manager from a control or policy loop::
+
+        with arm.stream(timeout=0.2) as stream:
+            for _ in stream.ticks(30.0):            # 30 Hz, on a fixed grid
+                stream.joints(policy(arm.state().q))
+
+    Each message carries this session's id, an increasing sequence number and
+    the watchdog timeout, so the daemon ignores reordered or repeated messages
+    and brings the arm to rest if the messages stop.  A stop or a goal ends the
+    session for good: open a new one to stream again.  Leaving the block stops
+    the arm (unless ``stop_on_exit`` is False).
+    """
+
+    def __init__(self, arm: Arm, timeout: float, speed: float, stop_on_exit: bool) -> None:
+        self.arm = arm
+        self.timeout = timeout
+        self.speed = speed
+        self.stop_on_exit = stop_on_exit
+        self.session = f"{threading.get_ident():x}-{time.time_ns():x}"
+        self.seq = 0
+        self._publisher = arm.session.declare_publisher(
+            arm.keys.stream, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP,
+            express=True)
+
+    def joints(self, q: Sequence[float] | FloatArray) -> None:
+        """Stream joint position targets [rad] (followed jerk-limited)."""
+        self._send({"type": "joint", "q": [float(x) for x in q]})
+
+    def velocities(self, dq: Sequence[float] | FloatArray) -> None:
+        """Stream joint velocities [rad/s]."""
+        self._send({"type": "velocity", "dq": [float(x) for x in dq]})
+
+    def twist(self, v: Sequence[float], w: Sequence[float] = (0.0, 0.0, 0.0),
+              frame: str = "base") -> None:
+        """Stream a tool twist: linear velocity ``v`` [m/s], angular ``w`` [rad/s]."""
+        self._send({"type": "twist", "v": [float(x) for x in v], "w": [float(x) for x in w],
+                    "frame": frame})
+
+    def ticks(self, rate: float) -> Iterator[int]:
+        """Yield at ``rate`` [Hz] on a fixed grid (a late iteration is not made up for)."""
+        period = 1.0 / rate
+        start = time.monotonic()
+        k = 0
+        while True:
+            yield k
+            k += 1
+            now = time.monotonic()
+            k = max(k, int((now - start) / period) + 1)  # skip ticks that are already past
+            time.sleep(max(0.0, start + k * period - now))
+
+    def _send(self, message: dict[str, Any]) -> None:
+        self.seq += 1
+        message.update(session=self.session, seq=self.seq, timeout=self.timeout,
+                       speed=self.speed)
+        self._publisher.put(msgpack.packb(message, use_bin_type=True))
+
+    def close(self) -> None:
+        """Undeclare the publisher (the daemon's watchdog takes over)."""
+        self._publisher.undeclare()
+
+    def __enter__(self) -> Streamer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self.stop_on_exit:
+                self.arm.stop()
+        finally:
+            self.close()
 
 
 class Arm:
@@ -374,9 +448,21 @@ class Arm:
         if not wait:
             return
         deadline = time.monotonic() + timeout
-        while self.state(timeout=max(0.0, deadline - time.monotonic())).mode in ("moving",
-                                                                                "stopping"):
+        moving = ("moving", "stopping", "streaming")
+        while self.state(timeout=max(0.0, deadline - time.monotonic())).mode in moving:
             pass
+
+    def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True
+               ) -> Streamer:
+        """A streaming session: send targets at your own rate (see :class:`Streamer`).
+
+        Args:
+            timeout: the daemon's watchdog: the arm comes to rest when no message
+                arrives for this long [s] (at most 2).
+            speed: fraction of the joint limits used to follow, in (0, 1].
+            stop_on_exit: stop the arm when the ``with`` block ends.
+        """
+        return Streamer(self, timeout, speed, stop_on_exit)
 
     def send_goal(
         self, goal: dict[str, Any], wait: bool = True, timeout: float | None = 30.0

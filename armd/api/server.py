@@ -22,7 +22,7 @@ from armd import __version__
 from armd.api import worker
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import LinearGoal, PoseGoal, parse_goal
+from armd.api.validate import LinearGoal, PoseGoal, parse_goal, parse_stream
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
@@ -52,6 +52,7 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "gripper_goal": _goal_to_wire(sample.gripper_goal),
         "faults": list(sample.faults),
         "backend": sample.backend,
+        "stream": sample.stream,
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,
@@ -126,6 +127,9 @@ class ApiServer:
         self._latest_command = 0  # arrival number of the latest goal or stop given to the loop
         self._queries_in_flight = 0  # fk/ik queries handed to the worker, not yet answered
         self.requests = 0  # requests handled (goal, info, stop)
+        self.stream_messages = 0  # stream messages received
+        self.stream_rejected = 0  # ... that were not valid
+        self._last_stream_error = -1e9  # loop time of the last stream-error event [s]
         self.rejected = 0  # requests answered with an error
         self.publish_errors = 0  # state or event samples zenoh refused
 
@@ -165,6 +169,7 @@ class ApiServer:
             session.declare_queryable(keys.fk, self._handoff(self._on_fk)),
             session.declare_queryable(keys.ik, self._handoff(self._on_ik)),
             session.declare_subscriber(keys.stop, self._handoff(self._on_stop)),
+            session.declare_subscriber(keys.stream, self._handoff(self._on_stream)),
             session.liveliness().declare_token(keys.alive),
         ]
 
@@ -341,6 +346,28 @@ class ApiServer:
             self.rejected += 1
             query.reply_err(step.reply, encoding=ENCODING)
             query.drop()
+
+    def _on_stream(self, sample: zenoh.Sample) -> None:
+        """A stream message: validated here (a few numbers), followed from the next tick.
+
+        A stream has no reply; a bad message is counted and reported in an
+        event (at most one per second), and the stream goes on.
+        """
+        assert self._control is not None and self._robot is not None
+        self.stream_messages += 1
+        try:
+            message = decode_map(sample.payload.to_bytes(), "stream message")
+            command = parse_stream(message, self._robot)
+        except RequestError as exc:
+            self.stream_rejected += 1
+            assert self._aio is not None
+            now = self._aio.time()
+            if now - self._last_stream_error >= 1.0:
+                self._last_stream_error = now
+                self.event({"kind": "stream", "status": "rejected", "error": exc.code,
+                            "message": exc.message, "rejected": self.stream_rejected})
+            return
+        self._control.stream(command)
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         self.requests += 1

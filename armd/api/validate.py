@@ -11,10 +11,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from armd.errors import RequestError
 from armd.kinematics.ik import MODES
 from armd.kinematics.service import IkQuery
 from armd.loop.commands import Goal, GripperGoal, HoldGoal, JointGoal, StopGoal
+from armd.loop.stream import DEFAULT_TIMEOUT, MAX_TIMEOUT, StreamCommand
 from armd.robot import Robot
 
 #: How long a pose or linear goal may take to plan and start, unless it says [s];
@@ -390,3 +393,76 @@ def _batch_size(items: list[Any], field: str) -> None:
     if len(items) > MAX_BATCH:
         raise RequestError("out_of_range",
                            f"{field} has {len(items)} entries; the limit is {MAX_BATCH}")
+
+
+#: Stream message kinds.
+STREAM_TYPES = ("joint", "velocity", "twist")
+#: Longest session id [characters].
+MAX_SESSION = 64
+
+
+def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
+    """Validate a stream message.
+
+    ``{"session", "seq", "timeout"?, "type": "joint", "q", "speed"?}``,
+    ``{..., "type": "velocity", "dq", "speed"?}`` or
+    ``{..., "type": "twist", "v", "w", "frame"?: "base"|"tool", "speed"?}``.
+
+    Raises:
+        RequestError: ``invalid``, ``unknown_type`` or ``out_of_range``.
+    """
+    kind = message.get("type")
+    if kind not in STREAM_TYPES:
+        raise RequestError("unknown_type", f"stream type {kind!r} is not one of "
+                           f"{', '.join(STREAM_TYPES)}")
+    fields = {"joint": {"q"}, "velocity": {"dq"}, "twist": {"v", "w", "frame"}}[kind]
+    _only_fields(message, kind, {"type", "session", "seq", "timeout", "speed", *fields},
+                 what="stream message")
+    session = message.get("session")
+    if not isinstance(session, str) or not 0 < len(session) <= MAX_SESSION:
+        raise RequestError("invalid", f"session must be a string of 1..{MAX_SESSION} "
+                           f"characters naming the stream, got {session!r}")
+    seq = message.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise RequestError("invalid", f"seq must be an integer >= 0, got {seq!r}")
+    timeout = DEFAULT_TIMEOUT
+    if "timeout" in message:
+        timeout = finite_number(message["timeout"], "timeout")
+        if not 0.0 < timeout <= MAX_TIMEOUT:
+            raise RequestError("out_of_range", f"timeout = {timeout:g} s is outside "
+                               f"(0, {MAX_TIMEOUT:g}] s")
+    values, frame = _stream_values(message, kind, robot)
+    return StreamCommand(session, seq, timeout, kind, values, frame, _speed(message))
+
+
+def _stream_values(message: dict[str, Any], kind: str, robot: Robot) -> tuple[Any, str]:
+    if kind == "joint":
+        if "q" not in message:
+            raise RequestError("invalid", f"a joint stream message needs 'q': {robot.dof} "
+                               f"positions [rad]")
+        return np.array(joint_vector(message["q"], "q", robot)), "base"
+    if kind == "velocity":
+        if "dq" not in message:
+            raise RequestError("invalid", f"a velocity stream message needs 'dq': {robot.dof} "
+                               f"velocities [rad/s]")
+        dq = _vector(message["dq"], "dq", robot.dof)
+        for i, (x, joint) in enumerate(zip(dq, robot.joints, strict=True)):
+            if abs(x) > joint.velocity:
+                raise RequestError("out_of_range", f"dq[{i}] = {x:.6g} rad/s is beyond the "
+                                   f"velocity limit of joint {joint.name}: {joint.velocity:g} "
+                                   f"rad/s")
+        return np.array(dq), "base"
+    if "v" not in message or "w" not in message:
+        raise RequestError("invalid", "a twist stream message needs 'v' [m/s] and 'w' [rad/s], "
+                           "3 numbers each")
+    frame = message.get("frame", "base")
+    if frame not in ("base", "tool"):
+        raise RequestError("invalid", f"frame {frame!r} is not one of base, tool")
+    v, w = _vector(message["v"], "v", 3), _vector(message["w"], "w", 3)
+    for name, vector, limit, unit in (("v", v, robot.cartesian.speed, "m/s"),
+                                      ("w", w, robot.cartesian.angular_speed, "rad/s")):
+        norm = math.sqrt(sum(x * x for x in vector))
+        if norm > limit:
+            raise RequestError("out_of_range", f"|{name}| = {norm:.4g} {unit} is beyond the "
+                               f"robot's Cartesian limit of {limit:g} {unit}")
+    return np.array((*v, *w)), frame

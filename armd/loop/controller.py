@@ -44,6 +44,12 @@ from armd.loop.commands import (
 )
 from armd.loop.gripper import GripperChannel
 from armd.loop.stats import LoopReport, LoopStats
+from armd.loop.stream import (
+    StreamCommand,
+    StreamSession,
+    TwistSolver,
+    VelocityTracker,
+)
 from armd.robot import FloatArray, Robot
 from armd.trajectory import (
     KinematicLimits,
@@ -102,6 +108,7 @@ class StateSample(NamedTuple):
         faults: active fault descriptions.
         loop: timing report.
         backend: the backend's own health report (a servo bus's), or None.
+        stream: the stream followed (or the last one), or None.
     """
 
     t: float
@@ -118,6 +125,7 @@ class StateSample(NamedTuple):
     faults: tuple[str, ...]
     loop: LoopReport
     backend: dict[str, Any] | None = None
+    stream: dict[str, Any] | None = None
 
 
 class LoopSink(Protocol):
@@ -149,6 +157,8 @@ _STOP_REQUEST = object()  # marker in the request queue for a stop without a goa
 
 #: Goals waiting for the next tick beyond which new ones are refused.
 MAX_PENDING_GOALS = 64
+#: Ended stream sessions remembered (their late messages are ignored).
+CLOSED_SESSIONS = 64
 
 
 def _first_goal_id() -> int:
@@ -185,14 +195,20 @@ class ControlLoop:
         self.mode = Mode.IDLE
         self.faults: tuple[str, ...] = ()
         self.internal_errors = 0
+        self.stream_ignored = 0  # stream messages of no known session that were ignored
         self._clock: PeriodicClock | None = None
         self._requests: deque[Any] = deque()
         self._pending_goals = 0
         self._next_id = _first_goal_id()
         self._goal: _GoalRecord | None = None  # the arm's
-        self._motion: Motion | PathMotion | None = None
+        self._motion: Motion | PathMotion | VelocityTracker | None = None
         self._gripper = None if robot.gripper is None else GripperChannel(robot)
         self._gripper_goal: _GoalRecord | None = None
+        self._stream: StreamSession | None = None
+        self._closed_sessions: deque[str] = deque(maxlen=CLOSED_SESSIONS)
+        self._twist = TwistSolver(kinematics, robot.max_velocity,
+                                  np.zeros(robot.dof, dtype=bool) if self._gripper is None
+                                  else np.arange(robot.dof) == self._gripper.index)
         self._rest_mode = Mode.IDLE  # where the current stop or hold ends
         self._setpoint = Setpoint.at_rest(np.zeros(robot.dof))
         self._bounds = (robot.lower, robot.upper)  # where a setpoint may go [rad]
@@ -243,6 +259,19 @@ class ControlLoop:
             waiter.cancel()
             runner.result()  # raises the start-up error
             raise BackendError("the control loop ended before it started")
+
+    def stream(self, command: StreamCommand) -> None:
+        """Follow a stream message from the next tick (only the newest of a session counts)."""
+        pending = self._requests[-1] if self._requests else None
+        if isinstance(pending, StreamCommand) and pending.session == command.session:
+            if command.seq > pending.seq:
+                self._requests[-1] = command  # latest value: the older one is never followed
+            self._count_ignored(command.session)
+            return
+        if len(self._requests) >= MAX_PENDING_GOALS:
+            self._count_ignored(command.session)
+            return
+        self._requests.append(command)
 
     def request_stop(self) -> None:
         """Stop now, jerk-limited; always obeyed, whatever the mode."""
@@ -379,6 +408,9 @@ class ControlLoop:
             if request is _STOP_REQUEST:
                 self._begin_stop(t, None, "stop requested")
                 continue
+            if isinstance(request, StreamCommand):
+                self._apply_stream(t, request)
+                continue
             later = _superseding(request, batch[i + 1:])
             if later is None:
                 self._apply_goal(t, request)
@@ -448,6 +480,7 @@ class ControlLoop:
         self._activate(t, record, PathMotion(goal.q, t, goal.dt))
 
     def _activate(self, t: float, record: _GoalRecord, motion: Motion | PathMotion) -> None:
+        self._end_stream(t, f"preempted by goal {record.id}")
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
         self._motion = motion
         record.target = motion.target
@@ -463,6 +496,7 @@ class ControlLoop:
             self._replace_goal(record, GoalStatus.CANCELED, reason)
             self._set_status(record, GoalStatus.ACTIVE)
         self._stop_gripper(t, reason)
+        self._end_stream(t, reason)
         holding = record is not None and isinstance(record.goal, HoldGoal)
         self._rest_mode = Mode.HOLDING if holding else Mode.IDLE
         if self.mode is Mode.FAULT:  # the backend already holds the arm where it is
@@ -487,30 +521,39 @@ class ControlLoop:
             self._set_status(record, GoalStatus.CANCELED, reason=reason)
 
     def _check_following(self, t: float) -> None:
-        """Abort a motion the arm does not follow (blocked, overloaded, a collision).
+        """Stop a motion the arm does not follow (blocked, overloaded, a collision).
 
         The measured pose lagging the command by more than the robot's
-        ``following_tolerance`` ends the goal with a jerk-limited stop.  The
-        gripper joint is not watched: an object it closes on stops it by design.
+        ``following_tolerance`` ends the goal or the stream with a jerk-limited
+        stop.  The gripper joint is not watched: an object it closes on stops
+        it by design.
         """
         record = self._goal
-        if self.mode is not Mode.MOVING or record is None or record.status.terminal:
+        goal_moving = (self.mode is Mode.MOVING and record is not None
+                       and not record.status.terminal)
+        if not goal_moving and self.mode is not Mode.STREAMING:
             return
+        reason = self._lagging_joint()
+        if not reason and goal_moving and record is not None and isinstance(record.goal, PathGoal):
+            line = record.goal.line
+            reason = "" if line is None else self._off_the_line(line)
+        if not reason:
+            return
+        if goal_moving and record is not None:
+            log.warning("goal %d aborted: %s", record.id, reason)
+            self._set_status(record, GoalStatus.ABORTED, reason=reason)
+        self._begin_stop(t, None, reason)
+
+    def _lagging_joint(self) -> str:
+        """Why a joint is too far from its command, or ''."""
         error = np.abs(self._measured.q - self._setpoint.q)
         if self._gripper is not None:
             error[self._gripper.index] = 0.0
         i = int(np.argmax(error))
-        reason = ""
-        if error[i] > self.robot.following_tolerance:
-            reason = (f"tracking failed: joint {self.robot.joint_names[i]} is {error[i]:.3f} "
-                      f"rad from its command (tolerance {self.robot.following_tolerance} rad)")
-        elif isinstance(record.goal, PathGoal) and record.goal.line is not None:
-            reason = self._off_the_line(record.goal.line)
-        if not reason:
-            return
-        log.warning("goal %d aborted: %s", record.id, reason)
-        self._set_status(record, GoalStatus.ABORTED, reason=reason)
-        self._begin_stop(t, None, reason)
+        if error[i] <= self.robot.following_tolerance:
+            return ""
+        return (f"tracking failed: joint {self.robot.joint_names[i]} is {error[i]:.3f} "
+                f"rad from its command (tolerance {self.robot.following_tolerance} rad)")
 
     def _off_the_line(self, line: FloatArray) -> str:
         """Why the measured tool is too far from a straight line's segment, or ''."""
@@ -527,6 +570,14 @@ class ControlLoop:
 
     def _advance_goal(self, t: float) -> None:
         motion = self._motion
+        if self.mode is Mode.STREAMING:
+            self._watch_stream(t)
+            if self.mode is Mode.STREAMING and motion is not None and motion.done(t):
+                self._motion = None  # at the streamed target: stay there, streaming
+                self._setpoint = Setpoint.at_rest(motion.target)
+                if self._gripper is not None:
+                    self._gripper.apply(self._setpoint, t)
+            return
         if motion is None:
             record = self._goal
             if record is not None and record.reached_at is not None and not record.status.terminal:
@@ -588,6 +639,93 @@ class ControlLoop:
                                  reason=f"grasped: {where}")
             else:
                 self._set_status(record, GoalStatus.ABORTED, reason=f"blocked: {where}")
+
+    # -- streaming -------------------------------------------------------------
+
+    def _apply_stream(self, t: float, command: StreamCommand) -> None:
+        """Follow one stream message, or ignore it (and count it) when it is stale."""
+        stream = self._stream
+        if command.session in self._closed_sessions or self.mode is Mode.FAULT \
+                or self._shutdown_at is not None:
+            self._count_ignored(command.session)
+            return
+        same = stream is not None and stream.active and stream.session == command.session
+        if same and command.seq <= stream.seq:  # type: ignore[union-attr]
+            stream.ignored += 1  # type: ignore[union-attr]
+            return
+        if not same:
+            self._start_stream(t, command)
+        stream = self._stream
+        assert stream is not None
+        stream.seq, stream.last_at, stream.timeout = command.seq, t, command.timeout
+        stream.type = command.type
+        stream.received += 1
+        self._follow(t, command)
+
+    def _start_stream(self, t: float, command: StreamCommand) -> None:
+        reason = f"preempted by stream {command.session!r}"
+        self._end_stream(t, f"superseded by stream {command.session!r}", close=False)
+        if self._goal is not None and not self._goal.status.terminal:
+            self._set_status(self._goal, GoalStatus.PREEMPTED, reason=reason)
+        if command.type != "twist":  # it names every joint: the gripper's too
+            self._release_gripper(reason)
+        self._stream = StreamSession(command, t)
+        self.sink.event({"kind": "stream", "t": t, "status": "started",
+                         "session": command.session, "type": command.type})
+        self._set_mode(t, Mode.STREAMING)
+
+    def _follow(self, t: float, command: StreamCommand) -> None:
+        current = self._current(t)
+        limits = self.planner.limits.scaled(command.speed)
+        if command.type == "joint":
+            try:
+                self._motion = self.planner.to_position(current, command.values, t, command.speed)
+            except PlanningError as exc:
+                self._end_stream(t, f"cannot follow the stream: {exc}")
+                self._begin_stop(t, None, f"cannot follow the stream: {exc}")
+            return
+        values, frame = command.values, command.frame
+        if command.type == "velocity":
+            def wanted(state: Setpoint) -> FloatArray:
+                return values
+        else:
+            def wanted(state: Setpoint) -> FloatArray:
+                return self._twist(values, frame, state.q)
+        tracker = self._motion
+        if isinstance(tracker, VelocityTracker):
+            tracker.wanted, tracker.limits = wanted, limits
+        else:
+            self._motion = VelocityTracker(limits, current, t, wanted)
+
+    def _watch_stream(self, t: float) -> None:
+        """The watchdog: no message within the sender's timeout brings the arm to rest."""
+        stream = self._stream
+        if stream is None or not stream.active or t - stream.last_at <= stream.timeout:
+            return
+        reason = (f"watchdog: no stream message for {t - stream.last_at:.3f} s "
+                  f"(timeout {stream.timeout:g} s)")
+        log.warning("stream %r ended: %s", stream.session, reason)
+        self._end_stream(t, reason, close=False)  # the sender may start again
+        self._begin_stop(t, None, reason)
+
+    def _end_stream(self, t: float, reason: str, close: bool = True) -> None:
+        """End the active stream; ``close``: its later messages are ignored."""
+        stream = self._stream
+        if stream is None or not stream.active:
+            return
+        stream.active, stream.reason = False, reason
+        if close:
+            self._closed_sessions.append(stream.session)
+        self.sink.event({"kind": "stream", "t": t, "status": "ended",
+                         "session": stream.session, "reason": reason})
+        if self.mode is Mode.STREAMING:
+            self._set_mode(t, Mode.IDLE)
+
+    def _count_ignored(self, session: str) -> None:
+        if self._stream is not None and self._stream.session == session:
+            self._stream.ignored += 1
+        else:
+            self.stream_ignored += 1
 
     def _come_to_rest(self, t: float) -> None:
         record = self._goal
@@ -701,6 +839,8 @@ class ControlLoop:
             q_cmd=setpoint.q, dq_cmd=setpoint.dq, ddq_cmd=setpoint.ddq,
             ee=self.kinematics.fk(self._measured.q), goal=goal, gripper_goal=gripper_goal,
             faults=self.faults, loop=self.stats.report, backend=self.backend.report(),
+            stream=None if self._stream is None else self._stream.to_wire(
+                t, self._twist.dropped),
         ))
 
 
@@ -721,6 +861,8 @@ def _superseding(record: _GoalRecord, later: list[Any]) -> Any:
     for request in later:
         if request is _STOP_REQUEST:
             return request
+        if isinstance(request, StreamCommand):
+            continue  # it may be ignored: the goal is applied, then preempted if need be
         other = request.goal
         if isinstance(goal, GripperGoal):
             takes_gripper = (isinstance(other, GripperGoal | StopGoal | HoldGoal)

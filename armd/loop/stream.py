@@ -1,0 +1,223 @@
+"""Streamed targets: what teleoperation and policies send at 10–100 Hz.
+
+Three kinds of stream message, each with a session (one per stream: a stop
+ends the session for good), a sequence number (older or repeated numbers are
+ignored and counted) and the sender's timeout (the watchdog brings the arm to
+rest when no message came for that long):
+
+- joint position targets: each new target is planned by Ruckig from the
+  commanded state, jerk-limited, so a 30 Hz stream becomes smooth motion at
+  the loop rate (servo mode);
+- joint velocities, and
+- a Cartesian twist of the tool in the base or tool frame, turned into joint
+  velocities every tick by damped least squares (damping grows near a
+  singularity; a 5-DOF arm gets the nearest twist it can do, and the rest is
+  reported as dropped).
+
+Velocities are followed by :class:`VelocityTracker`: every tick Ruckig plans
+from the commanded state to the wanted velocity under the joint limits and the
+loop takes the first tick of that plan, so the motion stays jerk-limited however
+the wanted velocity jumps.  A joint heading for a position limit is slowed in
+time to stop at it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import ruckig
+
+from armd.kinematics import Kinematics
+from armd.robot import FloatArray
+from armd.trajectory import KinematicLimits, Setpoint
+
+#: Default and largest watchdog timeout a sender may ask for [s].
+DEFAULT_TIMEOUT, MAX_TIMEOUT = 0.2, 2.0
+#: Smallest singular value below which the twist solver adds damping [m/rad, 1].
+SINGULAR_VALUE = 0.04
+#: Largest damping, reached at a singularity [-].
+MAX_DAMPING = 0.04
+
+
+@dataclass(frozen=True)
+class StreamCommand:
+    """One validated stream message.
+
+    Attributes:
+        session: the stream it belongs to.
+        seq: its sequence number (increasing within a session).
+        timeout: the sender's watchdog timeout [s].
+        type: ``joint``, ``velocity`` or ``twist``.
+        values: joint positions [rad] (joint), joint velocities [rad/s]
+            (velocity), or the twist (vx, vy, vz [m/s], wx, wy, wz [rad/s]).
+        frame: ``base`` or ``tool``: the frame of a twist.
+        speed: fraction of the joint limits used to follow, in (0, 1].
+    """
+
+    session: str
+    seq: int
+    timeout: float
+    type: str
+    values: FloatArray = field(repr=False)
+    frame: str = "base"
+    speed: float = 1.0
+
+
+class VelocityTracker:
+    """Follows a wanted joint velocity, jerk-limited, replanned every tick.
+
+    Args:
+        limits: the joint limits (positions and rates).
+        start: the commanded state to start from.
+        t: loop time of ``start`` [s].
+        wanted: gives the wanted joint velocity [rad/s] at a commanded state.
+    """
+
+    def __init__(self, limits: KinematicLimits, start: Setpoint, t: float,
+                 wanted: Callable[[Setpoint], FloatArray]) -> None:
+        self.limits = limits
+        self.wanted = wanted
+        self.target = start.q.copy()  # where it is; a stream has no end
+        self._state = start
+        self._t = t
+        self._dof = len(start.q)
+        self._ruckig = ruckig.Ruckig(self._dof)
+        self._trajectory = ruckig.Trajectory(self._dof)
+
+    @property
+    def duration(self) -> float:
+        """A stream goes on until it is stopped."""
+        return math.inf
+
+    def done(self, t: float) -> bool:
+        """Never: a stream ends by a stop, a goal or the watchdog."""
+        return False
+
+    def sample(self, t: float) -> Setpoint:
+        """The commanded state at loop time ``t`` [s] (each tick advances from the last)."""
+        step = t - self._t
+        if step <= 0:
+            return self._copy()
+        velocity = self._within_position_limits(self.wanted(self._state), self._state)
+        inp = ruckig.InputParameter(self._dof)
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.current_position = list(self._state.q)
+        inp.current_velocity = list(self._state.dq)
+        inp.current_acceleration = list(self._state.ddq)
+        inp.target_velocity = list(velocity)
+        inp.target_acceleration = [0.0] * self._dof
+        inp.max_velocity = list(self.limits.velocity)
+        inp.max_acceleration = list(self.limits.acceleration)
+        inp.max_jerk = list(self.limits.jerk)
+        self._ruckig.calculate(inp, self._trajectory)
+        q, dq, ddq = self._trajectory.at_time(min(step, float(self._trajectory.duration)))
+        if step > self._trajectory.duration:  # reached the velocity: cruise the rest
+            q = list(np.asarray(q) + np.asarray(dq) * (step - self._trajectory.duration))
+        self._state = Setpoint(np.array(q), np.array(dq), np.array(ddq))
+        self._t = t
+        self.target = self._state.q.copy()
+        return self._copy()
+
+    def _copy(self) -> Setpoint:
+        s = self._state
+        return Setpoint(s.q.copy(), s.dq.copy(), s.ddq.copy())
+
+    def _within_position_limits(self, velocity: FloatArray, state: Setpoint) -> FloatArray:
+        """Zero the wanted velocity of a joint that must start braking to stop at its limit.
+
+        The distance to stop from velocity v, acceleration a at the limits is
+        bounded by v²/2A + |v|·A/J (the braking ramp) plus the distance the
+        present acceleration adds; twice that is kept as margin.
+        """
+        lim = self.limits
+        v, a = state.dq, state.ddq
+        stopping = (v * v / (2 * lim.acceleration) + np.abs(v) * lim.acceleration / lim.jerk
+                    + a * a * np.abs(v) / (lim.acceleration * lim.jerk))
+        margin = 2.0 * stopping + 1e-4
+        out = velocity.copy()
+        out[(velocity > 0) & (state.q + margin >= lim.upper)] = 0.0
+        out[(velocity < 0) & (state.q - margin <= lim.lower)] = 0.0
+        bound: FloatArray = np.clip(out, -lim.velocity, lim.velocity)
+        return bound
+
+
+class TwistSolver:
+    """Joint velocities that give the tool a twist, by damped least squares.
+
+    Args:
+        kinematics: the robot's kinematics (the loop's own instance).
+        limits: the joint velocity limits [rad/s] the answer is scaled into.
+        idle: joints that must not move (a gripper).
+    """
+
+    def __init__(self, kinematics: Kinematics, limits: FloatArray, idle: FloatArray) -> None:
+        self.kinematics = kinematics
+        self.limits = limits
+        self.moving = ~np.asarray(idle, dtype=bool)
+        self.dropped = np.zeros(6)  # the part of the last twist the arm could not do
+
+    def __call__(self, twist: FloatArray, frame: str, q: FloatArray) -> FloatArray:
+        """Joint velocities [rad/s] for ``twist`` (v [m/s], w [rad/s]) in ``frame`` at ``q``."""
+        _, rotation, jacobian = self.kinematics.placement_and_jacobian(q, self.kinematics.tool_id)
+        wanted = twist.copy()
+        if frame == "tool":
+            wanted[:3] = rotation @ twist[:3]
+            wanted[3:] = rotation @ twist[3:]
+        jac = jacobian[:, self.moving]
+        u, sigma, vt = np.linalg.svd(jac, full_matrices=False)
+        smallest = sigma[-1] if sigma.size else 0.0
+        damping = 0.0
+        if smallest < SINGULAR_VALUE:
+            damping = MAX_DAMPING**2 * (1.0 - (smallest / SINGULAR_VALUE) ** 2)
+        gains = sigma / (sigma**2 + damping)
+        dq_moving = vt.T @ (gains * (u.T @ wanted))
+        dq = np.zeros(len(q))
+        dq[self.moving] = dq_moving
+        ratio = float(np.max(np.abs(dq) / self.limits))
+        if ratio > 1.0:
+            dq /= ratio  # same direction, within every joint's speed
+        self.dropped = wanted - jacobian @ dq if ratio <= 1.0 else wanted - jacobian @ (dq * ratio)
+        return dq
+
+
+class StreamSession:
+    """The stream being followed (or the last one), as state reports it.
+
+    Attributes:
+        session: its id.
+        type: kind of its latest message.
+        seq: sequence number of the latest message followed.
+        timeout: the sender's watchdog timeout [s].
+        last_at: loop time the latest message was followed [s].
+        received: messages followed.
+        ignored: messages ignored (out of order, repeated, after the session ended).
+        active: still being followed.
+        reason: why it ended, once it has.
+    """
+
+    __slots__ = ("active", "ignored", "last_at", "reason", "received", "seq", "session",
+                 "timeout", "type")
+
+    def __init__(self, command: StreamCommand, t: float) -> None:
+        self.session = command.session
+        self.type = command.type
+        self.seq = command.seq - 1
+        self.timeout = command.timeout
+        self.last_at = t
+        self.received = 0
+        self.ignored = 0
+        self.active = True
+        self.reason = ""
+
+    def to_wire(self, t: float, dropped: FloatArray | None) -> dict[str, object]:
+        """The ``stream`` map of state at loop time ``t`` [s]."""
+        wire: dict[str, object] = {
+            "session": self.session, "type": self.type, "active": self.active,
+            "seq": self.seq, "received": self.received, "ignored": self.ignored,
+            "age": round(t - self.last_at, 6), "timeout": self.timeout, "reason": self.reason}
+        if dropped is not None and self.type == "twist":
+            wire["dropped"] = [round(float(x), 6) for x in dropped]
+        return wire

@@ -1,0 +1,204 @@
+"""Streaming through the daemon: joint, velocity and twist streams, the watchdog, ordering."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from armd.client import Arm, ArmState
+from armd.kinematics import Kinematics
+from armd.robot import load_robot
+from tests.conftest import REPO, Daemon
+
+ROBOT = load_robot("desk6")
+KIN = Kinematics(ROBOT)
+HOME = np.array(ROBOT.home)
+
+
+class Recorder:
+    """Every state sample and event while recording."""
+
+    def __init__(self, arm: Arm) -> None:
+        self.states: list[ArmState] = []
+        self.events: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._undo = [arm.subscribe(self._state), arm.on_event(self._event)]
+
+    def _state(self, state: ArmState) -> None:
+        with self._lock:
+            self.states.append(state)
+
+    def _event(self, event: dict[str, Any]) -> None:
+        with self._lock:
+            self.events.append(event)
+
+    def stop(self) -> None:
+        for undo in self._undo:
+            undo()
+
+    def stream_events(self) -> list[tuple[str, str]]:
+        return [(e["status"], e.get("reason", "")) for e in self.events if e["kind"] == "stream"]
+
+    def wait_stream_event(self, status: str, reason: str, timeout: float = 3.0) -> None:
+        """Wait until a stream event with this status and reason has arrived."""
+        deadline = time.monotonic() + timeout
+        while (status, reason) not in self.stream_events():
+            assert time.monotonic() < deadline, f"no {status} {reason!r}: {self.stream_events()}"
+            time.sleep(0.01)
+
+
+@pytest.fixture
+def recorder(arm: Arm) -> Iterator[Recorder]:
+    rec = Recorder(arm)
+    yield rec
+    rec.stop()
+
+
+def assert_within_limits(states: list[ArmState]) -> None:
+    """Commanded velocity, acceleration and jerk within the joint limits at every tick."""
+    t = np.array([s.t for s in states])
+    dq = np.array([s.dq_cmd for s in states])
+    ddq = np.array([s.raw["ddq_cmd"] for s in states])
+    assert np.all(np.abs(dq) <= ROBOT.max_velocity * (1 + 1e-6))
+    assert np.all(np.abs(ddq) <= ROBOT.max_acceleration * (1 + 1e-6))
+    steps = np.diff(t)
+    jerk = np.abs(np.diff(ddq, axis=0)) / steps[:, None]
+    assert np.all(jerk <= ROBOT.max_jerk * (1 + 1e-3) + 1e-6)
+
+
+def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
+        arm: Arm, recorder: Recorder) -> None:
+    targets = []
+    with arm.stream(timeout=1.0) as stream:
+        for k in stream.ticks(30.0):
+            if k >= 45:
+                break
+            target = HOME + 0.4 * math.sin(2 * math.pi * k / 45) * np.array([1, -1, 1, 1, 1, 1])
+            targets.append(target)
+            stream.joints(target)
+        time.sleep(0.4)  # let it reach the last target
+        state = arm.state()
+        assert state.mode == "streaming"
+        np.testing.assert_allclose(state.q_cmd, targets[-1], atol=1e-6)
+    streamed = [s for s in recorder.states if s.mode == "streaming"]
+    assert len(streamed) > 500  # ~1.5 s at 500 Hz
+    assert_within_limits(recorder.states)
+    assert recorder.stream_events()[0][0] == "started"
+    recorder.wait_stream_event("ended", "stop requested")  # the block's exit stopped it
+    assert streamed[-1].raw["stream"]["received"] == 45
+
+
+def test_the_watchdog_brings_the_arm_to_rest_when_the_client_dies(
+        sim_daemon: Daemon, arm: Arm, recorder: Recorder) -> None:
+    script = (
+        "import sys, time\n"
+        "from armd.client import Arm\n"
+        f"arm = Arm('desk6', {sim_daemon.endpoint!r})\n"
+        "stream = arm.stream(timeout=0.2)\n"
+        "for k in stream.ticks(50.0):\n"
+        "    stream.velocities([0.6, -0.4, 0.5, 0.0, 0.0, 0.0])\n"
+        "    if k == 10: print('streaming', flush=True)\n"
+    )
+    client = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, text=True,
+                              stdout=subprocess.PIPE)
+    assert client.stdout is not None and client.stdout.readline().strip() == "streaming"
+    time.sleep(0.3)  # moving at speed
+    moving = arm.state()
+    assert moving.mode == "streaming" and abs(moving.dq_cmd[0]) > 0.5
+    client.kill()  # no goodbye: only the watchdog can stop the arm
+    client.wait()
+    killed_at = time.monotonic()
+    while arm.state().mode != "idle":
+        assert time.monotonic() - killed_at < 5.0, "the arm did not come to rest"
+    at_rest = arm.state()
+    assert np.all(at_rest.dq_cmd == 0.0)
+    ended = [r for s, r in recorder.stream_events() if s == "ended"]
+    assert ended and ended[-1].startswith("watchdog: no stream message for")
+    assert at_rest.raw["stream"]["reason"].startswith("watchdog")
+    assert_within_limits(recorder.states)  # a jerk-limited stop, not a freeze
+    arm.home(timeout=20)
+
+
+def put(arm: Arm, message: dict[str, Any]) -> None:
+    arm.session.put(arm.keys.stream, msgpack.packb(message))
+
+
+def test_stale_and_out_of_order_messages_are_ignored_and_counted(arm: Arm) -> None:
+    target = (HOME + 0.1).tolist()
+    base = {"session": "order-test", "type": "joint", "timeout": 1.0}
+    put(arm, {**base, "seq": 5, "q": target})
+    time.sleep(0.2)
+    put(arm, {**base, "seq": 3, "q": HOME.tolist()})  # older: ignored
+    put(arm, {**base, "seq": 5, "q": HOME.tolist()})  # repeated: ignored
+    time.sleep(0.3)
+    state = arm.state()
+    assert state.mode == "streaming"
+    assert state.raw["stream"]["received"] == 1 and state.raw["stream"]["ignored"] == 2
+    np.testing.assert_allclose(state.q_cmd, target, atol=1e-6)  # still the seq-5 target
+    arm.stop(wait=True)
+    put(arm, {**base, "seq": 9, "q": HOME.tolist()})  # after a stop the session is over
+    time.sleep(0.2)
+    assert arm.state().mode == "idle"
+    assert arm.state().raw["stream"]["ignored"] == 3
+    arm.home(timeout=20)
+
+
+def test_twist_jogging_moves_the_tool_in_the_commanded_direction(arm: Arm) -> None:
+    start = arm.state().ee_p
+    with arm.stream(timeout=0.2) as stream:
+        for k in stream.ticks(50.0):
+            if k >= 50:
+                break
+            stream.twist([0.0, 0.05, -0.05])  # 7 cm/s along (0, 1, -1)
+        travelled = arm.state().ee_p - start
+    direction = np.array([0.0, 1.0, -1.0]) / math.sqrt(2)
+    assert np.linalg.norm(travelled) > 0.03
+    assert travelled @ direction / np.linalg.norm(travelled) > 0.99
+    arm.home(timeout=20)
+
+
+def test_goals_and_streams_preempt_each_other_smoothly(arm: Arm, recorder: Recorder) -> None:
+    goal = arm.move_joints(HOME + np.array([0.5, 0.3, 0.3, -0.5, -0.5, 0.5]), speed=0.3, wait=False)
+    time.sleep(0.3)
+    with arm.stream(timeout=0.3, stop_on_exit=False) as stream:
+        stream.joints(HOME - 0.2)  # a stream preempts the goal
+        time.sleep(0.3)
+        assert arm.state().mode == "streaming"
+        home = arm.home(wait=False)  # and a goal preempts the stream
+        assert home.wait(timeout=20) == "succeeded"
+    goal_events = [e for e in recorder.events if e["kind"] == "goal" and e["id"] == goal.id]
+    assert goal_events[-1]["status"] == "preempted"
+    assert goal_events[-1]["reason"].startswith("preempted by stream")
+    recorder.wait_stream_event("ended", f"preempted by goal {home.id}")
+    assert_within_limits(recorder.states)
+
+
+@pytest.mark.parametrize(("message", "words"), [
+    ({"type": "joint", "seq": 1, "q": [0.0] * 6}, "session must be a string"),
+    ({"type": "spin", "session": "s", "seq": 1}, "stream type 'spin' is not one of"),
+    ({"type": "velocity", "session": "s", "seq": 1, "dq": [9.0] + [0.0] * 5},
+     "beyond the velocity limit of joint j1"),
+    ({"type": "twist", "session": "s", "seq": 1, "v": [1.0, 0, 0], "w": [0, 0, 0]},
+     "beyond the robot's Cartesian limit"),
+    ({"type": "joint", "session": "s", "seq": -1, "q": [0.0] * 6}, "seq must be an integer"),
+])
+def test_bad_stream_messages_are_rejected_with_an_event(
+        arm: Arm, recorder: Recorder, message: dict[str, Any], words: str) -> None:
+    time.sleep(1.0)  # one rejection event per second at most
+    put(arm, message)
+    deadline = time.monotonic() + 3
+    while not any(e.get("status") == "rejected" for e in recorder.events):
+        assert time.monotonic() < deadline, "no rejection event"
+        time.sleep(0.02)
+    [event] = [e for e in recorder.events if e.get("status") == "rejected"]
+    assert words in event["message"]
+    assert arm.state().mode == "idle"
