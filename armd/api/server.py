@@ -22,7 +22,7 @@ from armd import __version__
 from armd.api import worker
 from armd.api.codec import ENCODING, decode_map, encode
 from armd.api.keys import PROTOCOL, Keys
-from armd.api.validate import LinearGoal, PoseGoal, parse_goal, parse_stream
+from armd.api.validate import STREAM_TYPES, LinearGoal, PoseGoal, parse_goal, parse_stream
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
@@ -91,6 +91,7 @@ def info_to_wire(
         "frames": kinematics.frames,
         "goal_tolerance": robot.goal_tolerance,
         "goal_types": ["joint", "home", "stop", "hold", "pose", "linear", "gripper"],
+        "stream_types": list(STREAM_TYPES),
         "gripper": None if robot.gripper is None else {
             "joint": robot.gripper.joint, "open": robot.gripper.open,
             "closed": robot.gripper.closed},
