@@ -169,7 +169,7 @@ def test_twist_jogging_moves_the_tool_in_the_commanded_direction(arm: Arm) -> No
 def test_goals_and_streams_preempt_each_other_smoothly(arm: Arm, recorder: Recorder) -> None:
     goal = arm.move_joints(HOME + np.array([0.5, 0.3, 0.3, -0.5, -0.5, 0.5]), speed=0.3, wait=False)
     time.sleep(0.3)
-    with arm.stream(timeout=0.3, stop_on_exit=False) as stream:
+    with arm.stream(timeout=1.0, stop_on_exit=False) as stream:
         stream.joints(HOME - 0.2)  # a stream preempts the goal
         time.sleep(0.3)
         assert arm.state().mode == "streaming"

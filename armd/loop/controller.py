@@ -649,11 +649,13 @@ class ControlLoop:
                 or self._shutdown_at is not None:
             self._count_ignored(command.session)
             return
-        same = stream is not None and stream.active and stream.session == command.session
-        if same and command.seq <= stream.seq:  # type: ignore[union-attr]
-            stream.ignored += 1  # type: ignore[union-attr]
-            return
-        if not same:
+        if stream is not None and stream.session == command.session:
+            if command.seq <= stream.seq:  # older, even after a watchdog stop: never followed
+                stream.ignored += 1
+                return
+            if not stream.active:
+                self._start_stream(t, command)
+        else:
             self._start_stream(t, command)
         stream = self._stream
         assert stream is not None
@@ -695,7 +697,7 @@ class ControlLoop:
         if isinstance(tracker, VelocityTracker):
             tracker.wanted, tracker.limits = wanted, limits
         else:
-            self._motion = VelocityTracker(limits, current, t, wanted)
+            self._motion = VelocityTracker(limits, current, t, wanted, self.planner.limits)
 
     def _watch_stream(self, t: float) -> None:
         """The watchdog: no message within the sender's timeout brings the arm to rest."""

@@ -32,7 +32,7 @@ import ruckig
 
 from armd.kinematics import Kinematics
 from armd.robot import FloatArray
-from armd.trajectory import KinematicLimits, Setpoint
+from armd.trajectory import KinematicLimits, PlanningError, Setpoint
 
 #: Default and largest watchdog timeout a sender may ask for [s].
 DEFAULT_TIMEOUT, MAX_TIMEOUT = 0.2, 2.0
@@ -70,15 +70,18 @@ class VelocityTracker:
     """Follows a wanted joint velocity, jerk-limited, replanned every tick.
 
     Args:
-        limits: the joint limits (positions and rates).
+        limits: the joint limits to follow with (positions and rates, scaled by speed).
         start: the commanded state to start from.
         t: loop time of ``start`` [s].
         wanted: gives the wanted joint velocity [rad/s] at a commanded state.
+        full_limits: the robot's own limits, to brake a state beyond ``limits``.
     """
 
     def __init__(self, limits: KinematicLimits, start: Setpoint, t: float,
-                 wanted: Callable[[Setpoint], FloatArray]) -> None:
+                 wanted: Callable[[Setpoint], FloatArray],
+                 full_limits: KinematicLimits | None = None) -> None:
         self.limits = limits
+        self.full_limits = full_limits or limits
         self.wanted = wanted
         self.target = start.q.copy()  # where it is; a stream has no end
         self._state = start
@@ -112,7 +115,7 @@ class VelocityTracker:
         inp.max_velocity = list(self.limits.velocity)
         inp.max_acceleration = list(self.limits.acceleration)
         inp.max_jerk = list(self.limits.jerk)
-        self._ruckig.calculate(inp, self._trajectory)
+        self._plan(inp)
         q, dq, ddq = self._trajectory.at_time(min(step, float(self._trajectory.duration)))
         if step > self._trajectory.duration:  # reached the velocity: cruise the rest
             q = list(np.asarray(q) + np.asarray(dq) * (step - self._trajectory.duration))
@@ -120,6 +123,24 @@ class VelocityTracker:
         self._t = t
         self.target = self._state.q.copy()
         return self._copy()
+
+    def _plan(self, inp: ruckig.InputParameter) -> None:
+        """Plan into ``self._trajectory``; a state beyond slowed limits brakes at the full ones.
+
+        Raises:
+            PlanningError: Ruckig cannot plan even at the full limits.
+        """
+        for limits in (self.limits, self.full_limits):
+            inp.max_velocity = list(limits.velocity)
+            inp.max_acceleration = list(limits.acceleration)
+            inp.max_jerk = list(limits.jerk)
+            try:
+                result = self._ruckig.calculate(inp, self._trajectory)
+            except (ruckig.RuckigError, RuntimeError, ValueError):
+                continue
+            if result in (ruckig.Result.Working, ruckig.Result.Finished):
+                return
+        raise PlanningError("Ruckig cannot follow the streamed velocity from this state")
 
     def _copy(self) -> Setpoint:
         s = self._state

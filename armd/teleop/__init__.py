@@ -19,7 +19,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args and args[0] == "leader":
         from armd.teleop.leader import main as leader_main
 
-        return leader_main(args[1:])
+        return int(leader_main(args[1:]))
     from armd.teleop.keyboard import main as keyboard_main
 
-    return keyboard_main(args)
+    return int(keyboard_main(args))
