@@ -12,10 +12,11 @@ from collections.abc import Sequence
 
 from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
+from armd.bench.stream import StreamBenchOptions, add_stream_arguments, run_stream_bench
 
 __all__ = [
-    "IkBenchOptions", "LoopBenchOptions", "RunResult", "bench_parser", "main", "run_ik_bench",
-    "run_loop_bench",
+    "IkBenchOptions", "LoopBenchOptions", "RunResult", "StreamBenchOptions", "bench_parser",
+    "main", "run_ik_bench", "run_loop_bench", "run_stream_bench",
 ]
 
 
@@ -37,6 +38,14 @@ def bench_parser() -> argparse.ArgumentParser:
         "in pose mode with ikpy and scipy SLSQP too. Every solve is re-checked with FK. Print "
         "success rates, solve-time percentiles, the baseline/armd ratios and the goals.")
     add_ik_arguments(ik)
+    stream = sub.add_parser(
+        "stream", help="joint-stream latency and smoothness vs one joint goal per target",
+        description="Start a sim daemon (subprocess, zenoh over loopback TCP) and, at each input "
+        "rate, stream joint targets of a sine to it, then send the same targets as one joint "
+        "goal each; print the latency from send to the tick that planned the target, the "
+        "client's send time, peak jerk/acceleration/velocity over their limits, tracking error, "
+        "the goals/stream ratios and the goals.")
+    add_stream_arguments(stream)
     return parser
 
 
@@ -53,5 +62,8 @@ def main(argv: Sequence[str]) -> int:
         return 0
     if ns.bench == "ik":
         run_ik_bench(IkBenchOptions.from_namespace(ns))
+        return 0
+    if ns.bench == "stream":
+        run_stream_bench(StreamBenchOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover
