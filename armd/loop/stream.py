@@ -40,6 +40,9 @@ DEFAULT_TIMEOUT, MAX_TIMEOUT = 0.2, 2.0
 SINGULAR_VALUE = 0.04
 #: Largest damping, reached at a singularity [-].
 MAX_DAMPING = 0.04
+#: Share of the distance to a position limit a streamed velocity may plan to use [-],
+#: and the distance kept clear of it [rad].
+SAFETY, LIMIT_MARGIN = 0.9, 1e-3
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,7 @@ class VelocityTracker:
         self._dof = len(start.q)
         self._ruckig = ruckig.Ruckig(self._dof)
         self._trajectory = ruckig.Trajectory(self._dof)
+        self._brake = ruckig.Trajectory(self._dof)
 
     @property
     def duration(self) -> float:
@@ -100,29 +104,45 @@ class VelocityTracker:
         return False
 
     def sample(self, t: float) -> Setpoint:
-        """The commanded state at loop time ``t`` [s] (each tick advances from the last)."""
+        """The commanded state at loop time ``t`` [s] (each tick advances from the last).
+
+        The tick is planned toward the wanted velocity (capped near the limits);
+        a joint that could then no longer stop before its limit, braking from
+        the next tick on at the full limits, brakes from this tick instead.
+        """
         step = t - self._t
         if step <= 0:
             return self._copy()
-        velocity = self._within_position_limits(self.wanted(self._state), self._state)
+        state = self._state
+        velocity = self._capped(self.wanted(state), state)
+        after = self._advance(state, velocity, step)
+        end = self._brake_end(after) + after.dq * step
+        lim = self.limits
+        late = ((after.dq > 0) & (velocity > 0) & (end >= lim.upper - LIMIT_MARGIN)) | \
+               ((after.dq < 0) & (velocity < 0) & (end <= lim.lower + LIMIT_MARGIN))
+        if np.any(late):
+            velocity[late] = 0.0
+            after = self._advance(state, velocity, step)
+        self._state, self._t = after, t
+        self.target = after.q.copy()
+        return self._copy()
+
+    def _advance(self, state: Setpoint, velocity: FloatArray, step: float) -> Setpoint:
+        """The state ``step`` [s] along a plan from ``state`` to ``velocity`` [rad/s]."""
         inp = ruckig.InputParameter(self._dof)
         inp.control_interface = ruckig.ControlInterface.Velocity
-        inp.current_position = list(self._state.q)
-        inp.current_velocity = list(self._state.dq)
-        inp.current_acceleration = list(self._state.ddq)
+        inp.synchronization = ruckig.Synchronization.No  # each joint on its own: no stretching
+        inp.current_position = list(state.q)
+        inp.current_velocity = list(state.dq)
+        inp.current_acceleration = list(state.ddq)
         inp.target_velocity = list(velocity)
         inp.target_acceleration = [0.0] * self._dof
-        inp.max_velocity = list(self.limits.velocity)
-        inp.max_acceleration = list(self.limits.acceleration)
-        inp.max_jerk = list(self.limits.jerk)
         self._plan(inp)
-        q, dq, ddq = self._trajectory.at_time(min(step, float(self._trajectory.duration)))
-        if step > self._trajectory.duration:  # reached the velocity: cruise the rest
-            q = list(np.asarray(q) + np.asarray(dq) * (step - self._trajectory.duration))
-        self._state = Setpoint(np.array(q), np.array(dq), np.array(ddq))
-        self._t = t
-        self.target = self._state.q.copy()
-        return self._copy()
+        duration = float(self._trajectory.duration)
+        q, dq, ddq = (np.array(x) for x in self._trajectory.at_time(min(step, duration)))
+        if step > duration:  # reached the velocity: cruise the rest of the step
+            q = q + dq * (step - duration)
+        return Setpoint(q, dq, ddq)
 
     def _plan(self, inp: ruckig.InputParameter) -> None:
         """Plan into ``self._trajectory``; a state beyond slowed limits brakes at the full ones.
@@ -146,23 +166,48 @@ class VelocityTracker:
         s = self._state
         return Setpoint(s.q.copy(), s.dq.copy(), s.ddq.copy())
 
-    def _within_position_limits(self, velocity: FloatArray, state: Setpoint) -> FloatArray:
-        """Zero the wanted velocity of a joint that must start braking to stop at its limit.
+    def _capped(self, velocity: FloatArray, state: Setpoint) -> FloatArray:
+        """Cap the wanted velocity by the distance left to each position limit.
 
-        The distance to stop from velocity v, acceleration a at the limits is
-        bounded by v²/2A + |v|·A/J (the braking ramp) plus the distance the
-        present acceleration adds; twice that is kept as margin.
+        Braking from v at acceleration A and jerk J takes about v²/2A + v·A/J;
+        the largest v that stops within the distance d left (less a margin) is
+        the positive root of v² + 2(A²/J)v − 2Ad = 0.  The cap shrinks smoothly
+        as a joint nears its limit; the exact check in :meth:`sample` covers
+        what it ignores (the present acceleration).
         """
         lim = self.limits
-        v, a = state.dq, state.ddq
-        stopping = (v * v / (2 * lim.acceleration) + np.abs(v) * lim.acceleration / lim.jerk
-                    + a * a * np.abs(v) / (lim.acceleration * lim.jerk))
-        margin = 2.0 * stopping + 1e-4
-        out = velocity.copy()
-        out[(velocity > 0) & (state.q + margin >= lim.upper)] = 0.0
-        out[(velocity < 0) & (state.q - margin <= lim.lower)] = 0.0
-        bound: FloatArray = np.clip(out, -lim.velocity, lim.velocity)
+        a_max, j_max = lim.acceleration, lim.jerk
+        ramp = a_max * a_max / j_max
+
+        def allowed(distance: FloatArray) -> FloatArray:
+            d = np.maximum(SAFETY * distance - LIMIT_MARGIN, 0.0)
+            cap: FloatArray = -ramp + np.sqrt(ramp * ramp + 2.0 * a_max * d)
+            return cap
+
+        upper = np.minimum(lim.velocity, allowed(lim.upper - state.q))
+        lower = np.minimum(lim.velocity, allowed(state.q - lim.lower))
+        bound: FloatArray = np.clip(velocity, -lower, upper)
         return bound
+
+    def _brake_end(self, state: Setpoint) -> FloatArray:
+        """Where each joint would come to rest braking now at the full limits [rad]."""
+        inp = ruckig.InputParameter(self._dof)
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.synchronization = ruckig.Synchronization.No
+        inp.current_position = list(state.q)
+        inp.current_velocity = list(state.dq)
+        inp.current_acceleration = list(state.ddq)
+        inp.target_velocity = [0.0] * self._dof
+        inp.target_acceleration = [0.0] * self._dof
+        limits = self.full_limits
+        inp.max_velocity = list(limits.velocity)
+        inp.max_acceleration = list(limits.acceleration)
+        inp.max_jerk = list(limits.jerk)
+        try:
+            self._ruckig.calculate(inp, self._brake)
+        except (ruckig.RuckigError, RuntimeError, ValueError):
+            return state.q + np.sign(state.dq) * np.inf  # cannot tell: brake
+        return np.array(self._brake.at_time(float(self._brake.duration))[0])
 
 
 class TwistSolver:
