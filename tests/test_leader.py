@@ -8,6 +8,7 @@ through the ``armd-teleop`` dispatch, with the leader's nominal calibration.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import signal
 import subprocess
@@ -20,11 +21,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from armd.backends.serial import nominal_calibration
 from armd.bus.emulator import VirtualBus
 from armd.client import Arm, ArmState
-from armd.errors import ConfigError
+from armd.errors import BusError, ConfigError
 from armd.robot import load_robot
-from armd.teleop.leader import JointMap, LeaderOptions
+from armd.teleop.leader import JointMap, LeaderArm, LeaderFollower, LeaderOptions
 from tests.conftest import REPO, Daemon, start_daemon
 
 ROBOT = load_robot("so101")
@@ -257,3 +259,47 @@ def test_the_joint_map_clamps_into_the_follower_limits_and_scales_the_gripper() 
         JointMap.build(["a", "b"], info, HOME)
     with pytest.raises(ConfigError, match="speed"):
         LeaderOptions(port="/dev/null", speed=1.5)
+
+
+def test_a_servo_missing_from_a_sync_read_is_asked_once_more() -> None:
+    async def scenario(bus: VirtualBus) -> None:
+        leader = LeaderArm(ROBOT, bus.port, nominal_calibration(ROBOT))
+        await leader.open()
+        try:
+            assert await leader.read() == pytest.approx(HOME, abs=2e-3)
+            bus.drop_replies(4, count=1)  # the retry answers
+            assert await leader.read() == pytest.approx(HOME, abs=2e-3)
+            assert leader.retried == 1
+            bus.drop_replies(4, count=2)  # the retry is lost too: this read fails
+            with pytest.raises(BusError, match=r"4 \(wrist_flex\) did not answer"):
+                await leader.read()
+        finally:
+            leader.close()
+
+    with VirtualBus(IDS, initial_ticks=ticks_of(HOME)) as bus:
+        bus.write_register(2, "torque_enable", 1)  # the tool switches it off
+        asyncio.run(scenario(bus))
+        assert bus.read_register(2, "torque_enable") == 0
+
+
+def test_the_tool_runs_in_process_until_its_stop_event(arm: Arm, follower: Daemon) -> None:
+    lines: list[str] = []
+
+    async def scenario(port: str) -> None:
+        stop = asyncio.Event()
+        options = LeaderOptions(port=port, connect=(follower.endpoint,),
+                                leader_calibration="nominal")
+        tool = LeaderFollower(options, say=lines.append)
+        task = asyncio.create_task(tool.run(stop))
+        while not (tool.follower_state is not None and tool.follower_state.mode == "streaming"):
+            assert not task.done(), lines
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.6)
+        stop.set()
+        await task
+        assert tool.counters.sent > 0 and tool.counters.read_errors == 0
+
+    with VirtualBus(IDS, initial_ticks=ticks_of(HOME)) as bus:
+        asyncio.run(scenario(bus.port))
+    assert any("Hz" in line and "follower streaming" in line for line in lines), lines
+    wait_for("the follower to stop", lambda: arm.state().mode == "idle", timeout=5)

@@ -379,6 +379,11 @@ class LeaderFollower:
     def _note_state(self, state: ArmState) -> None:
         self._follower = state
 
+    @property
+    def follower_state(self) -> ArmState | None:
+        """The latest follower state received, or None."""
+        return self._follower
+
     # -- approach ---------------------------------------------------------------
 
     async def _approach(self, arm: Arm, leader: LeaderArm, joints: JointMap,
@@ -524,10 +529,18 @@ class _StatusLine:
 
     def _print(self, sent: int, elapsed: float, extra: str) -> None:
         rate = sent / elapsed if elapsed > 0 else 0.0
-        state = self.tool._follower
-        mode = "?" if state is None else state.mode
         self.tool.say(f"{rate:6.1f} Hz  leader read errors {self.tool.counters.read_errors}  "
-                      f"follower {mode}{extra}")
+                      f"follower {_mode(self.tool.follower_state)}{extra}")
+
+
+def _mode(state: ArmState | None) -> str:
+    """The follower's mode, and why its stream ended when it is not streaming."""
+    if state is None:
+        return "?"
+    stream = state.raw.get("stream") or {}
+    if state.mode != "streaming" and stream.get("reason"):
+        return f"{state.mode} (stream ended: {stream['reason']})"
+    return state.mode
 
 
 def _ids(ids: Sequence[int]) -> str:
