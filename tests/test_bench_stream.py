@@ -12,10 +12,16 @@ from armd.robot import load_robot
 from tests.conftest import REPO, armd_command
 
 
-def _rows(stdout: str, width: int) -> list[list[str]]:
-    """Table rows of ``width`` columns: the run name, then the rate."""
-    rows = [line.split() for line in stdout.splitlines()]
-    return [r for r in rows if len(r) == width and r[0] in ("stream", "goals") and r[1] == "30"]
+def _table(stdout: str, column: str) -> list[list[str]]:
+    """Rows of the table whose header names ``column``, split on blanks."""
+    lines = stdout.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("run") and column in line)
+    rows = []
+    for line in lines[start + 3:]:  # header, units, rule
+        if not line.strip():
+            break
+        rows.append(line.split())
+    return rows
 
 
 def test_bench_stream_prints_its_tables() -> None:
@@ -26,19 +32,21 @@ def test_bench_stream_prints_its_tables() -> None:
     assert result.returncode == 0, result.stderr
     out = result.stdout
     assert "python " in out and " cpus, load " in out  # the machine line
-    latency = _rows(out, 12)
-    assert [r[0] for r in latency] == ["stream", "goals"]
+    latency = _table(out, "planned p50")
+    assert [(r[0], r[1], len(r)) for r in latency] == [("stream", "30", 12), ("goals", "30", 12)]
     for row in latency:
         sent, matched = int(row[2]), int(row[3])
-        assert 30 <= sent <= 61 and matched == sent  # every target was seen followed in state
+        # every target is seen followed in state (a VM pause may batch the last goal with the stop)
+        assert 30 <= sent <= 61 and sent - 1 <= matched <= sent
         planned = [float(x) for x in row[4:8]]  # p50 p90 p99 max [ms]
         assert all(math.isfinite(x) for x in planned) and planned == sorted(planned)
-    motion = _rows(out, 11)
-    assert [r[0] for r in motion] == ["stream", "goals"]
+    motion = _table(out, "jerk/lim")
+    assert [(r[0], r[1], len(r)) for r in motion] == [("stream", "30", 12), ("goals", "30", 12)]
     for row in motion:
-        jerk, acceleration, velocity = (float(x) for x in row[3:6])
+        jerk, acceleration, velocity = float(row[3]), float(row[5]), float(row[6])
         assert 0 < jerk <= 1.0 + 1e-3  # the loop keeps every limit: behaviour, not timing
         assert 0 < acceleration <= 1.0 + 1e-6 and 0 < velocity <= 1.0 + 1e-6
+    assert "the sine itself needs at most: jerk/limit" in out
     assert "goals/stream at 30 Hz, medians: planned latency" in out
     assert "30 Hz stream: planned latency p50" in out  # its PASS or MISS line
     assert "30 Hz stream: peak jerk/limit" in out

@@ -67,12 +67,18 @@ __all__ = [
 LIMIT_MARGIN = 0.05
 #: Frequency of joint j is ``frequency * (1 + FREQUENCY_STEP * j)`` [-].
 FREQUENCY_STEP = 0.15
+#: Wait after the last send before the stop, so the last target is planned first [s].
+SETTLE = 0.05
 #: Time left for the last state samples to arrive after a run [s].
 DRAIN = 0.3
 #: Longest wait for the daemon to answer after its start [s].
 START_TIMEOUT = 30.0
 #: Largest lag of the commanded motion behind the targets searched for, and its step [s].
 MAX_LAG, LAG_STEP = 0.5, 0.002
+#: Jerk above this fraction of its limit counts as saturated [-].
+SATURATED = 0.99
+#: Seed of the send-time jitter (the same in every run) [-].
+JITTER_SEED = 7
 #: The daemon's arm name (key prefix ``armd/<name>/``).
 ARM_NAME = "bench"
 #: The goal: planned-latency median below one control period plus this [s].
@@ -195,6 +201,17 @@ class SineMotion:
         clipped: FloatArray = np.clip(q, self.lower, self.upper)
         return clipped
 
+    def needs(self, limits: Limits) -> tuple[float, float, float]:
+        """Peak |jerk|, |acceleration|, |velocity| of the sine itself, each / its limit [-].
+
+        The largest over the joints, from the derivatives ``A ω³, A ω², A ω`` (clipping
+        at the position limits, which adds kinks, is not accounted for).
+        """
+        omega = 2 * np.pi * self.frequencies
+        return (float((self.amplitude * omega**3 / limits.jerk).max()),
+                float((self.amplitude * omega**2 / limits.acceleration).max()),
+                float((self.amplitude * omega / limits.velocity).max()))
+
 
 # -- recording -------------------------------------------------------------------
 
@@ -277,22 +294,32 @@ class Sent(NamedTuple):
     rejected: int
 
 
-def _grid(rate: float, duration: float) -> Iterator[float]:
-    """Yield grid times ``k / rate`` [s] in real time for ``duration`` [s] (late ones skipped)."""
+def _grid(rate: float, duration: float, jitter: float) -> Iterator[float]:
+    """Yield grid times ``k / rate`` [s] in real time for ``duration`` [s] (late ones skipped).
+
+    Each is yielded up to ``jitter`` [s] late, by a seeded uniform draw (the same in every
+    run): with ``jitter`` one control period, sends sample every phase of the loop's tick
+    grid even when the input period is a multiple of the control period.
+    """
     period, start = 1.0 / rate, time.monotonic()
+    offsets = np.random.default_rng(JITTER_SEED).uniform(0.0, jitter, int(duration * rate) + 2)
     k = 0
     while k * period < duration:
+        now = time.monotonic() - start
+        time.sleep(max(0.0, k * period + offsets[k] - now))
         yield k * period
         now = time.monotonic() - start
         k = max(k + 1, int(now / period) + 1)
-        time.sleep(max(0.0, k * period - now))
 
 
 def _send_all(send: Callable[[FloatArray], int | None], motion: SineMotion, rate: float,
-              duration: float) -> Sent:
-    """Call ``send(q)`` on the grid; it returns the seq or goal id, or None if refused."""
+              duration: float, jitter: float) -> Sent:
+    """Call ``send(q)`` on the (jittered, see :func:`_grid`) grid.
+
+    ``send`` returns the message's seq or the goal's id, or None if the daemon refused it.
+    """
     at, cost, keys, targets, rejected = [], [], [], [], 0
-    for t in _grid(rate, duration):
+    for t in _grid(rate, duration, jitter):
         q = motion(t)
         start = time.monotonic()
         key = send(q)
@@ -323,6 +350,8 @@ class RunResult(NamedTuple):
         seen: seen latency of each matched target [s].
         send: the client's send call time of each target [s].
         jerk, acceleration, velocity: peak |value| / limit over the run [-].
+        saturated: fraction of ticks with some joint's |jerk| above
+            :data:`SATURATED` of its limit [-].
         tracking: max over joints of |q_cmd - latest target|, per tick [rad].
         lag: the delay that best aligns q_cmd with the targets sent (least squares) [s].
         ticks: state samples in the run's window.
@@ -339,6 +368,7 @@ class RunResult(NamedTuple):
     jerk: float
     acceleration: float
     velocity: float
+    saturated: float
     tracking: FloatArray
     lag: float
     ticks: int
@@ -357,10 +387,12 @@ def _run(name: str, arm: Arm, rate: float, options: StreamBenchOptions,
     log = _StateLog()
     unsubscribe = arm.subscribe(log)
     try:
+        jitter = 1.0 / options.loop_rate
         if name == "stream":
-            sent, key = _stream_run(arm, motion, rate, options.duration)
+            sent, key = _stream_run(arm, motion, rate, options.duration, jitter)
         else:
-            sent, key = _goal_run(arm, motion, rate, options.duration), _goal_key
+            sent, key = _goal_run(arm, motion, rate, options.duration, jitter), _goal_key
+        time.sleep(SETTLE)  # a stop in the same tick would cancel the last goal unplanned
         arm.stop()
         time.sleep(DRAIN)
     finally:
@@ -368,35 +400,37 @@ def _run(name: str, arm: Arm, rate: float, options: StreamBenchOptions,
     return _analyse(name, rate, sent, _states(log.snapshot(), key), limits)
 
 
-def _stream_run(arm: Arm, motion: SineMotion, rate: float,
-                duration: float) -> tuple[Sent, Callable[[ArmState], int]]:
+def _stream_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
+                jitter: float) -> tuple[Sent, Callable[[ArmState], int]]:
     timeout = min(2.0, max(0.2, 4.0 / rate))  # a 60 ms pause of the VM must not trip it
     with arm.stream(timeout=timeout, speed=1.0, stop_on_exit=False) as streamer:
         def send(q: FloatArray) -> int:
             streamer.joints(q)
             return streamer.seq
 
-        sent = _send_all(send, motion, rate, duration)
+        sent = _send_all(send, motion, rate, duration, jitter)
     return sent, _stream_key(streamer.session)
 
 
-def _goal_run(arm: Arm, motion: SineMotion, rate: float, duration: float) -> Sent:
+def _goal_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
+              jitter: float) -> Sent:
     def send(q: FloatArray) -> int | None:
         try:
             return arm.move_joints(q, speed=1.0, wait=False).id
         except RequestError:
             return None
 
-    return _send_all(send, motion, rate, duration)
+    return _send_all(send, motion, rate, duration, jitter)
 
 
 def _analyse(name: str, rate: float, sent: Sent, states: States, limits: Limits) -> RunResult:
     planned, seen = _latencies(sent, states)
     window = _window(sent, states)
-    jerk, acceleration, velocity = _peaks(states, window, limits)
+    jerk, acceleration, velocity, saturated = _peaks(states, window, limits)
     return RunResult(
         name=name, rate=rate, sent=len(sent.key), rejected=sent.rejected, planned=planned,
         seen=seen, send=sent.cost, jerk=jerk, acceleration=acceleration, velocity=velocity,
+        saturated=saturated,
         tracking=_tracking(sent, states, window), lag=_lag(sent, states, window),
         ticks=int(window.sum()),
         ignored=states.ignored if name == "stream" else -1)
@@ -422,17 +456,21 @@ def _window(sent: Sent, states: States) -> npt.NDArray[np.bool_]:
 
 
 def _peaks(states: States, window: npt.NDArray[np.bool_],
-           limits: Limits) -> tuple[float, float, float]:
-    """Peak |jerk|, |acceleration|, |velocity| over ``window``, each / its limit [-]."""
+           limits: Limits) -> tuple[float, float, float, float]:
+    """Peak |jerk|, |acceleration|, |velocity| over ``window``, each / its limit [-].
+
+    Returns:
+        The three peaks and the fraction of jerk samples above :data:`SATURATED`.
+    """
     if window.sum() < 2:
-        return math.nan, math.nan, math.nan
+        return math.nan, math.nan, math.nan, math.nan
     t, ddq = states.t[window], states.ddq_cmd[window]
     dt = np.diff(t)
     steps = dt > 0
-    jerk = np.abs(np.diff(ddq, axis=0)[steps]) / dt[steps, None]
-    return (float((jerk / limits.jerk).max()),
-            float((np.abs(ddq) / limits.acceleration).max()),
-            float((np.abs(states.dq_cmd[window]) / limits.velocity).max()))
+    jerk = (np.abs(np.diff(ddq, axis=0)[steps]) / dt[steps, None] / limits.jerk).max(axis=1)
+    return (float(jerk.max()), float((np.abs(ddq) / limits.acceleration).max()),
+            float((np.abs(states.dq_cmd[window]) / limits.velocity).max()),
+            float(np.mean(jerk > SATURATED)))
 
 
 def _tracking(sent: Sent, states: States, window: npt.NDArray[np.bool_]) -> FloatArray:
@@ -542,7 +580,8 @@ def run_stream_bench(options: StreamBenchOptions, out: TextIO | None = None) -> 
             for name in names:
                 _progress(f"  {name:<6} {rate:6g} Hz for {options.duration:g} s ...")
                 results.append(_run(name, arm, rate, options, motion, limits))
-    print(format_report(results, options.loop_rate), file=stream, flush=True)
+    print(format_report(results, options.loop_rate, motion.needs(limits)), file=stream,
+          flush=True)
     return results
 
 
@@ -559,9 +598,20 @@ def _environment(options: StreamBenchOptions) -> str:
             f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}")
 
 
-def format_report(results: Sequence[RunResult], loop_rate: float) -> str:
-    """Format the latency table, the motion table, the ratios and the goals' PASS/MISS lines."""
-    lines = ["", *_latency_table(results), "", *_motion_table(results), ""]
+def format_report(results: Sequence[RunResult], loop_rate: float,
+                  needs: tuple[float, float, float] | None = None) -> str:
+    """Format the latency table, the motion table, the ratios and the goals' PASS/MISS lines.
+
+    Args:
+        results: the runs.
+        loop_rate: the daemon's loop rate [Hz] (the latency goal depends on it).
+        needs: what the targets' own motion needs (:meth:`SineMotion.needs`), if known.
+    """
+    lines = ["", *_latency_table(results), "", *_motion_table(results)]
+    if needs is not None:
+        lines.append("\nthe sine itself needs at most: jerk/limit {:.3f}, acc/limit {:.3f}, "
+                     "vel/limit {:.3f} (fastest joint)".format(*needs))
+    lines.append("")
     lines += _comparisons(results)
     lines += ["", *_verdicts(results, loop_rate)]
     return "\n".join(lines)
@@ -582,15 +632,18 @@ def _latency_table(results: Sequence[RunResult]) -> list[str]:
 
 
 def _motion_table(results: Sequence[RunResult]) -> list[str]:
-    header = (f"{'run':<8}{'rate':>6}{'ticks':>7}{'jerk/lim':>10}{'acc/lim':>9}{'vel/lim':>9}"
+    header = (f"{'run':<8}{'rate':>6}{'ticks':>7}{'jerk/lim':>10}{'at lim':>8}{'acc/lim':>9}"
+              f"{'vel/lim':>9}"
               f"{'track p50':>11}{'p99':>7}{'lag':>6}{'ignored':>9}{'rejected':>10}")
-    units = (f"{'':<8}{'[Hz]':>6}{'':>7}{'peak':>10}{'peak':>9}{'peak':>9}{'[mrad]':>11}"
+    units = (f"{'':<8}{'[Hz]':>6}{'':>7}{'peak':>10}{'[%]':>8}{'peak':>9}{'peak':>9}"
+             f"{'[mrad]':>11}"
              f"{'':>7}{'[ms]':>6}")
     lines = [header, units, "-" * len(header)]
     for r in results:
         track = _ms(r.tracking, [50, 99])  # rad * 1e3: mrad
         ignored = "-" if r.ignored < 0 else str(r.ignored)
-        lines.append(f"{r.name:<8}{r.rate:>6g}{r.ticks:>7}{r.jerk:>10.3f}{r.acceleration:>9.3f}"
+        lines.append(f"{r.name:<8}{r.rate:>6g}{r.ticks:>7}{r.jerk:>10.3f}"
+                     f"{r.saturated * 100:>8.1f}{r.acceleration:>9.3f}"
                      f"{r.velocity:>9.3f}{track[0]:>11.1f}{track[1]:>7.1f}{r.lag * 1e3:>6.0f}"
                      f"{ignored:>9}"
                      f"{r.rejected:>10}")
