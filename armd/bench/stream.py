@@ -4,8 +4,11 @@ A real daemon (``python -m armd.cli --backend sim``, its own process, on a
 free ``tcp/127.0.0.1`` port) is driven by the real client (:class:`Arm`) over
 zenoh on loopback TCP.  At each input rate the client sends joint targets of a
 smooth motion (a sine on every joint around home, each joint at its own
-frequency) on a fixed time grid, for ``--duration`` seconds, and records every
-state sample the daemon publishes (one per tick).
+frequency) on a fixed time grid, each send delayed by a seeded random fraction
+of a control period (so every phase of the loop's tick grid is sampled, even
+when the input period is a multiple of the control period), for
+``--duration`` seconds, and records every state sample the daemon publishes
+(one per tick).
 
 Measured per run:
 
@@ -21,7 +24,8 @@ Measured per run:
 - smoothness of the commanded motion over the run: peak |jerk| from finite
   differences of ``ddq_cmd`` over consecutive ticks, peak |acceleration| and
   |velocity|, each as a ratio to the joint's limit (the loop guarantees <= 1);
-- tracking: max over joints of |q_cmd - the latest target followed|.
+- tracking: max over joints of |q_cmd - the latest target followed|, and the
+  lag: the delay that best aligns the commanded motion with the targets.
 
 The baseline, run right after each stream run on the same targets and grid,
 is the naive way without streaming: one ordinary joint goal (a ``goal`` query,
