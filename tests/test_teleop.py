@@ -325,6 +325,7 @@ def test_armd_teleop_in_a_terminal_jogs_stops_and_quits_cleanly(
     prog.send(b"3")
     prog.wait_text(r"joint 3 \(j3\) selected")
     prog.hold(b"\x1b[C", 0.6)  # right arrow
+    prog.wait_text(r"mode: streaming(.|\n)*> 3 j3 +[+-]\d+\.\d\d")
     state = wait_rest(arm)
     moved = state.q - before
     assert moved[2] > 0.05, moved
@@ -382,3 +383,16 @@ def test_sigterm_or_a_closed_terminal_stops_the_arm(
         prog.hang_up(writer)
         assert prog.process.wait(15) == 128 + signal.SIGHUP
     wait_rest(arm)
+
+
+def test_a_dead_connection_is_reported_never_raised(sim_daemon: Daemon) -> None:
+    client = sim_daemon.arm()
+    controller = Teleop(client)
+    client.close()  # every zenoh call now fails
+    jog(controller, "d", 0.2)
+    assert controller.streamer is None and controller.jog is not None and controller.jog.blocked
+    assert any(note.startswith("stream:") for note in controller.notes), controller.notes
+    controller.handle(Key("H", b"H"))
+    assert controller.notes[-1].startswith("H:"), controller.notes
+    controller.readout()
+    controller.close()

@@ -431,7 +431,8 @@ class Teleop:
             self._tick(now)
         except Exception as exc:  # a failed stream must never end the UI
             self.note(f"stream: {type(exc).__name__}: {exc}")
-            self._close_streamer()
+            self._end_session()  # no retry until the key is released
+            self._next_send = now + 1.0 / self.rate
 
     def _tick(self, now: float) -> None:
         if self.jog is not None and now >= self.jog.released_at(self.hold):
