@@ -9,9 +9,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import pytest
@@ -32,6 +32,7 @@ RANGES = {1: (700, 3300), 2: (900, 3300), 3: (790, 3010), 4: (900, 3100), 5: (20
           6: (1380, 2900)}
 
 Step = Callable[[str], Awaitable[str]]
+T = TypeVar("T")
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,19 @@ def move_to(bus: VirtualBus, servo_id: int, ticks: int) -> None:
     bus.push(servo_id, ticks - bus.position(servo_id))
 
 
-async def seen_by_client(bus: VirtualBus, requests: int = 2, timeout: float = 10.0) -> None:
+#: Longest a scripted calibration may take [s] (it takes ~2 s; a hang fails with its prompts).
+FLOW_TIMEOUT = 30.0
+#: Longest the sampler may take to read the bus twice [s] (it reads at 50 Hz).
+SAMPLED_TIMEOUT = 10.0
+
+
+def _sampled_message(bus: VirtualBus, target: int, timeout: float) -> str:
+    return (f"the sampler stopped reading: the emulator got {bus.requests} requests, "
+            f"not {target}, in {timeout} s")
+
+
+async def seen_by_client(bus: VirtualBus, requests: int = 2,
+                         timeout: float = SAMPLED_TIMEOUT) -> None:
     """Wait until the emulator has received ``requests`` more packets.
 
     The sampler sends one SYNC_READ at a time, so once two more have arrived, the answer
@@ -59,8 +72,18 @@ async def seen_by_client(bus: VirtualBus, requests: int = 2, timeout: float = 10
     target = bus.requests + requests
     deadline = time.monotonic() + timeout
     while bus.requests < target:
-        assert time.monotonic() < deadline, "the sampler stopped reading"
+        assert time.monotonic() < deadline, _sampled_message(bus, target, timeout)
         await asyncio.sleep(0.005)
+
+
+def seen_by_process(bus: VirtualBus, requests: int = 2,
+                    timeout: float = SAMPLED_TIMEOUT) -> None:
+    """:func:`seen_by_client` for a client in another process (blocks this thread)."""
+    target = bus.requests + requests
+    deadline = time.monotonic() + timeout
+    while bus.requests < target:
+        assert time.monotonic() < deadline, _sampled_message(bus, target, timeout)
+        time.sleep(0.005)
 
 
 class Script:
@@ -112,9 +135,41 @@ def full_script(bus: VirtualBus) -> list[Step]:
     return [zero_pose(bus), *(sweep(bus, i) for i in IDS)]
 
 
-def run_main(args: list[str], script: Script) -> tuple[int, str]:
+def within(timeout: float, run: Callable[[], T], hung: Callable[[], str]) -> T:
+    """``run()`` in a thread given ``timeout`` [s] to return; its result or its exception.
+
+    A hang fails the test with ``hung()`` (what it reached) instead of running into
+    pytest's timeout, which cannot stop an event loop whose tasks ignore cancellation.
+    """
+    results: list[T] = []
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            results.append(run())
+        except BaseException as exc:  # re-raised in the test's thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, name="test-calibration-flow", daemon=True)
+    thread.start()
+    thread.join(timeout)
+    assert not thread.is_alive(), f"did not finish in {timeout} s: {hung()}"
+    if errors:
+        raise errors[0]
+    return results[0]
+
+
+def run_main(args: list[str], script: Script,
+             timeout: float = FLOW_TIMEOUT) -> tuple[int, str]:
+    """``calibrate.main`` with the scripted user, given ``timeout`` [s] to end.
+
+    (After a hang, the bus fixture closes the port, which ends the stuck flow with a
+    bus error.)
+    """
     lines: list[str] = []
-    code = calibrate.main(args, ask=script, out=lines.append)
+    code = within(timeout, lambda: calibrate.main(args, ask=script, out=lines.append),
+                  lambda: (f"armd calibrate; prompts answered: {script.prompts}, steps left: "
+                           f"{len(script.steps)}; output:\n" + "\n".join(lines)))
     return code, "\n".join(lines)
 
 
@@ -147,6 +202,47 @@ def test_interactive_calibration(bus: VirtualBus, robot: Robot, tmp_path: Path) 
     assert "offset [ticks]" in text and "wrist_roll" in text
     assert "torque is still OFF" in text
     assert all(bus.read_register(i, "torque_enable") == 0 for i in IDS)
+
+
+class SlowBus:
+    """A bus client's SYNC_READ that takes a while and swallows a cancel.
+
+    As a transaction does on Python 3.11 when the cancel lands just as the reply
+    arrives (``asyncio.wait_for`` then returns the reply instead of raising).
+    """
+
+    def __init__(self) -> None:
+        self.reading = asyncio.Event()
+        self.cancelled = 0
+
+    async def sync_read(self, first: str, length: int, ids: Iterable[int]
+                        ) -> dict[int, tuple[dict[str, int], None]]:
+        self.reading.set()
+        try:
+            await asyncio.sleep(0.005)
+        except asyncio.CancelledError:
+            self.cancelled += 1
+        self.reading.clear()
+        return {i: ({first: 2048}, None) for i in ids}
+
+
+def test_sampler_stops_while_a_read_is_in_flight() -> None:
+    """Stopping never cancels a transaction, so a swallowed cancel cannot hang it."""
+    bus = SlowBus()
+    sampler = calibrate.Sampler(cast(Any, bus), IDS, 4096, period=0.001)
+
+    async def scenario() -> None:
+        async with sampler:
+            await sampler.wait(3)
+            bus.reading.clear()
+            await asyncio.wait_for(bus.reading.wait(), 5)  # the sampler is mid-read
+        with pytest.raises(TimeoutError, match=r"0 of 1 sampling rounds in 0\.05 s"):
+            await sampler.wait(1, timeout=0.05)  # stopped: nothing more is read
+
+    within(10, lambda: asyncio.run(scenario()),
+           lambda: f"Sampler.stop() with a read in flight ({sampler.count} rounds read)")
+    assert bus.cancelled == 0
+    assert sampler.measured(1) == calibrate.Measured(2048, 2048, sampler.count, False)
 
 
 def test_torque_is_turned_off_and_a_bad_range_is_measured_again(
@@ -253,10 +349,8 @@ def test_cli_reads_the_terminal(bus: VirtualBus, tmp_path: Path) -> None:
             terminal.wait_for("press Enter: ", n)
             high = RANGES[servo_id][1]
             for ticks in (ZERO[servo_id] + (high - ZERO[servo_id]) // 2, high):
-                before = bus.requests
                 move_to(bus, servo_id, ticks)
-                while bus.requests < before + 2:  # sampled while the prompt waits
-                    time.sleep(0.005)
+                seen_by_process(bus)  # sampled while the prompt waits
             terminal.type("")
         assert process.wait(timeout=30) == 0, terminal.text + process.communicate()[1]
     finally:

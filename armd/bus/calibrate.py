@@ -90,6 +90,12 @@ class Measured:
 class Sampler:
     """Reads every servo's position at ~50 Hz in a task, tracking each one's range.
 
+    The task is stopped by asking it to (:meth:`stop`), never by cancelling it:
+    a cancel landing inside a bus transaction would leave a request in flight,
+    and on Python 3.11 ``asyncio.wait_for`` (which the client's transactions
+    use) swallows a cancel that arrives just as the reply does, so the task
+    would go on sampling and :meth:`stop` would wait for it forever.
+
     Args:
         bus: an open bus client (nothing else may use it while sampling).
         ids: servos to sample.
@@ -110,10 +116,12 @@ class Sampler:
         self.last: dict[int, int] = {}
         self.wrapped: set[int] = set()
         self._sampled = asyncio.Event()
+        self._stopping = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
 
     async def __aenter__(self) -> Sampler:
         await self.sample()  # the range always holds where the joint started
+        self._stopping.clear()
         self._task = asyncio.create_task(self._run())
         return self
 
@@ -123,23 +131,36 @@ class Sampler:
     async def stop(self) -> None:
         """End the background task, then take a last sample (where the joint ended).
 
+        The task ends at once if it is between rounds, or when the round it is
+        in finishes (a transaction has a deadline, so that is bounded too).
+
         Raises:
             BusError: the port went away while sampling.
         """
         task, self._task = self._task, None
         if task is None:
             return
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        self._stopping.set()
+        await task
         await self.sample()
 
-    async def wait(self, rounds: int = 1) -> None:
-        """Wait until ``rounds`` more sampling rounds are done (for scripts and tests)."""
+    async def wait(self, rounds: int = 1, timeout: float = 5.0) -> None:
+        """Wait until ``rounds`` more sampling rounds are done (for scripts and tests).
+
+        Raises:
+            TimeoutError: they were not done within ``timeout`` [s] (the task died
+                or is not running).
+        """
         target = self.count + rounds
-        while self.count < target:
-            self._sampled.clear()
-            await self._sampled.wait()
+        try:
+            async with asyncio.timeout(timeout):
+                while self.count < target:
+                    self._sampled.clear()
+                    await self._sampled.wait()
+        except TimeoutError:
+            raise TimeoutError(f"{self.count - target + rounds} of {rounds} sampling rounds "
+                               f"in {timeout} s (sampling task running: "
+                               f"{self._task is not None and not self._task.done()})") from None
 
     async def sample(self) -> None:
         """One round: read every position once (SYNC_READ), update the ranges."""
@@ -167,12 +188,19 @@ class Sampler:
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        next_time = loop.time()
-        while True:
-            next_time += self.period
-            await asyncio.sleep(max(0.0, next_time - loop.time()))
-            next_time = max(next_time, loop.time())  # late: skip, never burst
-            await self.sample()
+        stopping = asyncio.ensure_future(self._stopping.wait())
+        try:
+            next_time = loop.time()
+            while True:
+                next_time += self.period
+                # asyncio.wait, unlike wait_for, neither cancels nor swallows a cancel
+                await asyncio.wait({stopping}, timeout=max(0.0, next_time - loop.time()))
+                if stopping.done():
+                    return
+                next_time = max(next_time, loop.time())  # late: skip, never burst
+                await self.sample()
+        finally:
+            stopping.cancel()
 
 
 # -- the interactive flow -------------------------------------------------------
