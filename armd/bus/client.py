@@ -142,8 +142,9 @@ class BusClient:
             if remaining <= 0:
                 break
             receiver.arrived.clear()
-            try:
-                await asyncio.wait_for(receiver.arrived.wait(), remaining)
+            try:  # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancel
+                async with asyncio.timeout(remaining):
+                    await receiver.arrived.wait()
             except TimeoutError:
                 statuses += self._frame(receiver)
                 break
