@@ -5,7 +5,7 @@ asks for, until they are all in or its deadline passes.  The deadline is what
 the bytes need on the wire at the bus's baud rate (10 bits per byte) plus a
 fixed allowance for the servos' return delay and the USB adapter's latency
 (``latency``; an FTDI adapter left at its default 16 ms latency timer needs
-more, which ``armd doctor`` will tell).  Received bytes are framed
+more: set it to 1 ms).  Received bytes are framed
 incrementally: noise is skipped, a corrupted packet is counted and skipped.
 """
 
