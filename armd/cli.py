@@ -22,6 +22,7 @@ SUBCOMMANDS = {
     "scan": "armd.bus.scan",
     "calibrate": "armd.bus.calibrate",
     "emulate": "armd.bus.emulator",
+    "doctor": "armd.doctor",
 }
 
 
