@@ -571,10 +571,13 @@ def _no_arm(ctx: Context, arm: str, error: Exception) -> Result:
     """Something listens, but no daemon of this arm answers: say which arms do."""
     others = [a for a in _alive_arms(ctx) if a != arm]
     if others:
+        from armd.robot import known_robots
+
+        robot = f" --robot {others[0]}" if others[0] in known_robots() else ""
         return Result("daemon", Level.FAIL, f"no armd for arm {arm!r} on {ctx.connect}; "
                       f"running there: {', '.join(others)}",
-                      f"armd doctor --arm {others[0]} --connect {ctx.connect}, or start "
-                      f"armd --name {arm}")
+                      f"armd doctor --arm {others[0]}{robot} --connect {ctx.connect}, or "
+                      f"start armd --name {arm}")
     return Result("daemon", Level.FAIL, f"{ctx.connect} accepts connections but no armd for "
                   f"arm {arm!r} answers ({error})", _start_fix(ctx, arm))
 
@@ -692,6 +695,9 @@ def _match_bus(path: Path, calibration: Calibration, robot: Robot, ctx: Context)
 
 
 def _calibrate_fix(ctx: Context, robot: Robot) -> str:
+    if robot.bus is not None and robot.bus.protocol == "pwm":
+        return ("PWM servos cannot be measured: run the daemon with --calibration nominal "
+                "(500-2500 µs for 0-180°), or write the file by hand (µs as ticks)")
     name = f" --name {ctx.arm}" if ctx.arm and ctx.arm != robot.name else ""
     port = ctx.port or "/dev/ttyACM0"
     return (f"armd calibrate --robot {robot.name}{name} --port {port}, or armd calibrate "
