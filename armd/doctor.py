@@ -335,6 +335,11 @@ def check_ports(ctx: Context) -> list[Result]:
     results = []
     for port in found:
         results.append(_port_access(port))
+        users = port_users(port.device, ctx.procfs)
+        if users:
+            results.append(Result(f"in use {port.device}", Level.WARN, f"open in {_users(users)}",
+                                  "stop it before starting armd on this port (a port has one "
+                                  "user at a time)"))
         latency = check_latency(port.device, ctx.sysfs)
         if latency is not None:
             results.append(latency)
@@ -352,6 +357,50 @@ def _port_access(port: Port) -> Result:
         return Result(name, Level.OK, f"{what}: this user can open it")
     level = Level.FAIL if port.given or port.adapter else Level.WARN
     return Result(name, level, f"{what}: this user cannot open it", _access_fix(port.device))
+
+
+def port_users(device: str, procfs: Path) -> list[tuple[int, str]]:
+    """(pid, command) of the other processes that hold ``device`` open (those we may see)."""
+    target = os.path.realpath(device)
+    users = []
+    for fd_dir in procfs.glob("[0-9]*/fd"):
+        pid = int(fd_dir.parent.name)
+        if pid == os.getpid():
+            continue
+        try:
+            held = any(os.path.realpath(fd) == target for fd in fd_dir.iterdir())
+            if held:
+                users.append((pid, (fd_dir.parent / "comm").read_text().strip()))
+        except OSError:  # not ours to look at, or gone meanwhile
+            continue
+    return users
+
+
+def _users(users: Sequence[tuple[int, str]]) -> str:
+    return ", ".join(f"{command} (pid {pid})" for pid, command in users)
+
+
+def check_port_grabbers(ctx: Context) -> list[Result]:
+    """Services that take serial ports away: brltty (CH340 adapters), ModemManager (ttyACM)."""
+    running = {_comm(p) for p in ctx.procfs.glob("[0-9]*/comm")}
+    results = []
+    if "brltty" in running:
+        results.append(Result("brltty", Level.WARN, "brltty is running: it claims CH340 "
+                              "adapters, whose port then vanishes", "sudo apt remove brltty "
+                              "(unless you use a braille display)"))
+    if "ModemManager" in running:
+        results.append(Result("ModemManager", Level.WARN, "ModemManager is running: it "
+                              "probes new ttyACM ports with AT commands", "sudo systemctl "
+                              "disable --now ModemManager (or a udev rule with "
+                              'ENV{ID_MM_DEVICE_IGNORE}="1")'))
+    return results
+
+
+def _comm(path: Path) -> str:
+    try:
+        return path.read_text().strip()
+    except OSError:
+        return ""
 
 
 def _describe_port(port: Port) -> str:
@@ -720,7 +769,15 @@ def check_scan(ctx: Context) -> list[Result]:
     targets = [p.device for p in ports(ctx)]
     if not targets:
         return [Result("scan", Level.WARN, "no port to scan", "armd doctor --scan --port DEV")]
-    return [_scan_result(_scan(p, robot), robot) for p in targets]
+    return [_scan_one(p, robot, ctx) for p in targets]
+
+
+def _scan_one(port: str, robot: Robot, ctx: Context) -> Result:
+    users = port_users(port, ctx.procfs)
+    if users:
+        return Result(f"scan {port}", Level.WARN, f"not scanned: open in {_users(users)}",
+                      "stop it first (a running armd has the bus to itself)")
+    return _scan_result(_scan(port, robot), robot)
 
 
 def _scan(port: str, robot: Robot) -> PortScan:
@@ -759,7 +816,7 @@ def _scan_result(result: PortScan, robot: Robot) -> Result:
 
 CHECKS: tuple[Check, ...] = (
     check_python, check_packages, check_clock, check_robot, check_serial_group, check_ports,
-    check_udev_link, check_rtprio, check_memlock, check_rt_runtime, check_fifo,
+    check_port_grabbers, check_udev_link, check_rtprio, check_memlock, check_rt_runtime, check_fifo,
     check_governor, check_daemon, check_calibration,
 )
 

@@ -317,3 +317,31 @@ def test_scan_of_a_silent_port_fails(pty_port: str) -> None:
 def test_pwm_robots_are_not_scanned() -> None:
     result, = doctor.check_scan(Context(robot="desk6", port="/dev/null"))
     assert result.level is Level.OK and "cannot answer" in result.finding
+
+
+def test_port_held_by_another_process_is_named(pty_port: str) -> None:
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import os, sys, time\n"
+         "fd = os.open(sys.argv[1], os.O_RDWR | os.O_NOCTTY)\nprint('open', flush=True)\n"
+         "time.sleep(60)", pty_port], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "open\n"
+        results = doctor.check_ports(Context(port=pty_port))
+        busy = by_name(results, f"in use {pty_port}")
+        assert busy.level is Level.WARN and f"(pid {holder.pid})" in busy.finding
+        scanned, = doctor.check_scan(Context(robot="so101", port=pty_port))
+        assert scanned.level is Level.WARN and "not scanned" in scanned.finding
+    finally:
+        holder.kill()
+        holder.wait()
+    assert doctor.port_users(pty_port, Path("/proc")) == []
+
+
+def test_port_grabbers(tmp_path: Path) -> None:
+    assert doctor.check_port_grabbers(Context(procfs=tmp_path)) == []
+    write(tmp_path / "123/comm", "brltty\n")
+    write(tmp_path / "456/comm", "ModemManager\n")
+    results = doctor.check_port_grabbers(Context(procfs=tmp_path))
+    assert [(r.name, r.level) for r in results] == [("brltty", Level.WARN),
+                                                    ("ModemManager", Level.WARN)]
+    assert "apt remove brltty" in results[0].fix
