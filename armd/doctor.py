@@ -640,9 +640,14 @@ def _alive_arms(ctx: Context) -> list[str]:
         session = open_session(zenoh_config(listen=[], connect=[ctx.connect]), "armd doctor")
     except ArmdError:
         return []
+    deadline = time.monotonic() + ctx.timeout
+    keys: list[str] = []
     try:
-        replies = session.liveliness().get("armd/*/alive", timeout=ctx.timeout)
-        keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        while not keys and (left := deadline - time.monotonic()) > 0:
+            replies = session.liveliness().get("armd/*/alive", timeout=left)
+            keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+            if not keys:
+                time.sleep(0.1)  # the session may still be connecting
     finally:
         session.close()
     return sorted({k.split("/")[1] for k in keys if k.count("/") == 2})
