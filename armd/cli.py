@@ -1,5 +1,12 @@
 """The ``armd`` command: bare ``armd`` runs the daemon; subcommands are tools.
 
+``armd --config FILE`` reads the daemon's options from a TOML file whose keys
+are the long flags with underscores (``state_decimation = 2``,
+``listen = ["tcp/127.0.0.1:7447"]``, ``sched_fifo = 80``); flags given on the
+command line override the file (``--listen``/``--connect`` replace its lists).
+Relative paths in the file (``zenoh_config``, ``calibration``, a ``robot``
+path) are relative to the file's folder.
+
 Exit codes: 0 clean stop, 2 bad command line or configuration.
 """
 
@@ -10,11 +17,13 @@ import asyncio
 import importlib
 import logging
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from armd.backends import BACKENDS
-from armd.errors import ArmdError
+from armd.errors import ArmdError, ConfigError
 
 #: Tool subcommands -> the module whose ``main(argv) -> int`` runs them.
 SUBCOMMANDS = {
@@ -24,6 +33,10 @@ SUBCOMMANDS = {
     "emulate": "armd.bus.emulator",
     "doctor": "armd.doctor",
 }
+
+
+if TYPE_CHECKING:
+    from armd.daemon import DaemonOptions
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -41,18 +54,115 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run_daemon(args: list[str]) -> int:
-    from armd.daemon import DaemonOptions, run_daemon
+    from armd.daemon import run_daemon
 
-    ns = daemon_parser().parse_args(args)
-    options = DaemonOptions(
+    return asyncio.run(run_daemon(daemon_options(args)))
+
+
+def daemon_options(args: Sequence[str]) -> DaemonOptions:
+    """The daemon's options from its command line and the ``--config`` file it names.
+
+    Raises:
+        ConfigError: the file is missing, not TOML, or has an unknown key or a bad value.
+    """
+    from armd.daemon import DaemonOptions
+    from armd.realtime import RealtimeOptions
+
+    parser = daemon_parser()
+    first, _ = parser.parse_known_args(args)
+    config = read_config(first.config) if first.config is not None else {}
+    lists = {key: config.pop(key) for key in ("listen", "connect") if key in config}
+    parser.set_defaults(**config)
+    ns = parser.parse_args(args)
+    listen = ns.listen if ns.listen is not None else lists.get("listen")
+    connect = ns.connect if ns.connect is not None else lists.get("connect", [])
+    return DaemonOptions(
         robot=ns.robot, backend=ns.backend, port=ns.port, calibration=ns.calibration,
         rate=ns.rate, name=ns.name,
-        listen=tuple(ns.listen) if ns.listen else None, connect=tuple(ns.connect),
-        zenoh_config=ns.zenoh_config, state_decimation=ns.state_decimation,
+        listen=tuple(listen) if listen else None, connect=tuple(connect),
+        zenoh_config=Path(ns.zenoh_config) if ns.zenoh_config is not None else None,
+        state_decimation=ns.state_decimation,
         viewer=ns.viewer, initial_q=tuple(ns.initial_q) if ns.initial_q else None,
         clock=ns.clock, spin=ns.spin_us * 1e-6,
+        realtime=RealtimeOptions(ns.sched_fifo, ns.mlockall, ns.gc_freeze),
     )
-    return asyncio.run(run_daemon(options))
+
+
+#: ``--config`` keys -> the kind of value each takes.
+CONFIG_KEYS: dict[str, str] = {
+    "robot": "path", "backend": "str", "port": "str", "calibration": "path", "rate": "number",
+    "name": "str", "listen": "strings", "connect": "strings", "zenoh_config": "path",
+    "state_decimation": "int", "spin_us": "number", "viewer": "bool", "initial_q": "numbers",
+    "sched_fifo": "int", "mlockall": "bool", "gc_freeze": "bool",
+}
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """Read a daemon config file: TOML, keys of :data:`CONFIG_KEYS`, values checked.
+
+    Returns:
+        The values by ``argparse`` destination, relative paths resolved against
+        the file's folder.
+
+    Raises:
+        ConfigError: naming the file and the bad key or value.
+    """
+    try:
+        with open(path, "rb") as f:
+            table = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"--config {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config {path}: not valid TOML: {exc}") from exc
+    values = {}
+    for key, value in table.items():
+        dest = key.replace("-", "_")
+        if dest not in CONFIG_KEYS:
+            raise ConfigError(f"--config {path}: unknown key {key!r}; valid keys: "
+                              f"{', '.join(CONFIG_KEYS)}")
+        values[dest] = _config_value(path, key, CONFIG_KEYS[dest], value)
+    if "backend" in values and values["backend"] not in BACKENDS:
+        raise ConfigError(f"--config {path}: backend {values['backend']!r} is not one of "
+                          f"{', '.join(BACKENDS)}")
+    return values
+
+
+def _config_value(path: Path, key: str, kind: str, value: Any) -> Any:
+    """Check one value of a config file; return it as the parser would have."""
+    def number(x: Any) -> bool:
+        return isinstance(x, int | float) and not isinstance(x, bool)
+
+    if kind in ("strings", "numbers") and not isinstance(value, list):
+        value = [value]
+    ok = {
+        "str": isinstance(value, str), "path": isinstance(value, str),
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "number": number(value), "bool": isinstance(value, bool),
+        "strings": isinstance(value, list) and all(isinstance(x, str) for x in value),
+        "numbers": isinstance(value, list) and all(number(x) for x in value),
+    }[kind]
+    if not ok:
+        raise ConfigError(f"--config {path}: {key} must be {_KINDS[kind]}, got {value!r}")
+    if kind == "number":
+        return float(value)
+    if kind == "numbers":
+        return [float(x) for x in value]
+    if kind == "path":
+        return _resolve(path, key, value)
+    return value
+
+
+_KINDS = {"str": "a string", "path": "a string (a path)", "int": "an integer",
+          "number": "a number", "bool": "true or false", "strings": "a list of strings",
+          "numbers": "a list of numbers"}
+
+
+def _resolve(path: Path, key: str, value: str) -> str:
+    """A path of the config file relative to its folder (names stay names)."""
+    is_path = key == "zenoh_config" or ("/" in value or value.endswith((".toml", ".json")))
+    if not is_path or Path(value).is_absolute():
+        return value
+    return str((path.parent / value).resolve())
 
 
 def daemon_parser() -> argparse.ArgumentParser:
@@ -60,6 +170,9 @@ def daemon_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="armd", description="Run the arm control daemon in the foreground. "
         f"Tools: armd {{{','.join(SUBCOMMANDS)}}} --help.")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="TOML file of these options (keys: the long flags with underscores); "
+                   "flags given here override it")
     p.add_argument("--robot", default="desk6", help="robot name under robots/ or a robot.toml path")
     p.add_argument("--backend", default="sim", choices=BACKENDS,
                    help="sim (MuJoCo, default), mock (ideal tracking) or serial (servo bus)")
@@ -72,7 +185,7 @@ def daemon_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", help="arm name: key prefix armd/<name>/ (default: the robot's name)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--state-decimation", type=int, default=1, metavar="N",
@@ -85,7 +198,33 @@ def daemon_parser() -> argparse.ArgumentParser:
                    "CPU, at the cost of US * rate of a core (default 0: off)")
     p.add_argument("--clock", default="timerfd", choices=["timerfd", "sleep"],
                    help=argparse.SUPPRESS)
+    add_realtime_arguments(p)
     return p
+
+
+def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
+    """The real-time flags (:mod:`armd.realtime`), all off by default."""
+    g = parser.add_argument_group("real-time (off by default; see docs/service.md)")
+    g.add_argument("--sched-fifo", type=_priority, metavar="PRIO",
+                   help="SCHED_FIFO priority 1..99 for the control loop's thread only "
+                   "(needs CAP_SYS_NICE or RLIMIT_RTPRIO)")
+    g.add_argument("--mlockall", action="store_true",
+                   help="lock all current and future memory (needs CAP_IPC_LOCK or "
+                   "RLIMIT_MEMLOCK)")
+    g.add_argument("--gc-freeze", action="store_true",
+                   help="freeze the start-up heap and run garbage collection only between "
+                   "ticks")
+
+
+def _priority(text: str) -> int:
+    """A SCHED_FIFO priority, 1..99."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"must be an integer in 1..99, got {text!r}")
+    return value
 
 
 if __name__ == "__main__":

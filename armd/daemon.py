@@ -4,6 +4,16 @@ Start-up order matters: the backend is connected and the loop ticking before
 any key is declared, so a client that sees the liveliness token can use the
 arm at once.  Shutdown is the reverse: stop the arm (jerk-limited), release
 the backend, undeclare, close the session.
+
+Under systemd (``Type=notify``, see ``docs/service.md``) the daemon says
+``READY=1`` once the keys are declared, ``STOPPING=1`` on SIGINT/SIGTERM, and
+pings the watchdog only while the control loop's tick counter advances.  The
+real-time options (:mod:`armd.realtime`) are applied once zenoh and the
+kinematics worker are up, before the keys appear.
+
+Test hook: with ``ARMD_TEST_STALL_SIGNAL=S`` in the environment, SIGUSR2 blocks
+the event loop for ``S`` seconds (a stalled loop, for the watchdog tests).
+Without that variable no SIGUSR2 handler exists.
 """
 
 from __future__ import annotations
@@ -12,11 +22,13 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
 import signal
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Coroutine, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -29,12 +41,16 @@ from armd.errors import ConfigError, RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
 from armd.loop import ControlLoop, LoopConfig
+from armd.notify import Notifier, watchdog, watchdog_interval
+from armd.realtime import GcBetweenTicks, RealtimeOptions, after_each_tick, apply, describe
 from armd.robot import Robot, load_robot
 
 log = logging.getLogger("armd")
 
 #: Longest wait for a ``--connect`` peer before checking for a duplicate daemon [s].
 PEER_WAIT = 2.0
+#: Environment variable of the stall test hook: seconds SIGUSR2 blocks the event loop.
+STALL_HOOK_ENV = "ARMD_TEST_STALL_SIGNAL"
 
 
 @dataclass(frozen=True)
@@ -55,11 +71,14 @@ class DaemonOptions:
     initial_q: tuple[float, ...] | None = None
     clock: str = "timerfd"
     spin: float = 0.0
+    realtime: RealtimeOptions = field(default_factory=RealtimeOptions)
 
 
 async def run_daemon(options: DaemonOptions) -> int:
     """Run until SIGINT/SIGTERM; return the process exit code."""
-    shutdown = _ShutdownSignals()  # first: a signal during start-up must end it cleanly too
+    notifier = Notifier()
+    # first: a signal during start-up must end it cleanly too
+    shutdown = _ShutdownSignals(notifier.stopping)
     robot = load_robot(options.robot)
     keys = Keys(options.name or robot.name)
     rate = _check_options(options, robot)
@@ -83,12 +102,17 @@ async def run_daemon(options: DaemonOptions) -> int:
         runner = asyncio.create_task(control.run())
         await control.wait_running(runner)
         await asyncio.wrap_future(warm)  # the worker answers before the keys appear
+        _apply_realtime(options, control, rate)  # zenoh's threads and the worker exist now
         server.serve(control, robot, service, kinematics.frames)
+        where = ", ".join(_endpoints(options)) or "configured endpoints"
         log.info("armd: arm %r (%s, %s backend) at %g Hz on %s", keys.arm, robot.name,
-                 backend.kind, rate, ", ".join(_endpoints(options)) or "configured endpoints")
+                 backend.kind, rate, where)
         if options.spin:
             log.info("armd: busy-waiting %g µs before each tick (%.1f %% of a core)",
                      options.spin * 1e6, 100 * options.spin * rate)
+        notifier.ready(f"arm {keys.arm} at {rate:g} Hz on {where}")
+        stack.enter_context(_background(_supervise(notifier, control)))
+        _install_stall_hook()
         try:
             await runner
         finally:
@@ -117,14 +141,53 @@ def _check_options(options: DaemonOptions, robot: Robot) -> float:
     return rate
 
 
+def _apply_realtime(options: DaemonOptions, control: ControlLoop, rate: float) -> None:
+    """Apply the real-time options on this (the loop's) thread and log what happened."""
+    if options.realtime.gc_freeze:
+        after_each_tick(control.stats, GcBetweenTicks(1.0 / rate, options.spin))
+    log.info("%s", describe(apply(options.realtime)))
+
+
+async def _supervise(notifier: Notifier, control: ControlLoop) -> None:
+    """Ping systemd's watchdog while the loop ticks (returns at once without one)."""
+    timeout = watchdog_interval()
+    if timeout is None or not notifier.enabled:
+        return
+    await watchdog(notifier, timeout, lambda: control.stats.ticks)
+
+
+@contextlib.contextmanager
+def _background(coroutine: Coroutine[Any, Any, None]) -> Iterator[asyncio.Task[None]]:
+    """Run ``coroutine`` as a task for the ``with`` block; cancel it on exit."""
+    task = asyncio.create_task(coroutine)
+    try:
+        yield task
+    finally:
+        task.cancel()
+
+
+def _install_stall_hook() -> None:
+    """Test hook: SIGUSR2 blocks the event loop ``$ARMD_TEST_STALL_SIGNAL`` s (if set)."""
+    value = os.environ.get(STALL_HOOK_ENV)
+    if not value:
+        return
+    seconds = float(value)
+    log.warning("armd: test hook %s=%g: SIGUSR2 stalls the event loop", STALL_HOOK_ENV, seconds)
+    asyncio.get_running_loop().add_signal_handler(signal.SIGUSR2, time.sleep, seconds)
+
+
 class _ShutdownSignals:
     """SIGINT/SIGTERM handlers, installed before anything slow starts.
 
     A signal before the loop exists is remembered and honoured as soon as it does.
+
+    Args:
+        on_first: called once, on the first signal (systemd's ``STOPPING=1``).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_first: Callable[[], object] = lambda: None) -> None:
         self.requested = False
+        self._on_first = on_first
         self._control: ControlLoop | None = None
         aio = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
@@ -136,6 +199,8 @@ class _ShutdownSignals:
             control.request_shutdown()
 
     def _on_signal(self) -> None:
+        if not self.requested:
+            self._on_first()
         self.requested = True
         if self._control is not None:
             self._control.request_shutdown()
