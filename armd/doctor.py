@@ -771,9 +771,11 @@ def check_scan(ctx: Context) -> list[Result]:
     if robot.bus.protocol not in PROTOCOLS:
         return [Result("scan", Level.OK, f"{robot.name} drives {robot.bus.protocol} servos, "
                        "which cannot answer: nothing to scan")]
-    targets = [p.device for p in ports(ctx)]
+    targets = [p.device for p in ports(ctx)
+               if p.given or p.vid_pid or Path(p.device).name == BUS_LINK]
     if not targets:
-        return [Result("scan", Level.WARN, "no port to scan", "armd doctor --scan --port DEV")]
+        return [Result("scan", Level.WARN, "no USB bus adapter to scan",
+                       "plug it in, or name the port: armd doctor --scan --port DEV")]
     return [_scan_one(p, robot, ctx) for p in targets]
 
 

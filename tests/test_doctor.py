@@ -345,3 +345,15 @@ def test_port_grabbers(tmp_path: Path) -> None:
     assert [(r.name, r.level) for r in results] == [("brltty", Level.WARN),
                                                     ("ModemManager", Level.WARN)]
     assert "apt remove brltty" in results[0].fix
+
+
+def test_scan_through_the_command(calibration_dir: Path) -> None:
+    cal.save(so101_calibration(), calibration_dir / "so101.json")
+    with VirtualBus(SO101_IDS) as bus:
+        port = bus.port
+        _, text = run("--json", "--scan", "--port", port,
+                      "--connect", f"tcp/127.0.0.1:{free_port()}")
+    results = {r["name"]: r for r in json.loads(text)["results"]}
+    assert results[f"scan {port}"]["level"] == "OK"
+    assert results[f"port {port}"]["level"] == "OK"
+    assert results["calibration"]["level"] == "OK"
