@@ -17,6 +17,7 @@ anything but ``succeeded`` raises :class:`GoalFailed` from ``wait``.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -173,7 +174,7 @@ class Streamer:
     def _send(self, message: dict[str, Any]) -> None:
         self.seq += 1
         message.update(session=self.session, seq=self.seq, timeout=self.timeout,
-                       speed=self.speed)
+                       speed=self.speed, client=self.arm.client)
         self._publisher.put(msgpack.packb(message, use_bin_type=True))
 
     def close(self) -> None:
@@ -199,6 +200,9 @@ class Arm:
         connect: zenoh endpoint(s) of the daemon (or of a router).
         zenoh_config: a zenoh JSON5 config file instead of the defaults.
         timeout: how long to wait for the daemon to answer [s].
+        client_id: this client's id in control arbitration (default: a random one).
+        priority: its priority: a goal or stream of a higher priority than the
+            holder of the control lease is taken anyway.
 
     Raises:
         NotConnected: no daemon answers for ``name``.
@@ -207,10 +211,13 @@ class Arm:
     def __init__(
         self, name: str = "desk6", connect: str | Sequence[str] = DEFAULT_ENDPOINT,
         *, zenoh_config: str | Path | None = None, timeout: float = 5.0,
+        client_id: str | None = None, priority: int = 0,
     ) -> None:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         self.keys = Keys(name)
         self.timeout = timeout
+        self.client = {"id": client_id or f"c{os.getpid():x}-{time.time_ns() & 0xFFFFFFFF:x}",
+                       "priority": int(priority)}
         self._lock = threading.Condition()
         self._state: ArmState | None = None
         self._goals: dict[int, tuple[str, str]] = {}
@@ -220,10 +227,12 @@ class Arm:
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
         try:
-            self._subs = [
+            self._subs: list[Any] = [
                 self.session.declare_subscriber(self.keys.state, self._on_state),
                 self.session.declare_subscriber(self.keys.event, self._on_event),
                 self.session.liveliness().declare_subscriber(self.keys.alive, self._on_alive),
+                # present while this client runs: its control lease ends when it goes
+                self.session.liveliness().declare_token(f"{self.keys.clients}/{self.client['id']}"),
             ]
             self._info = self._wait_for_daemon(endpoints)
         except BaseException:
@@ -452,6 +461,42 @@ class Arm:
         while self.state(timeout=max(0.0, deadline - time.monotonic())).mode in moving:
             pass
 
+    def take_control(self, name: str = "", priority: int | None = None) -> dict[str, Any]:
+        """Take the control lease: others' goals and streams are refused until it ends.
+
+        The lease ends on :meth:`release_control`, or when this client goes away
+        (its liveliness token disappears), which runs the robot's
+        ``on_client_loss`` policy.  A stop from anyone is always obeyed.
+
+        Args:
+            name: a label others see in refusals (``teleop on bench-pc``).
+            priority: this client's priority from now on (default: as constructed).
+
+        Raises:
+            RequestError: ``unavailable``: another client holds it at the same or
+                a higher priority (the message names it).
+        """
+        if priority is not None:
+            self.client = {**self.client, "priority": int(priority)}
+        deadline = time.monotonic() + self.timeout
+        while True:  # the daemon may not have seen this client's token yet
+            try:
+                return self._query(self.keys.control, {"take": self.client, "name": name})
+            except RequestError as exc:
+                if exc.code != "invalid" or "liveliness" not in exc.message \
+                        or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
+
+    def release_control(self) -> dict[str, Any]:
+        """Give the control lease back (nothing happens if this client does not hold it)."""
+        return self._query(self.keys.control, {"release": self.client})
+
+    def control(self) -> dict[str, Any] | None:
+        """The control lease (``owner``, ``priority``, ``name``, ``since``), or None."""
+        lease: dict[str, Any] | None = self._query(self.keys.control, {})["lease"]
+        return lease
+
     def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True
                ) -> Streamer:
         """A streaming session: send targets at your own rate (see :class:`Streamer`).
@@ -475,6 +520,7 @@ class Arm:
         """
         if goal.get("type") in ("pose", "linear") and "plan_timeout" not in goal:
             goal = {**goal, "plan_timeout": min(0.8 * self.timeout, 120.0)}
+        goal = {**goal, "client": self.client}
         reply = self._query(self.keys.goal, goal)
         handle = GoalHandle(self, int(reply["id"]), str(reply.get("type", goal.get("type"))))
         with self._lock:

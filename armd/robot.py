@@ -116,6 +116,34 @@ class Servo:
     armature: float = 0.005
 
 
+#: What the arm does when the client holding control vanishes, and on SIGTERM.
+LOSS_POLICIES = ("hold", "decelerate", "park")
+SHUTDOWN_POLICIES = ("decelerate", "park")
+
+
+@dataclass(frozen=True)
+class Policies:
+    """What the arm does when its controller goes away (the ``[policies]`` table).
+
+    Attributes:
+        on_client_loss: when the client holding control vanishes: ``hold``
+            (decelerate, then hold the pose), ``decelerate`` (to rest, idle) or
+            ``park`` (move to ``park``).
+        on_shutdown: on SIGTERM: ``decelerate`` or ``park``.
+        park: the park pose [rad] (default: home).
+        park_speed: fraction of the joint limits used to park, in (0, 1].
+        torque_off_when_parked: on shutdown, switch the servos' torque off once
+            the arm is parked there (never before: a gravity-loaded arm must not
+            drop).
+    """
+
+    on_client_loss: str = "decelerate"
+    on_shutdown: str = "decelerate"
+    park: tuple[float, ...] | None = None
+    park_speed: float = 0.3
+    torque_off_when_parked: bool = False
+
+
 #: Servo protocols a bus map may name.
 BUS_PROTOCOLS = ("sts", "scs", "pwm")
 
@@ -178,6 +206,7 @@ class Robot:
         servo: the simulated servo for URDF models.
         gripper: the gripper, if the robot has one.
         bus: its servo bus map, if it can run on real servos.
+        policies: what it does when its controller goes away.
         package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
@@ -197,6 +226,7 @@ class Robot:
     servo: Servo = Servo()
     gripper: Gripper | None = None
     bus: Bus | None = None
+    policies: Policies = Policies()
     package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
@@ -321,6 +351,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
         gripper=_parse_gripper(raw.get("gripper"), joints, where),
         bus=_parse_bus(raw.get("bus"), len(joints), where),
+        policies=_parse_policies(raw.get("policies", {}), joints, where),
         source=toml_path,
     )
     _check_home(robot, where)
@@ -387,6 +418,38 @@ def _parse_gripper(table: Any, joints: tuple[Joint, ...], where: str) -> Gripper
 def _parse_cartesian(table: Any, where: str) -> CartesianLimits:
     limits: CartesianLimits = _parse_table(table, CartesianLimits(), f"{where}: [cartesian]")
     return limits
+
+
+def _parse_policies(table: Any, joints: tuple[Joint, ...], where: str) -> Policies:
+    here = f"{where}: [policies]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    known = set(Policies.__dataclass_fields__)
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
+    for name, allowed in (("on_client_loss", LOSS_POLICIES), ("on_shutdown", SHUTDOWN_POLICIES)):
+        if name in table and table[name] not in allowed:
+            raise ConfigError(f"{here}: {name} must be one of {', '.join(allowed)}, "
+                              f"got {table[name]!r}")
+    park = table.get("park")
+    if park is not None:
+        if not isinstance(park, list) or len(park) != len(joints) or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) for x in park):
+            raise ConfigError(f"{here}: park must be {len(joints)} numbers [rad], got {park!r}")
+        for joint, q in zip(joints, park, strict=True):
+            if not joint.position[0] <= q <= joint.position[1]:
+                raise ConfigError(f"{here}: park of {joint.name} = {q} rad is outside "
+                                  f"[{joint.position[0]}, {joint.position[1]}] rad")
+        park = tuple(float(x) for x in park)
+    speed = table.get("park_speed", 0.3)
+    if isinstance(speed, bool) or not isinstance(speed, int | float) or not 0 < speed <= 1:
+        raise ConfigError(f"{here}: park_speed must be in (0, 1], got {speed!r}")
+    torque_off = table.get("torque_off_when_parked", False)
+    if not isinstance(torque_off, bool):
+        raise ConfigError(f"{here}: torque_off_when_parked must be true or false")
+    return Policies(table.get("on_client_loss", "decelerate"), table.get("on_shutdown",
+                    "decelerate"), park, float(speed), torque_off)
 
 
 def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:

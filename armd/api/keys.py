@@ -31,6 +31,8 @@ class Keys:
     ik: str = field(init=False)  # queryable: inverse kinematics
     fk: str = field(init=False)  # queryable: forward kinematics
     alive: str = field(init=False)  # liveliness token
+    control: str = field(init=False)  # queryable: take, release or show the control lease
+    clients: str = field(init=False)  # prefix of the clients' liveliness tokens (<prefix>/<id>)
 
     def __post_init__(self) -> None:
         if not _ARM_NAME.match(self.arm):

@@ -21,12 +21,23 @@ import zenoh
 from armd import __version__
 from armd.api import worker
 from armd.api.codec import ENCODING, decode_map, encode
+from armd.api.control import Arbiter, Client, Lease, parse_client
 from armd.api.keys import PROTOCOL, Keys
 from armd.api.validate import STREAM_TYPES, LinearGoal, PoseGoal, parse_goal, parse_stream
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
-from armd.loop import ControlLoop, Goal, GoalRef, JointGoal, Mode, PathGoal, StateSample
+from armd.loop import (
+    ControlLoop,
+    Goal,
+    GoalRef,
+    HoldGoal,
+    JointGoal,
+    Mode,
+    PathGoal,
+    StateSample,
+    StopGoal,
+)
 from armd.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -127,6 +138,8 @@ class ApiServer:
         self._arrivals = 0  # goals and stops received, numbered in order
         self._latest_command = 0  # arrival number of the latest goal or stop given to the loop
         self._queries_in_flight = 0  # fk/ik queries handed to the worker, not yet answered
+        self.arbiter = Arbiter()
+        self._lease_wire: dict[str, Any] | None = None  # the lease as state shows it
         self.requests = 0  # requests handled (goal, info, stop)
         self.stream_messages = 0  # stream messages received
         self.stream_rejected = 0  # ... that were not valid
@@ -137,7 +150,9 @@ class ApiServer:
     # -- the loop's sink ---------------------------------------------------------
 
     def state(self, sample: StateSample) -> None:  # noqa: D102
-        self._put(self._state_pub, encode(state_to_wire(sample)))
+        wire = state_to_wire(sample)
+        wire["control"] = self._lease_wire
+        self._put(self._state_pub, encode(wire))
 
     def event(self, event: dict[str, Any]) -> None:  # noqa: D102
         self._put(self._event_pub, encode(event))
@@ -171,6 +186,9 @@ class ApiServer:
             session.declare_queryable(keys.ik, self._handoff(self._on_ik)),
             session.declare_subscriber(keys.stop, self._handoff(self._on_stop)),
             session.declare_subscriber(keys.stream, self._handoff(self._on_stream)),
+            session.declare_queryable(keys.control, self._handoff(self._on_control)),
+            session.liveliness().declare_subscriber(
+                f"{keys.clients}/*", self._handoff(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
         ]
 
@@ -208,8 +226,11 @@ class ApiServer:
         arrival = self._arrive()
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
-            goal = parse_goal(decode_map(payload, "goal"), self._robot,
-                              self._control.commanded_q, self._frames)
+            message = decode_map(payload, "goal")
+            client = parse_client(message.pop("client", None))
+            goal = parse_goal(message, self._robot, self._control.commanded_q, self._frames)
+            if not isinstance(goal, StopGoal | HoldGoal):  # stopping is never arbitrated
+                self.arbiter.check(client, f"a {goal.type} goal")
             if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the task replies
                 self._aio.create_task(self._answer_planned_goal(query, goal, arrival))
                 return
@@ -358,7 +379,9 @@ class ApiServer:
         self.stream_messages += 1
         try:
             message = decode_map(sample.payload.to_bytes(), "stream message")
+            client = parse_client(message.pop("client", None))
             command = parse_stream(message, self._robot)
+            self.arbiter.check(client, "a stream")
         except RequestError as exc:
             self.stream_rejected += 1
             assert self._aio is not None
@@ -369,6 +392,80 @@ class ApiServer:
                             "message": exc.message, "rejected": self.stream_rejected})
             return
         self._control.stream(command)
+
+    def _on_control(self, query: zenoh.Query) -> None:
+        """``{"take": CLIENT, "name"?}``, ``{"release": CLIENT}`` or ``{}``: the lease after it."""
+        self.requests += 1
+        try:
+            payload = b"" if query.payload is None else query.payload.to_bytes()
+            message = decode_map(payload, "control request") if payload else {}
+            unknown = sorted(set(message) - {"take", "release", "name"})
+            if unknown:
+                raise RequestError("invalid", f"unknown field {unknown[0]!r} in a control "
+                                   "request; fields: take, release, name")
+            if "take" in message:
+                name = message.get("name", "")
+                if not isinstance(name, str) or len(name) > 120:
+                    raise RequestError("invalid", "name must be a string of at most 120 "
+                                       "characters")
+                self._lease_changed("taken", self.arbiter.take(self._client(message["take"]),
+                                                               name))
+            elif "release" in message:
+                held = self.arbiter.lease
+                if self.arbiter.release(self._client(message["release"])) and held is not None:
+                    self._lease_changed("released", held)
+        except RequestError as exc:
+            self._reply_error(query, exc.to_wire())
+            return
+        current = self.arbiter.lease
+        reply = {"lease": None if current is None else current.to_wire()}
+        query.reply(self.keys.control, encode(reply), encoding=ENCODING)
+        query.drop()
+
+    @staticmethod
+    def _client(value: Any) -> Client:
+        client = parse_client(value)
+        if client is None:
+            raise RequestError("invalid", "take and release need the client: "
+                               "{\"id\": str, \"priority\"?: int}")
+        return client
+
+    def _on_client_token(self, sample: zenoh.Sample) -> None:
+        """A client's liveliness token came or went; its going ends its lease."""
+        client_id = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.arbiter.appeared(client_id)
+            return
+        lease = self.arbiter.vanished(client_id)
+        if lease is not None:
+            self._lease_changed("lost", lease)
+            self._apply_loss_policy()
+
+    def _lease_changed(self, status: str, lease: Lease) -> None:
+        current = self.arbiter.lease
+        self._lease_wire = None if current is None else current.to_wire()
+        policy = self._robot.policies.on_client_loss if self._robot is not None else ""
+        event = {"kind": "control", "status": status, **lease.to_wire()}
+        if status == "lost":
+            event["policy"] = policy
+        self.event(event)
+        log.info("control %s: %s", status, lease.to_wire())
+
+    def _apply_loss_policy(self) -> None:
+        """The controlling client vanished: hold, decelerate or park, as the robot says."""
+        assert self._control is not None and self._robot is not None
+        policies = self._robot.policies
+        try:
+            if policies.on_client_loss == "hold":
+                self._control.submit(HoldGoal())
+            elif policies.on_client_loss == "park":
+                park = policies.park or self._robot.home
+                self._control.submit(JointGoal(park, policies.park_speed, type="park"))
+            else:
+                self._control.request_stop()
+        except RequestError as exc:  # in fault, shutting down: the loop already holds
+            log.warning("client-loss policy not applied: %s", exc)
+            self._control.request_stop()
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         self.requests += 1

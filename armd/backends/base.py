@@ -65,6 +65,13 @@ class Backend(ABC):
     def close(self) -> None:
         """Release the arm and its resources; idempotent."""
 
+    def relax(self) -> bool:
+        """Switch the actuators' torque off (the arm is parked); False if it cannot.
+
+        Called only once the arm rests in its park pose, never to stop it.
+        """
+        return False
+
     def report(self) -> dict[str, Any] | None:
         """Health the backend wants in state (a servo bus: per-servo temperature, errors)."""
         return None

@@ -154,6 +154,12 @@ class BusBackend(Backend):
             hold = [round(float(x)) for x in ticks]
             self.client.sync_write("goal_position", dict(zip(self.map.ids, hold, strict=True)))
 
+    def relax(self) -> bool:  # noqa: D102
+        if not self.client.is_open:
+            return False
+        self.client.sync_write("torque_enable", dict.fromkeys(self.map.ids, 0))
+        return True
+
     def close(self) -> None:  # noqa: D102
         if self._reopening is not None:
             self._reopening.cancel()

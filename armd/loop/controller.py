@@ -77,6 +77,7 @@ class LoopConfig:
         spin: busy-wait this long before each tick instead of sleeping [s]
             (timerfd only; costs spin * rate of a core).
         shutdown_timeout: longest wait for the arm to come to rest on shutdown [s].
+        park_timeout: longest wait for the arm to park on shutdown [s].
     """
 
     rate: float
@@ -84,6 +85,7 @@ class LoopConfig:
     clock: str = "timerfd"
     spin: float = 0.0
     shutdown_timeout: float = 5.0
+    park_timeout: float = 30.0
 
 
 class GoalRef(NamedTuple):
@@ -215,6 +217,7 @@ class ControlLoop:
         self._outside_limits = False
         self._measured = JointState(np.zeros(robot.dof), np.zeros(robot.dof))
         self._shutdown_at: float | None = None
+        self._parking: _GoalRecord | None = None  # the park goal of a shutdown
         self._seq = 0
         self._now = 0.0
         self._last_failure = -math.inf
@@ -279,10 +282,24 @@ class ControlLoop:
             self._requests.append(_STOP_REQUEST)  # back-to-back stops are one stop
 
     def request_shutdown(self) -> None:
-        """Stop, wait for rest (bounded by ``shutdown_timeout``), then end :meth:`run`."""
-        if self._shutdown_at is None:
-            self._shutdown_at = time.monotonic()
-            self.request_stop()
+        """Stop (or park, as the robot's ``on_shutdown`` says), then end :meth:`run`.
+
+        Decelerating is bounded by ``shutdown_timeout``, parking by
+        ``park_timeout``.  With ``torque_off_when_parked`` the backend's torque
+        goes off only once the park goal has succeeded: an arm that could not
+        get there keeps holding.
+        """
+        if self._shutdown_at is not None:
+            return
+        self._shutdown_at = time.monotonic()
+        policies = self.robot.policies
+        if policies.on_shutdown == "park" and self.mode is not Mode.FAULT:
+            park = JointGoal(policies.park or self.robot.home, policies.park_speed, type="park")
+            self._parking = _GoalRecord(self._next_id, park)
+            self._next_id += 1
+            self._requests.append(self._parking)
+            return
+        self.request_stop()
 
     # -- running ---------------------------------------------------------------
 
@@ -310,10 +327,32 @@ class ControlLoop:
     def _finished(self) -> bool:
         if self._shutdown_at is None:
             return False
+        elapsed = time.monotonic() - self._shutdown_at
+        parking = self._parking
+        if parking is not None:
+            if not parking.status.terminal and elapsed <= self.config.park_timeout:
+                return False
+            self._parking = None
+            if parking.status is GoalStatus.SUCCEEDED:
+                self._relax_when_parked()
+            else:  # not parked: stop where it is and keep torque on
+                self._shutdown_at = time.monotonic()
+                self.request_stop()
+                return False
         gripper_moving = self._gripper is not None and self._gripper.motion is not None
         at_rest = self._motion is None and not gripper_moving and not self._requests
-        timed_out = time.monotonic() - self._shutdown_at > self.config.shutdown_timeout
-        return at_rest or timed_out
+        return at_rest or elapsed > self.config.shutdown_timeout
+
+    def _relax_when_parked(self) -> None:
+        """Parked: switch the torque off if the robot asks for it (only now, never before)."""
+        if not self.robot.policies.torque_off_when_parked:
+            return
+        try:
+            relaxed = self.backend.relax()
+        except Exception:  # the stop path never raises
+            log.exception("switching the torque off failed; the arm keeps holding")
+            return
+        log.info("parked; torque %s", "off" if relaxed else "kept: the backend cannot release")
 
     def _stop_backend(self) -> None:
         if self._clock is not None:
