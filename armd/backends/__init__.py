@@ -13,7 +13,7 @@ BACKENDS = ("sim", "mock", "serial")
 
 def make_backend(
     kind: str, robot: Robot, initial_q: Sequence[float] | None = None, viewer: bool = False,
-    port: str | None = None, calibration: str | None = None,
+    port: str | None = None, calibration: str | None = None, arm: str | None = None,
 ) -> Backend:
     """Build the backend named on the command line.
 
@@ -25,6 +25,8 @@ def make_backend(
         port: the serial device (serial).
         calibration: the arm's calibration file, ``nominal``, or None for the
             arm's default file (serial).
+        arm: the arm's name, whose default calibration file is used (default:
+            the robot's name).
 
     Raises:
         ConfigError: unknown kind (the message lists the valid ones), or what
@@ -41,12 +43,12 @@ def make_backend(
 
         return MockBackend(robot.home if initial_q is None else initial_q)
     if kind == "serial":
-        return _serial_backend(robot, port, calibration, initial_q)
+        return _serial_backend(robot, port, calibration, initial_q, arm or robot.name)
     raise ConfigError(f"unknown backend {kind!r}; valid backends: {', '.join(BACKENDS)}")
 
 
 def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
-                    initial_q: Sequence[float] | None) -> Backend:
+                    initial_q: Sequence[float] | None, arm: str) -> Backend:
     from pathlib import Path
 
     from armd.backends.pwm import TICKS_PER_TURN, PwmBackend, nominal_pwm_calibration
@@ -62,7 +64,7 @@ def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
         nominal = nominal_pwm_calibration if pulses else nominal_calibration
         chosen = nominal(robot)
     else:
-        path = calibrations.default_path(robot.name) if calibration is None else Path(calibration)
+        path = calibrations.default_path(arm) if calibration is None else Path(calibration)
         chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096, robot.name)
     return (PwmBackend if pulses else BusBackend)(robot, port, chosen)
 
