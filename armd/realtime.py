@@ -140,6 +140,11 @@ def set_fifo(priority: int) -> str:
     return f"priority {priority} on thread {threading.get_native_id()}"
 
 
+def normal_scheduling() -> None:
+    """SCHED_OTHER for the calling thread again (benchmarks and tests in one process)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def lock_memory() -> str:
     """``mlockall(MCL_CURRENT | MCL_FUTURE)``.
 

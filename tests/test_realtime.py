@@ -238,3 +238,17 @@ def test_daemon_loop_thread_is_fifo_and_zenoh_threads_are_not() -> None:
     assert not any(is_fifo(p) for p in others.values()), others
     assert workers, "no kinematics worker process found"
     assert not any(is_fifo(p) for w in workers.values() for p in w.values()), workers
+
+
+def test_bench_loop_runs_the_realtime_variants_side_by_side() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "armd.cli", "bench", "loop", "--duration", "0.3", "--rates", "500",
+         "--spin-us", "0", "--no-publish", "--realtime", "3"],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rows = [line.split() for line in done.stdout.splitlines()]
+    runs = [r[1] for r in rows if len(r) > 10 and r[0] in ("armd", "naive") and r[2].isdigit()]
+    fifo = [] if "not permitted" in done.stderr else ["timerfd+fifo", "timerfd+fifo+gc"]
+    assert runs == ["timerfd", "timerfd+gc", *fifo, "sleep"]
+    assert "between ticks" in done.stdout  # the +gc runs say what their collector did
+    assert not is_fifo(os.sched_getscheduler(0))

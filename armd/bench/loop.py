@@ -15,6 +15,13 @@ samples come from :class:`RecordingStats`, a :class:`LoopStats` that also
 keeps every sample (the loop's own stats keep only a ring window); it is
 swapped in before the loop starts, so armd's code runs unchanged.
 
+``--realtime`` adds runs of the same loop at the baseline rate with the
+daemon's real-time options (:mod:`armd.realtime`): ``+gc`` (``--gc-freeze``:
+heap frozen, collections between ticks), ``+fifo`` (``--sched-fifo``: the
+asyncio thread at SCHED_FIFO, zenoh's threads as they were) and both, so they
+sit in one table beside the plain run.  The FIFO runs are skipped, with the
+reason, where SCHED_FIFO is not permitted.
+
 Timing on these 2-core shared VMs is noisy: the table is a distribution, the
 goals are informational, and the command exits 0 whatever the numbers say.
 """
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import os
 import platform
 import socket
@@ -46,6 +54,14 @@ from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.loop import ControlLoop, Distribution, JointGoal, LoopConfig, LoopStats, Mode
 from armd.loop.controller import StateSample
+from armd.realtime import (
+    GcBetweenTicks,
+    after_each_tick,
+    freeze_gc,
+    normal_scheduling,
+    set_fifo,
+    unfreeze_gc,
+)
 from armd.robot import Robot, load_robot
 
 __all__ = [
@@ -87,6 +103,8 @@ class LoopBenchOptions:
         robot: robot name under ``robots/`` or a ``robot.toml`` path.
         publish: publish state over zenoh every tick (else a null sink).
         spin: also run armd at the baseline rate with this clock spin [s] (0: no such run).
+        realtime: SCHED_FIFO priority of the ``+fifo`` runs at the baseline rate
+            (``+gc``, ``+fifo``, ``+fifo+gc``), or None: no such runs.
     """
 
     duration: float = 10.0
@@ -95,12 +113,14 @@ class LoopBenchOptions:
     robot: str = "desk6"
     publish: bool = True
     spin: float = 250e-6
+    realtime: int | None = None
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> LoopBenchOptions:
         """Options from the parsed ``armd bench loop`` command line."""
         return cls(duration=ns.duration, rates=tuple(ns.rates), baseline_rate=ns.baseline_rate,
-                   robot=ns.robot, publish=not ns.no_publish, spin=ns.spin_us * 1e-6)
+                   robot=ns.robot, publish=not ns.no_publish, spin=ns.spin_us * 1e-6,
+                   realtime=ns.realtime)
 
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
@@ -119,6 +139,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
                         "last US µs before each tick (armd --spin-us); 0 skips it (default 250)")
     parser.add_argument("--no-publish", action="store_true",
                         help="discard state instead of publishing it over zenoh")
+    parser.add_argument("--realtime", type=int, nargs="?", const=10, metavar="PRIO",
+                        help="add runs at the baseline rate with armd --gc-freeze, "
+                        "--sched-fifo PRIO (default 10; skipped if not permitted) and both")
 
 
 def _positive_float(text: str) -> float:
@@ -172,6 +195,9 @@ class RunResult(NamedTuple):
         published: state samples handed to the sink over the whole run.
         received: state samples the subscriber received (-1: not publishing).
         sim_skipped: simulated time the sim dropped after long pauses [s].
+        gc: garbage collections seen while recording, per generation 0/1/2,
+            and the longest one [s] (automatic ones, or between ticks in ``+gc`` runs).
+        gc_deferred: collections a ``+gc`` run postponed for lack of time (-1: not such a run).
     """
 
     name: str
@@ -185,6 +211,8 @@ class RunResult(NamedTuple):
     published: int
     received: int
     sim_skipped: float
+    gc: tuple[int, int, int, float] = (0, 0, 0, 0.0)
+    gc_deferred: int = -1
 
     @property
     def ticks(self) -> int:
@@ -321,9 +349,64 @@ async def _drive(control: ControlLoop, poses: Sequence[tuple[float, ...]]) -> No
         await asyncio.sleep(GOAL_INTERVAL)
 
 
+@contextlib.contextmanager
+def _realtime(clock: str, stats: LoopStats, spin: float,
+              priority: int | None) -> Iterator[GcBetweenTicks | None]:
+    """The ``+gc``/``+fifo`` options of a run's ``clock`` label, undone after it.
+
+    Yields:
+        The between-ticks collector of a ``+gc`` run, else None.
+    """
+    flags = set(clock.split("+")[1:])
+    policy = None
+    if "gc" in flags:
+        policy = GcBetweenTicks(stats.period, spin)
+        after_each_tick(stats, policy)
+        freeze_gc()
+    try:
+        if "fifo" in flags and priority is not None:
+            set_fifo(priority)
+        yield policy
+    finally:
+        if "fifo" in flags:
+            normal_scheduling()
+        if policy is not None:
+            unfreeze_gc()
+
+
+class _GcWatch:
+    """Times every garbage collection while :attr:`recording` (a ``gc.callbacks`` entry)."""
+
+    def __init__(self) -> None:
+        self.recording = False
+        self.counts = [0, 0, 0]
+        self.longest = 0.0  # [s]
+        self._start = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._start = time.perf_counter()
+        elif self.recording:
+            self.counts[info["generation"]] += 1
+            self.longest = max(self.longest, time.perf_counter() - self._start)
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[_GcWatch]:
+        gc.callbacks.append(self)
+        try:
+            yield self
+        finally:
+            gc.callbacks.remove(self)
+
+    @property
+    def summary(self) -> tuple[int, int, int, float]:
+        return self.counts[0], self.counts[1], self.counts[2], self.longest
+
+
 async def _run_once(
     name: str, clock: str, rate: float, duration: float, robot: Robot,
     kinematics: Kinematics, link: _Link | None, spin: float = 0.0,
+    priority: int | None = None,
 ) -> RunResult:
     """One run: warm up, record ``duration`` s [s], shut down, count samples."""
     backend = SimBackend(robot)
@@ -341,6 +424,8 @@ async def _run_once(
         control = ControlLoop(robot, backend, kinematics, config, sink)
         control.stats = stats  # keeps every sample; the loop reads it only via its API
         stats.control = control
+        collector = stack.enter_context(_realtime(clock, stats, spin, priority))
+        watch = stack.enter_context(_GcWatch().installed())
         home = tuple(robot.home)
         away = tuple(float(np.clip(h + d, lo + 0.05, hi - 0.05)) for h, d, lo, hi in
                      zip(home, AWAY_OFFSET, robot.lower, robot.upper, strict=True))
@@ -350,10 +435,10 @@ async def _run_once(
             await control.wait_running(runner)
             driver = asyncio.create_task(_drive(control, [away, home]))
             await asyncio.sleep(WARMUP)
-            stats.recording = True
+            stats.recording = watch.recording = True
             t_start = time.monotonic()
             await asyncio.sleep(duration)
-            stats.recording = False
+            stats.recording = watch.recording = False
             recorded = time.monotonic() - t_start
         finally:
             if driver is not None:
@@ -369,6 +454,7 @@ async def _run_once(
         moving=float(np.mean(stats.moving)) if stats.moving else 0.0,
         published=published, received=counter.count if counter is not None else -1,
         sim_skipped=backend.skipped_time,
+        gc=watch.summary, gc_deferred=collector.deferred if collector else -1,
     )
 
 
@@ -380,13 +466,27 @@ async def _run_all(
     plan = [("armd", "timerfd", rate, 0.0) for rate in options.rates]
     if options.spin > 0:
         plan.append(("armd", "timerfd+spin", options.baseline_rate, options.spin))
+    if options.realtime is not None:
+        plan += [("armd", f"timerfd{extra}", options.baseline_rate, 0.0)
+                 for extra in _realtime_runs(options.realtime, progress)]
     plan.append(("naive", "sleep", options.baseline_rate, 0.0))
     results = []
     for name, clock, rate, spin in plan:
-        progress(f"  {name:<5} {clock:<12} {rate:6g} Hz for {options.duration:g} s ...")
+        progress(f"  {name:<5} {clock:<16} {rate:6g} Hz for {options.duration:g} s ...")
         results.append(await _run_once(name, clock, rate, options.duration, robot, kinematics,
-                                       link, spin))
+                                       link, spin, options.realtime))
     return results
+
+
+def _realtime_runs(priority: int, progress: Callable[[str], None]) -> list[str]:
+    """The ``--realtime`` runs' clock suffixes: the FIFO ones only if SCHED_FIFO is permitted."""
+    try:
+        set_fifo(priority)
+    except OSError as exc:
+        progress(f"  (SCHED_FIFO {priority} not permitted: {exc}; +fifo runs skipped)")
+        return ["+gc"]
+    normal_scheduling()
+    return ["+gc", "+fifo", "+fifo+gc"]
 
 
 def run_loop_bench(options: LoopBenchOptions, out: TextIO | None = None) -> list[RunResult]:
@@ -428,21 +528,26 @@ def _environment(options: LoopBenchOptions) -> str:
 
 def format_report(results: Sequence[RunResult], baseline_rate: float) -> str:
     """Format the table of runs, the naive/armd ratio and the goals' PASS/MISS lines."""
-    header = (f"{'run':<6}{'clock':<14}{'rate':>6}{'ticks':>7}{'missed':>7}"
+    header = (f"{'run':<6}{'clock':<17}{'rate':>6}{'ticks':>7}{'missed':>7}"
               f"{'late p50':>10}{'p99':>8}{'max':>8}{'comp p50':>10}{'p99':>8}{'max':>8}"
               f"{'moving':>8}{'states recv/pub':>17}")
-    units = f"{'':<6}{'':<14}{'[Hz]':>6}{'':>7}{'':>7}{'[µs]':>10}{'':>16}{'[µs]':>10}"
+    units = f"{'':<6}{'':<17}{'[Hz]':>6}{'':>7}{'':>7}{'[µs]':>10}{'':>16}{'[µs]':>10}"
     lines = ["", header, units, "-" * len(header)]
     for r in results:
         late, comp = r.lateness_us, r.compute_us
         states = "-" if r.received < 0 else f"{r.received}/{r.published}"
         lines.append(
-            f"{r.name:<6}{r.clock:<14}{r.rate:>6g}{r.ticks:>7}{r.missed:>7}"
+            f"{r.name:<6}{r.clock:<17}{r.rate:>6g}{r.ticks:>7}{r.missed:>7}"
             f"{late.p50:>10.0f}{late.p99:>8.0f}{late.max:>8.0f}"
             f"{comp.p50:>10.0f}{comp.p99:>8.0f}{comp.max:>8.0f}"
             f"{r.moving:>7.0%} {states:>17}")
         if r.sim_skipped > 0:
             lines.append(f"{'':<6}(sim skipped {r.sim_skipped * 1e3:.1f} ms after long pauses)")
+        if sum(r.gc[:3]) or r.gc_deferred >= 0:
+            where = (f"between ticks, {r.gc_deferred} deferred for lack of time"
+                     if r.gc_deferred >= 0 else "automatic")
+            lines.append(f"{'':<6}(gc: {r.gc[0]}/{r.gc[1]}/{r.gc[2]} collections of generation "
+                         f"0/1/2 ({where}), longest {r.gc[3] * 1e6:.0f} µs)")
     lines.append("")
     lines += _verdicts(results, baseline_rate)
     return "\n".join(lines)
