@@ -12,11 +12,13 @@ from collections.abc import Sequence
 
 from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
+from armd.bench.soak import SoakOptions, SoakResult, add_soak_arguments, run_soak
 from armd.bench.stream import StreamBenchOptions, add_stream_arguments, run_stream_bench
 
 __all__ = [
-    "IkBenchOptions", "LoopBenchOptions", "RunResult", "StreamBenchOptions", "bench_parser",
-    "main", "run_ik_bench", "run_loop_bench", "run_stream_bench",
+    "IkBenchOptions", "LoopBenchOptions", "RunResult", "SoakOptions", "SoakResult",
+    "StreamBenchOptions", "bench_parser", "main", "run_ik_bench", "run_loop_bench", "run_soak",
+    "run_stream_bench",
 ]
 
 
@@ -46,6 +48,14 @@ def bench_parser() -> argparse.ArgumentParser:
         "client's send time, peak jerk/acceleration/velocity over their limits, tracking error, "
         "the goals/stream ratios and the goals.")
     add_stream_arguments(stream)
+    soak = sub.add_parser(
+        "soak", help="a daemon running while clients connect and leave: memory, tick "
+        "accounting, errors",
+        description="Start a daemon (subprocess) and, for --duration seconds, let clients "
+        "connect and leave one after another (goals, a short stream, fk and ik, close); print "
+        "the daemon's RSS over time, lateness and compute percentiles per window, the tick "
+        "accounting, clients served, requests answered and errors by code.")
+    add_soak_arguments(soak)
     return parser
 
 
@@ -65,5 +75,8 @@ def main(argv: Sequence[str]) -> int:
         return 0
     if ns.bench == "stream":
         run_stream_bench(StreamBenchOptions.from_namespace(ns))
+        return 0
+    if ns.bench == "soak":
+        run_soak(SoakOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover
