@@ -42,7 +42,7 @@ from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
 from armd.loop import ControlLoop, LoopConfig
 from armd.notify import Notifier, watchdog, watchdog_interval
-from armd.realtime import GcBetweenTicks, RealtimeOptions, after_each_tick, apply, describe
+from armd.realtime import GcBetweenTicks, RealtimeOptions, apply, describe
 from armd.robot import Robot, load_robot
 
 log = logging.getLogger("armd")
@@ -84,7 +84,7 @@ async def run_daemon(options: DaemonOptions) -> int:
     rate = _check_options(options, robot)
     kinematics = Kinematics(robot)
     backend = make_backend(options.backend, robot, options.initial_q, options.viewer,
-                           options.port, options.calibration)
+                           options.port, options.calibration, keys.arm)
     session = _open(options, keys)
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)
@@ -144,7 +144,7 @@ def _check_options(options: DaemonOptions, robot: Robot) -> float:
 def _apply_realtime(options: DaemonOptions, control: ControlLoop, rate: float) -> None:
     """Apply the real-time options on this (the loop's) thread and log what happened."""
     if options.realtime.gc_freeze:
-        after_each_tick(control.stats, GcBetweenTicks(1.0 / rate, options.spin))
+        control.after_tick = GcBetweenTicks(1.0 / rate, options.spin)
     log.info("%s", describe(apply(options.realtime)))
 
 

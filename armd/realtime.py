@@ -240,8 +240,9 @@ def after_each_tick(stats: LoopStats, hook: Callable[[float, float], None]) -> N
 
     The loop accounts every tick through ``stats.record`` once the tick is
     done (and its compute time taken), so a hook there runs between ticks and
-    is never counted as the tick's compute.  A first-class hook in
-    :class:`~armd.loop.ControlLoop` would replace this wrapper.
+    is never counted as the tick's compute.  For loops that have only their
+    stats (the loop benchmark's); :class:`~armd.loop.ControlLoop` has its own
+    ``after_tick`` hook.
     """
     record = stats.record
 

@@ -310,3 +310,16 @@ def test_a_line_the_tool_strays_from_is_aborted_with_a_stop() -> None:
     assert modes == ["moving", "stopping", "idle"]
     worst = max(abs(s.q[2] - s.q_cmd[2]) for s in sink.states)
     assert worst < ROBOT.following_tolerance  # caught before a joint's own limit would
+
+
+def test_the_after_tick_hook_runs_between_ticks_once_each() -> None:
+    calls: list[tuple[float, float]] = []
+
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        loop.after_tick = lambda lateness, compute: calls.append((lateness, compute))
+        await asyncio.sleep(0.3)
+        loop.after_tick = None
+
+    loop, _, _ = run_loop(script)
+    assert 0.5 * 0.3 * 500 < len(calls) <= loop.stats.ticks  # once per tick it ran for
+    assert all(compute > 0 for _, compute in calls)

@@ -23,6 +23,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
@@ -198,6 +199,8 @@ class ControlLoop:
         self.faults: tuple[str, ...] = ()
         self.internal_errors = 0
         self.stream_ignored = 0  # stream messages of no known session that were ignored
+        #: called with (lateness, compute) [s] right after each tick (e.g. garbage collection)
+        self.after_tick: Callable[[float, float], None] | None = None
         self._clock: PeriodicClock | None = None
         self._requests: deque[Any] = deque()
         self._pending_goals = 0
@@ -320,7 +323,10 @@ class ControlLoop:
                     await self._tick(tick.time)
                 except Exception as exc:  # a bug must not take the arm down with it
                     self._internal_error(tick.time, exc)
-                self.stats.record(tick.lateness, time.monotonic() - tick.wake, tick.missed)
+                compute = time.monotonic() - tick.wake
+                self.stats.record(tick.lateness, compute, tick.missed)
+                if self.after_tick is not None:  # between ticks: never counted as compute
+                    self.after_tick(tick.lateness, compute)
         finally:
             self._stop_backend()
 
