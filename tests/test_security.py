@@ -1,0 +1,198 @@
+"""Securing armd with zenoh's own features: the recipes of docs/security.md, tested.
+
+Each test loads the very example files of ``docs/zenoh/`` (the daemon's and the
+clients'), copied to a temporary directory with their site-specific parts
+replaced: ``0.0.0.0`` and ``arm-host`` by 127.0.0.1, ``7447`` by a free port and
+``/etc/armd`` by the temporary directory (where the dictionary and the
+certificates are made).  The daemon runs as ``armd --zenoh-config FILE`` only:
+its endpoints come from the file, as in production.
+
+A refused client must fail fast, so the clients that should be turned away use
+a short ``Arm`` timeout; whether the arm moved is always checked from an
+authorised client.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from armd.client import Arm
+from armd.errors import ArmdTimeout, NotConnected
+from tests.conftest import REPO, armd_command, free_port
+
+DOCS = REPO / "docs" / "zenoh"
+USERS = {"operator": "change-me-operator", "viewer": "change-me-viewer"}
+START_TIMEOUT = 40.0  # a daemon's start on a busy 2-core VM (imports, model, zenoh)
+REFUSED_TIMEOUT = 2.0  # how long a refused client waits for the daemon
+
+
+def render(name: str, tmp: Path, port: int, replace: dict[str, str] | None = None) -> Path:
+    """Copy ``docs/zenoh/<name>`` into ``tmp`` with the site-specific parts replaced."""
+    text = (DOCS / name).read_text()
+    for old, new in {"0.0.0.0": "127.0.0.1", "arm-host": "127.0.0.1", ":7447": f":{port}",
+                     "/etc/armd": str(tmp), **(replace or {})}.items():
+        text = text.replace(old, new)
+    path = tmp / name
+    path.write_text(text)
+    return path
+
+
+def write_users(tmp: Path) -> None:
+    """The usrpwd dictionary the daemon configs point at."""
+    users = tmp / "zenoh-users.txt"
+    users.write_text("".join(f"{user}:{password}\n" for user, password in USERS.items()))
+    users.chmod(0o600)
+
+
+def connect(config: Path, timeout: float = 5.0) -> Arm:
+    """A client configured by ``config`` alone (no endpoint given to ``Arm``)."""
+    return Arm("desk6", [], zenoh_config=config, timeout=timeout)
+
+
+class Daemon:
+    """``armd --zenoh-config FILE --backend sim`` in a subprocess."""
+
+    def __init__(self, config: Path, client_config: Path) -> None:
+        self.process = subprocess.Popen(
+            armd_command("--zenoh-config", str(config), "--backend", "sim"), cwd=REPO,
+            text=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        deadline = time.monotonic() + START_TIMEOUT
+        while True:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"armd exited early: {self.process.communicate()[1]}")
+            try:
+                connect(client_config, timeout=1.0).close()
+                return
+            except NotConnected:
+                if time.monotonic() > deadline:
+                    self.stop()
+                    raise
+            time.sleep(0.1)
+
+    def stop(self) -> str:
+        """Stop the daemon; its stderr."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            return self.process.communicate(timeout=15)[1]
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.communicate()[1]
+
+
+def raw_session(port: int, proto: str = "tcp") -> zenoh.Session:
+    """A zenoh session without any credentials, straight to the daemon's port."""
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("listen/endpoints", "[]")
+    config.insert_json5("connect/endpoints", f'["{proto}/127.0.0.1:{port}"]')
+    return zenoh.open(config)
+
+
+def replies(session: zenoh.Session, key: str, message: object = None) -> list[zenoh.Reply]:
+    """Every reply (ok or error) to a query; zenoh's own timeout error left out."""
+    payload = None if message is None else msgpack.packb(message, use_bin_type=True)
+    got = list(session.get(key, payload=payload, timeout=1.0))
+    return [r for r in got if r.ok is not None or r.err.payload.to_bytes() != b"Timeout"]
+
+
+def target(arm: Arm, offset: float) -> list[float]:
+    """Home shifted by ``offset`` [rad] on every joint, inside the limits."""
+    info = arm.info()
+    lower, upper = np.array([j["position"] for j in info["joints"]]).T
+    return [float(x) for x in np.clip(np.array(info["home"]) + offset, lower + 0.05, upper - 0.05)]
+
+
+def assert_at(arm: Arm, q: list[float]) -> None:
+    """The arm is at rest at ``q``."""
+    state = arm.state()
+    assert state.mode not in ("moving", "stopping", "streaming"), state.mode
+    np.testing.assert_allclose(state.q, q, atol=0.02)  # the sim tracks within mrad
+
+
+def refused(config: Path) -> float:
+    """Try to connect with ``config``: it must raise NotConnected; how long that took."""
+    start = time.monotonic()
+    with pytest.raises(NotConnected):
+        connect(config, timeout=REFUSED_TIMEOUT).close()
+    return time.monotonic() - start
+
+
+# -- user/password -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def usrpwd(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, int, Daemon]]:
+    tmp = tmp_path_factory.mktemp("usrpwd")
+    port = free_port()
+    write_users(tmp)
+    client = render("client-usrpwd.json5", tmp, port)
+    daemon = Daemon(render("daemon-usrpwd.json5", tmp, port), client)
+    yield tmp, port, daemon
+    daemon.stop()
+
+
+def test_usrpwd_operator_drives_the_arm(usrpwd: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = usrpwd
+    with connect(render("client-usrpwd.json5", tmp, port)) as arm:
+        assert arm.info()["arm"] == "desk6"
+        q = target(arm, 0.15)
+        assert arm.move_joints(q, timeout=30).wait(timeout=30) == "succeeded"
+        assert_at(arm, q)
+        arm.home(timeout=30)
+
+
+@pytest.mark.parametrize("credentials", ["none", "wrong password", "unknown user"])
+def test_usrpwd_refuses_a_client_without_valid_credentials(
+    usrpwd: tuple[Path, int, Daemon], credentials: str
+) -> None:
+    tmp, port, _ = usrpwd
+    line = 'usrpwd: { user: "operator", password: "change-me-operator" },'
+    new = {"none": "", "wrong password": line.replace("change-me-operator", "guess"),
+           "unknown user": line.replace('"operator"', '"intruder"')}[credentials]
+    config = render("client-usrpwd.json5", tmp, port, {line: new})
+    assert line not in config.read_text()
+    assert refused(config) < REFUSED_TIMEOUT + 5.0  # fails fast, no hang
+
+
+def test_usrpwd_raw_session_without_credentials_reaches_nothing(
+    usrpwd: tuple[Path, int, Daemon],
+) -> None:
+    tmp, port, _ = usrpwd
+    with connect(render("client-usrpwd.json5", tmp, port)) as arm:
+        arm.home(timeout=30)
+        home = arm.state().q.tolist()
+        q = target(arm, -0.15)
+        intruder = raw_session(port)
+        try:
+            time.sleep(0.5)  # the handshake is refused; a link would be up by now
+            assert intruder.info.peers_zid() == []
+            keys = arm.keys
+            assert replies(intruder, keys.info) == []
+            goal = {"type": "joint", "q": q, "speed": 1.0, "client": {"id": "x", "priority": 9}}
+            assert replies(intruder, keys.goal, goal) == []
+            # a motion the operator started is not stopped by the intruder's stops
+            handle = arm.move_joints(target(arm, 0.15), speed=0.3, wait=False)
+            for _ in range(10):
+                intruder.put(keys.stop, b"")
+                time.sleep(0.05)
+            assert handle.wait(timeout=30) == "succeeded"
+            arm.home(timeout=30)
+            assert_at(arm, home)  # and the intruder's goal never ran
+        finally:
+            intruder.close()
