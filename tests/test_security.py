@@ -32,7 +32,10 @@ from armd.errors import ArmdTimeout, NotConnected
 from tests.conftest import REPO, armd_command, free_port
 
 DOCS = REPO / "docs" / "zenoh"
-USERS = {"operator": "change-me-operator", "viewer": "change-me-viewer"}
+#: The dictionary: the passwords of client-usrpwd.json5 and client-viewer.json5, and a
+#: user that daemon-acl.json5 names in no subject.
+USERS = {"operator": "change-me-operator", "viewer": "change-me-viewer",
+         "stranger": "change-me-stranger"}
 START_TIMEOUT = 40.0  # a daemon's start on a busy 2-core VM (imports, model, zenoh)
 REFUSED_TIMEOUT = 2.0  # how long a refused client waits for the daemon
 
@@ -196,3 +199,76 @@ def test_usrpwd_raw_session_without_credentials_reaches_nothing(
             assert_at(arm, home)  # and the intruder's goal never ran
         finally:
             intruder.close()
+
+
+# -- access control ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def acl(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, int, Daemon]]:
+    tmp = tmp_path_factory.mktemp("acl")
+    port = free_port()
+    write_users(tmp)
+    client = render("client-usrpwd.json5", tmp, port)
+    daemon = Daemon(render("daemon-acl.json5", tmp, port), client)
+    yield tmp, port, daemon
+    daemon.stop()
+
+
+def test_acl_operator_may_do_everything(acl: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = acl
+    with connect(render("client-usrpwd.json5", tmp, port)) as arm:
+        arm.home(timeout=30)
+        q = target(arm, 0.15)
+        assert arm.move_joints(q, timeout=30).wait(timeout=30) == "succeeded"
+        assert_at(arm, q)
+        # its stop is obeyed: a slow motion ends before its target
+        handle = arm.move_joints(target(arm, -0.15), speed=0.2, wait=False)
+        time.sleep(0.3)
+        arm.stop(wait=True)
+        assert handle.status != "succeeded"
+        arm.home(timeout=30)
+
+
+def test_acl_viewer_watches_but_cannot_command(acl: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = acl
+    with connect(render("client-usrpwd.json5", tmp, port)) as operator, \
+            connect(render("client-viewer.json5", tmp, port), timeout=REFUSED_TIMEOUT) as viewer:
+        operator.home(timeout=30)
+        home = operator.state().q.tolist()
+        # it watches: state, events, info, fk
+        assert viewer.state().seq > 0
+        assert viewer.info()["arm"] == "desk6"
+        pose = viewer.fk(home)
+        assert len(viewer.ik(pose["p"], pose["quat_xyzw"], seed=home)["q"]) == len(home)
+        events: list[dict[str, object]] = []
+        viewer.on_event(events.append)
+        # its goal finds no queryable: no reply, the arm does not move
+        with pytest.raises(ArmdTimeout):
+            viewer.move_joints(target(viewer, 0.15), wait=False)
+        # its stops do not stop the operator's motion
+        handle = operator.move_joints(target(operator, -0.15), speed=0.3, wait=False)
+        for _ in range(10):
+            viewer.stop()
+            time.sleep(0.05)
+        assert handle.wait(timeout=30) == "succeeded"
+        assert events, "the viewer sees the operator's goal events"
+        # its stream does not move the arm
+        q = operator.state().q.tolist()
+        with viewer.stream(timeout=0.5, stop_on_exit=False) as stream:
+            for k in stream.ticks(20.0):
+                stream.joints(target(viewer, 0.15))
+                if k == 10:
+                    break
+        time.sleep(0.3)
+        assert_at(operator, q)
+        operator.home(timeout=30)
+        assert_at(operator, home)
+
+
+def test_acl_denies_a_user_it_does_not_name(acl: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = acl
+    stranger = render("client-usrpwd.json5", tmp, port, {
+        '"operator", password: "change-me-operator"': '"stranger", password: "change-me-stranger"'})
+    assert "stranger" in stranger.read_text()
+    refused(stranger)  # authenticated, but default_permission deny: not even info
