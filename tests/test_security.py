@@ -41,10 +41,16 @@ REFUSED_TIMEOUT = 2.0  # how long a refused client waits for the daemon
 
 
 def render(name: str, tmp: Path, port: int, replace: dict[str, str] | None = None) -> Path:
-    """Copy ``docs/zenoh/<name>`` into ``tmp`` with the site-specific parts replaced."""
+    """Copy ``docs/zenoh/<name>`` into ``tmp`` with the site-specific parts replaced.
+
+    ``replace`` (applied first, each must be found) changes the file for a test case.
+    """
     text = (DOCS / name).read_text()
+    for old, new in (replace or {}).items():
+        assert old in text, f"{old!r} is not in {name}"
+        text = text.replace(old, new)
     for old, new in {"0.0.0.0": "127.0.0.1", "arm-host": "127.0.0.1", ":7447": f":{port}",
-                     "/etc/armd": str(tmp), **(replace or {})}.items():
+                     "/etc/armd": str(tmp)}.items():
         text = text.replace(old, new)
     path = tmp / name
     path.write_text(text)
@@ -169,7 +175,6 @@ def test_usrpwd_refuses_a_client_without_valid_credentials(
     new = {"none": "", "wrong password": line.replace("change-me-operator", "guess"),
            "unknown user": line.replace('"operator"', '"intruder"')}[credentials]
     config = render("client-usrpwd.json5", tmp, port, {line: new})
-    assert line not in config.read_text()
     assert refused(config) < REFUSED_TIMEOUT + 5.0  # fails fast, no hang
 
 
@@ -270,5 +275,124 @@ def test_acl_denies_a_user_it_does_not_name(acl: tuple[Path, int, Daemon]) -> No
     tmp, port, _ = acl
     stranger = render("client-usrpwd.json5", tmp, port, {
         '"operator", password: "change-me-operator"': '"stranger", password: "change-me-stranger"'})
-    assert "stranger" in stranger.read_text()
     refused(stranger)  # authenticated, but default_permission deny: not even info
+
+
+# -- TLS -----------------------------------------------------------------------------
+
+OPENSSL = shutil.which("openssl")
+
+
+def openssl(*args: str | Path, cwd: Path) -> None:
+    assert OPENSSL is not None
+    subprocess.run([OPENSSL, *map(str, args)], cwd=cwd, check=True, capture_output=True,
+                   timeout=60)
+
+
+def make_pki(folder: Path, hosts: str = "IP:127.0.0.1") -> Path:
+    """A throwaway CA, the daemon's certificate (for ``hosts``) and a client's (CN operator).
+
+    The same commands as docs/security.md: EC P-256 keys, PEM files.
+    """
+    folder.mkdir(parents=True)
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    openssl("req", "-x509", *ec, "-days", "2", "-subj", "/CN=armd test CA",
+            "-keyout", "ca.key", "-out", "ca.pem",
+            "-addext", "basicConstraints=critical,CA:TRUE",
+            "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=folder)
+    extensions = {
+        "daemon": ("desk6", f"subjectAltName={hosts}\nextendedKeyUsage=serverAuth\n"),
+        "client": ("operator", "extendedKeyUsage=clientAuth\n"),
+    }
+    for name, (cn, ext) in extensions.items():
+        (folder / f"{name}.ext").write_text(ext)
+        openssl("req", *ec, "-subj", f"/CN={cn}", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+                cwd=folder)
+        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+                "-CAcreateserial", "-days", "2", "-extfile", f"{name}.ext",
+                "-out", f"{name}.pem", cwd=folder)
+    for key in folder.glob("*.key"):
+        key.chmod(0o600)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``tls/`` (the CA the daemons trust) and ``other/`` (an unrelated CA) in one folder."""
+    if OPENSSL is None:
+        pytest.skip("the openssl command is not installed: it makes the test certificates")
+    tmp = tmp_path_factory.mktemp("pki")
+    make_pki(tmp / "tls")
+    make_pki(tmp / "other")
+    return tmp
+
+
+@pytest.fixture(scope="module")
+def tls(pki: Path) -> Iterator[tuple[Path, int, Daemon]]:
+    port = free_port()
+    daemon = Daemon(render("daemon-tls.json5", pki, port), render("client-tls.json5", pki, port))
+    yield pki, port, daemon
+    daemon.stop()
+
+
+@pytest.fixture(scope="module")
+def mtls(pki: Path) -> Iterator[tuple[Path, int, Daemon]]:
+    port = free_port()
+    daemon = Daemon(render("daemon-mtls.json5", pki, port), render("client-mtls.json5", pki, port))
+    yield pki, port, daemon
+    daemon.stop()
+
+
+def test_tls_client_trusting_the_ca_drives_the_arm(tls: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = tls
+    with connect(render("client-tls.json5", tmp, port)) as arm:
+        arm.home(timeout=30)
+        q = target(arm, 0.15)
+        assert arm.move_joints(q, timeout=30).wait(timeout=30) == "succeeded"
+        assert_at(arm, q)
+        arm.home(timeout=30)
+
+
+@pytest.mark.parametrize("client", ["plain tcp", "another CA", "no CA"])
+def test_tls_refuses_plain_tcp_and_untrusted_daemons(
+    tls: tuple[Path, int, Daemon], client: str
+) -> None:
+    tmp, port, _ = tls
+    change = {"plain tcp": {'"tls/arm-host': '"tcp/arm-host'},
+              "another CA": {"/etc/armd/tls/ca.pem": "/etc/armd/other/ca.pem"},
+              "no CA": {'tls: { root_ca_certificate: "/etc/armd/tls/ca.pem" }': "tls: {}"}}[client]
+    refused(render("client-tls.json5", tmp, port, change))
+
+
+def test_tls_raw_tcp_session_reaches_nothing(tls: tuple[Path, int, Daemon]) -> None:
+    _, port, _ = tls
+    intruder = raw_session(port)
+    try:
+        time.sleep(0.5)
+        assert intruder.info.peers_zid() == []
+        assert replies(intruder, "armd/desk6/info") == []
+    finally:
+        intruder.close()
+
+
+def test_mtls_client_with_a_certificate_drives_the_arm(mtls: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = mtls
+    with connect(render("client-mtls.json5", tmp, port)) as arm:
+        arm.home(timeout=30)
+        q = target(arm, -0.15)
+        assert arm.move_joints(q, timeout=30).wait(timeout=30) == "succeeded"
+        assert_at(arm, q)
+        arm.home(timeout=30)
+
+
+@pytest.mark.parametrize("client", ["no certificate", "certificate of another CA"])
+def test_mtls_refuses_a_client_without_a_trusted_certificate(
+    mtls: tuple[Path, int, Daemon], client: str
+) -> None:
+    tmp, port, _ = mtls
+    if client == "no certificate":
+        config = render("client-tls.json5", tmp, port)  # trusts the CA, shows no certificate
+    else:
+        config = render("client-mtls.json5", tmp, port, {
+            "/etc/armd/tls/client.": "/etc/armd/other/client."})
+    refused(config)
