@@ -204,9 +204,6 @@ def test_a_write_that_raises_faults_safely_and_recovers(error: Exception) -> Non
     assert kinds.count("fault") == 1 and kinds.count("fault_cleared") == 1  # no flapping
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: ControlLoop._stop_backend calls backend.stop() "
-                   "outside any try/except: a backend whose stop raises makes run() raise at "
-                   "shutdown ('the stop path never raises')")
 def test_a_backend_whose_stop_raises_still_shuts_down_cleanly() -> None:
     async def script(loop: ControlLoop, sink: Sink, backend: FaultyBackend) -> None:
         loop.submit(JointGoal(TARGET))
@@ -233,7 +230,6 @@ def test_a_backend_stop_raising_while_faulting_does_not_crash_the_loop() -> None
         assert sink.goal_statuses(goal)[-1] == "aborted"
         backend.read_error = None
         await wait_for(lambda: loop.mode is Mode.IDLE, 3.0, "recovery")
-        backend.stop_error = None  # let the shutdown's stop pass (see the xfail above)
 
     run_loop(script)
 

@@ -14,9 +14,10 @@ client sends what hypothesis draws to ``goal``, ``ik``, ``fk`` and ``info``
   position limits and within the velocity and acceleration limits.
 
 Hypothesis runs derandomized with bounded ``max_examples`` so CI is
-reproducible and the module takes about a minute.  Known bugs are written as
-strict xfail tests at the end; while they are open, the fuzz properties accept
-the exact error they produce (see :data:`KNOWN_BUGS`) and count it.
+reproducible and the module takes about a minute.  The bugs it found (deep
+nesting, a huge line, a tiny speed, huge error replies) have regression tests at
+the end; an open one would be written there as a strict xfail, with the exact
+error it produces listed in :data:`KNOWN_BUGS` so the fuzz properties count it.
 """
 
 from __future__ import annotations
@@ -49,12 +50,10 @@ CODES = {"malformed", "invalid", "unknown_type", "out_of_range", "unavailable", 
 QUERY_TIMEOUT = 20.0  # [s] generous: a 10,000-pose fk batch takes ~0.2 s here
 MAX_REQUEST_BYTES = 1 << 20
 
-#: Open bugs (see the xfail tests below): an ``internal`` answer whose message holds
-#: this text is counted under the test's name instead of failing the fuzz run.
-KNOWN_BUGS = {
-    "maximum recursion depth exceeded": "test_nesting_just_under_the_decoder_limit_is_not_internal",
-    "zero limits conflict": "test_a_linear_goal_with_a_huge_displacement_is_refused",
-}
+#: Bugs found by this file and fixed (their regression tests are at the end): an
+#: ``internal`` answer whose message holds such a text would be counted under the
+#: test's name instead of failing the run. None open.
+KNOWN_BUGS: dict[str, str] = {}
 
 
 def settings_for(examples: int) -> settings:
@@ -284,8 +283,7 @@ RAW_BYTES = (st.binary(max_size=64)
                                 b"\x80\x80", b"\xa4type\xa5joint",
                                 b"\xd5\xff\x00\x00", b"\x81\xd5\xff\x00\x00\x01",
                                 b"\x00" * (MAX_REQUEST_BYTES + 1)])
-             # nesting kept below ~900 levels: the open bug at ~1000 has its own xfail test
-             | st.builds(_deep, st.integers(1, 900), st.just(b"\x01"),
+             | st.builds(_deep, st.integers(1, 1100), st.just(b"\x01"),
                          st.sampled_from([b"\x91", b"\x81\xa1k"]))
              | st.builds(_deep, st.integers(1100, 200_000)))
 
@@ -491,7 +489,7 @@ def test_valid_goals_and_streams_interleaved_stay_within_limits(fuzz: Fuzz) -> N
     fuzz.check_batch("interleaved valid", started)
 
 
-# -- known bugs: strict xfail until fixed ---------------------------------------------------
+# -- regression tests of the bugs this file found (fixed) -----------------------------------
 
 def _answer(fuzz: Fuzz, name: str, payload: bytes) -> dict[str, Any]:
     key = getattr(fuzz.arm.keys, name)
@@ -502,9 +500,6 @@ def _answer(fuzz: Fuzz, name: str, payload: bytes) -> dict[str, Any]:
     return msgpack.unpackb(reply.err.payload.to_bytes())  # type: ignore[no-any-return]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a value nested ~1000 deep decodes (msgpack's limit "
-                   "is ~1024) but its repr in the error message raises RecursionError: "
-                   "'internal' on goal, fk and ik")
 @pytest.mark.parametrize("name", ["goal", "fk", "ik"])
 def test_nesting_just_under_the_decoder_limit_is_not_internal(fuzz: Fuzz, name: str) -> None:
     nested = _deep(1000)
@@ -516,9 +511,6 @@ def test_nesting_just_under_the_decoder_limit_is_not_internal(fuzz: Fuzz, name: 
     assert answer.get("error") in ("malformed", "invalid", "unknown_type"), answer
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a relative linear goal of 1e300 m reaches Ruckig "
-                   "with zero limits ('zero limits conflict'): 'internal' instead of "
-                   "out_of_range/unreachable")
 def test_a_linear_goal_with_a_huge_displacement_is_refused(fuzz: Fuzz) -> None:
     fuzz.rest()
     answer = _answer(fuzz, "goal", _pack({"type": "linear", "p": [1e300, 0.0, 0.0],
@@ -526,9 +518,6 @@ def test_a_linear_goal_with_a_huge_displacement_is_refused(fuzz: Fuzz) -> None:
     assert answer.get("error") in ("out_of_range", "unreachable"), answer
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a joint goal at a tiny speed (1e-5, inside (0, 1]) "
-                   "is accepted, then aborted with 'Ruckig rejected the motion: -101 is not a "
-                   "valid Result.' (velocity/acceleration/jerk scaled by s, s^2, s^3 underflow)")
 @pytest.mark.parametrize("speed", [1e-5, 1e-300])
 def test_a_tiny_speed_is_refused_or_followed(fuzz: Fuzz, speed: float) -> None:
     fuzz.rest()
@@ -548,9 +537,6 @@ def test_a_tiny_speed_is_refused_or_followed(fuzz: Fuzz, speed: float) -> None:
         fuzz.arm.session.put(fuzz.arm.keys.stop, b"")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: error messages repr the whole offending value: a "
-                   "1 MB 'type' list makes a ~580 kB error reply, built on the loop's thread "
-                   "(~28 ms per request, ~12 missed ticks each)")
 @pytest.mark.parametrize("name", ["goal", "fk"])
 def test_error_replies_stay_small_whatever_the_request(fuzz: Fuzz, name: str) -> None:
     big = [0.5] * (MAX_REQUEST_BYTES // 9 - 1000)

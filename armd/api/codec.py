@@ -6,6 +6,7 @@ failure becomes a :class:`RequestError` naming what was wrong.
 
 from __future__ import annotations
 
+import reprlib
 from typing import Any
 
 import msgpack
@@ -14,8 +15,18 @@ from armd.errors import RequestError
 
 #: MIME type of every armd payload.
 ENCODING = "application/msgpack"
-#: Largest request accepted [bytes]; a goal is a few hundred.
+#: Largest request accepted [bytes]: an fk/ik batch (answered in the worker).
 MAX_REQUEST_BYTES = 1 << 20
+#: Largest goal, stream or control request [bytes] (decoded on the loop's thread;
+#: a goal is a few hundred).
+MAX_COMMAND_BYTES = 1 << 16
+#: Deepest nesting of maps and lists a request may have (armd's are 3 deep).
+MAX_DEPTH = 16
+
+_short = reprlib.Repr()  # (keyword arguments only from Python 3.12)
+_short.maxlevel, _short.maxstring, _short.maxother = 2, 40, 160
+_short.maxlist = _short.maxtuple = 6
+_short.maxdict = 4
 
 
 _packer = msgpack.Packer(use_bin_type=True)
@@ -42,27 +53,56 @@ def decode(payload: bytes, limit: int | None = MAX_REQUEST_BYTES) -> Any:
     if not payload:
         raise RequestError("malformed", "payload is empty; expected a msgpack map")
     try:
-        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        message = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except msgpack.StackError as exc:
         raise RequestError("malformed", "payload is nested too deeply") from exc
     except (msgpack.ExtraData, msgpack.FormatError, ValueError) as exc:
         raise RequestError("malformed", f"payload is not valid msgpack ({exc})") from exc
     except TypeError as exc:  # e.g. a map keyed by a list: valid msgpack, no Python dict
         raise RequestError("malformed", f"payload cannot be decoded ({exc})") from exc
+    if limit is not None and _depth(message) > MAX_DEPTH:
+        raise RequestError("malformed", f"payload is nested more than {MAX_DEPTH} deep")
+    return message
 
 
-def decode_map(payload: bytes, what: str) -> dict[str, Any]:
-    """Unpack a request that must be a map with string keys.
+def _depth(message: Any) -> int:
+    """How deep maps and lists nest in ``message`` (iteratively: no recursion limit)."""
+    deepest, stack = 0, [(message, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, dict):
+            children: Any = value.values()
+        elif isinstance(value, list | tuple):
+            children = value
+        else:
+            continue
+        deepest = max(deepest, depth)
+        if deepest > MAX_DEPTH:
+            return deepest
+        stack.extend((child, depth + 1) for child in children)
+    return deepest
+
+
+def show(value: Any) -> str:
+    """A short, safe repr of a request's value for an error message (never the whole value)."""
+    try:
+        return _short.repr(value)
+    except Exception:  # a value whose repr fails must not turn an error into a crash
+        return f"<{type(value).__name__}>"
+
+
+def decode_map(payload: bytes, what: str, limit: int = MAX_REQUEST_BYTES) -> dict[str, Any]:
+    """Unpack a request of at most ``limit`` bytes that must be a map with string keys.
 
     Raises:
         RequestError: ``malformed`` or ``invalid`` (not a map, non-string keys).
     """
-    message = decode(payload)
+    message = decode(payload, limit)
     if not isinstance(message, dict):
         raise RequestError(
             "invalid", f"{what} must be a msgpack map, got {type(message).__name__}"
         )
     bad_keys = [k for k in message if not isinstance(k, str)]
     if bad_keys:
-        raise RequestError("invalid", f"{what} keys must be strings, got {bad_keys[0]!r}")
+        raise RequestError("invalid", f"{what} keys must be strings, got {show(bad_keys[0])}")
     return message

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from armd.api.codec import show
 from armd.errors import RequestError
 
 #: Client ids usable as one key chunk (their liveliness token's last chunk).
@@ -72,17 +73,17 @@ def parse_client(value: Any) -> Client | None:
         raise RequestError("invalid", "client must be a map {\"id\": str, \"priority\": int}")
     unknown = sorted(set(value) - {"id", "priority"})
     if unknown:
-        raise RequestError("invalid", f"unknown field {unknown[0]!r} in client; fields: id, "
+        raise RequestError("invalid", f"unknown field {show(unknown[0])} in client; fields: id, "
                            "priority")
     client_id = value.get("id")
     if not isinstance(client_id, str) or not _CLIENT_ID.match(client_id):
-        raise RequestError("invalid", f"client id {client_id!r} must be 1..64 letters, digits, "
+        raise RequestError("invalid", f"client id {show(client_id)} must be 1..64 letters, digits, "
                            "'_', '.' or '-'")
     priority = value.get("priority", 0)
     if isinstance(priority, bool) or not isinstance(priority, int) \
             or not MIN_PRIORITY <= priority <= MAX_PRIORITY:
         raise RequestError("invalid", f"client priority must be an integer in "
-                           f"[{MIN_PRIORITY}, {MAX_PRIORITY}], got {priority!r}")
+                           f"[{MIN_PRIORITY}, {MAX_PRIORITY}], got {show(priority)}")
     return Client(client_id, priority)
 
 

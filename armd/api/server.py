@@ -20,7 +20,7 @@ import zenoh
 
 from armd import __version__
 from armd.api import worker
-from armd.api.codec import ENCODING, decode_map, encode
+from armd.api.codec import ENCODING, MAX_COMMAND_BYTES, decode_map, encode, show
 from armd.api.control import Arbiter, Client, Lease, parse_client
 from armd.api.keys import PROTOCOL, Keys
 from armd.api.validate import STREAM_TYPES, LinearGoal, PoseGoal, parse_goal, parse_stream
@@ -226,7 +226,7 @@ class ApiServer:
         arrival = self._arrive()
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
-            message = decode_map(payload, "goal")
+            message = decode_map(payload, "goal", MAX_COMMAND_BYTES)
             client = parse_client(message.pop("client", None))
             goal = parse_goal(message, self._robot, self._control.commanded_q, self._frames)
             if not isinstance(goal, StopGoal | HoldGoal):  # stopping is never arbitrated
@@ -240,7 +240,7 @@ class ApiServer:
         except Exception as exc:  # a bug must not leave the caller without an answer
             log.exception("goal request failed")
             self._reply_error(query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {exc}"})
+                                      "message": f"the daemon failed on this goal: {show(exc)}"})
 
     def _arrive(self) -> int:
         """Number the goal or stop just received (arrival order)."""
@@ -283,7 +283,7 @@ class ApiServer:
         except Exception as exc:
             log.exception("%s goal failed", goal.type)
             self._reply_error(query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {exc!r}"})
+                                      "message": f"the daemon failed on this goal: {show(exc)}"})
 
     async def _plan_pose(self, goal: PoseGoal) -> tuple[Goal, dict[str, Any]]:
         """IK from the commanded pose; the joint goal that reaches the pose."""
@@ -356,7 +356,7 @@ class ApiServer:
         except Exception as exc:
             log.exception("%s query failed", kind)
             step = worker.Step(0, encode({"error": "internal",
-                                          "message": f"the {kind} query failed: {exc!r}"}),
+                                          "message": f"the {kind} query failed: {show(exc)}"}),
                                ok=False)
         finally:
             self._queries_in_flight -= 1
@@ -378,7 +378,7 @@ class ApiServer:
         assert self._control is not None and self._robot is not None
         self.stream_messages += 1
         try:
-            message = decode_map(sample.payload.to_bytes(), "stream message")
+            message = decode_map(sample.payload.to_bytes(), "stream message", MAX_COMMAND_BYTES)
             client = parse_client(message.pop("client", None))
             command = parse_stream(message, self._robot)
             self.arbiter.check(client, "a stream")
@@ -398,10 +398,10 @@ class ApiServer:
         self.requests += 1
         try:
             payload = b"" if query.payload is None else query.payload.to_bytes()
-            message = decode_map(payload, "control request") if payload else {}
+            message = decode_map(payload, "control request", MAX_COMMAND_BYTES) if payload else {}
             unknown = sorted(set(message) - {"take", "release", "name"})
             if unknown:
-                raise RequestError("invalid", f"unknown field {unknown[0]!r} in a control "
+                raise RequestError("invalid", f"unknown field {show(unknown[0])} in a control "
                                    "request; fields: take, release, name")
             if "take" in message:
                 name = message.get("name", "")

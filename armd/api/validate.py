@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from armd.api.codec import show
 from armd.errors import RequestError
 from armd.kinematics.ik import MODES
 from armd.kinematics.service import IkQuery
@@ -96,7 +97,7 @@ def parse_goal(
         valid = ", ".join([*_GOAL_PARSERS, "pose", "linear", "gripper"])
         if "type" not in message:
             raise RequestError("invalid", f"goal has no 'type'; valid types: {valid}")
-        raise RequestError("unknown_type", f"unknown goal type {kind!r}; valid types: {valid}")
+        raise RequestError("unknown_type", f"unknown goal type {show(kind)}; valid types: {valid}")
     return parser(message, robot)
 
 
@@ -134,18 +135,21 @@ def _linear_goal(message: dict[str, Any], robot: Robot) -> LinearGoal:
     quat_xyzw = None if quat is None else _unit_quaternion(quat, "quat_xyzw")
     mode = message.get("mode", "pose")
     if mode not in ("pose", "position"):
-        raise RequestError("unknown_type", f"mode {mode!r} of a linear goal is not one of "
+        raise RequestError("unknown_type", f"mode {show(mode)} of a linear goal is not one of "
                            "pose, position")
     relative = message.get("relative", False)
     if not isinstance(relative, bool):
-        raise RequestError("invalid", f"relative must be true or false, got {relative!r}")
+        raise RequestError("invalid", f"relative must be true or false, got {show(relative)}")
     reference = message.get("reference", "base")
     if reference not in ("base", "tool"):
-        raise RequestError("invalid", f"reference {reference!r} is not one of base, tool")
+        raise RequestError("invalid", f"reference {show(reference)} is not one of base, tool")
     if not relative:
         outside = robot.workspace.violation(p)
         if outside:
             raise RequestError("out_of_range", outside)
+    elif math.sqrt(sum(x * x for x in p)) > MAX_DISPLACEMENT:
+        raise RequestError("out_of_range", f"a relative move of {show(p)} m is longer than "
+                           f"{MAX_DISPLACEMENT:g} m: no arm reaches that far")
     return LinearGoal(p, quat_xyzw, mode, relative, reference, _speed(message),
                       _plan_timeout(message))
 
@@ -162,7 +166,7 @@ def _gripper_goal(message: dict[str, Any], robot: Robot) -> Goal:
     command = message.get("command", "")
     if "command" in message:
         if command not in ("open", "close"):
-            raise RequestError("invalid", f"command {command!r} is not one of open, close")
+            raise RequestError("invalid", f"command {show(command)} is not one of open, close")
         position = gripper.open if command == "open" else gripper.closed
     else:
         position = finite_number(message["position"], "position")
@@ -243,13 +247,19 @@ def _speed(message: dict[str, Any]) -> float:
     if "speed" not in message:
         return 1.0
     speed = finite_number(message["speed"], "speed")
-    if not 0.0 < speed <= 1.0:
+    if not MIN_SPEED <= speed <= 1.0:
         raise RequestError(
-            "out_of_range", f"speed = {speed:g} is outside (0, 1] (fraction of the joint limits)"
+            "out_of_range", f"speed = {speed:g} is outside [{MIN_SPEED:g}, 1] (fraction of the "
+            f"joint limits)"
         )
     return speed
 
 
+#: Slowest ``speed`` a goal or stream may ask for: 1 % of the limits (a 100 times
+#: longer motion; slower ones would take hours and overflow the planner).
+MIN_SPEED = 0.01
+#: Longest relative straight-line move [m].
+MAX_DISPLACEMENT = 5.0
 #: Longest ``plan_timeout`` a goal may ask for [s].
 MAX_PLAN_TIMEOUT = 120.0
 
@@ -270,7 +280,7 @@ def _only_fields(
     extra = sorted(set(message) - allowed)
     if extra:
         raise RequestError(
-            "invalid", f"unknown field {extra[0]!r} in a {kind} {what}; "
+            "invalid", f"unknown field {show(extra[0])} in a {kind} {what}; "
             f"fields: {', '.join(sorted(allowed))}"
         )
 
@@ -350,7 +360,7 @@ def _ik_target(target: dict[str, Any], defaults: dict[str, Any], robot: Robot,
     mode = field("mode") or ("position" if quat_xyzw is None else "pose")
     if mode not in MODES:
         raise RequestError("unknown_type",
-                           f"{where}mode {mode!r} is not one of {', '.join(MODES)}")
+                           f"{where}mode {show(mode)} is not one of {', '.join(MODES)}")
     if mode != "position" and quat_xyzw is None:
         raise RequestError("invalid", f"{where}quat_xyzw is needed in {mode} mode")
     seed = field("seed")
@@ -384,7 +394,7 @@ def _frame(message: dict[str, Any], frames: list[str]) -> str | None:
     if frame is None:
         return None
     if not isinstance(frame, str) or frame not in frames:
-        raise RequestError("invalid", f"frame {frame!r} is not a frame of the robot; "
+        raise RequestError("invalid", f"frame {show(frame)} is not a frame of the robot; "
                            f"frames: {', '.join(frames)}")
     return frame
 
@@ -413,7 +423,7 @@ def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
     """
     kind = message.get("type")
     if kind not in STREAM_TYPES:
-        raise RequestError("unknown_type", f"stream type {kind!r} is not one of "
+        raise RequestError("unknown_type", f"stream type {show(kind)} is not one of "
                            f"{', '.join(STREAM_TYPES)}")
     fields = {"joint": {"q"}, "velocity": {"dq"}, "twist": {"v", "w", "frame"}}[kind]
     _only_fields(message, kind, {"type", "session", "seq", "timeout", "speed", *fields},
@@ -421,10 +431,10 @@ def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
     session = message.get("session")
     if not isinstance(session, str) or not 0 < len(session) <= MAX_SESSION:
         raise RequestError("invalid", f"session must be a string of 1..{MAX_SESSION} "
-                           f"characters naming the stream, got {session!r}")
+                           f"characters naming the stream, got {show(session)}")
     seq = message.get("seq")
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise RequestError("invalid", f"seq must be an integer >= 0, got {seq!r}")
+        raise RequestError("invalid", f"seq must be an integer >= 0, got {show(seq)}")
     timeout = DEFAULT_TIMEOUT
     if "timeout" in message:
         timeout = finite_number(message["timeout"], "timeout")
@@ -457,7 +467,7 @@ def _stream_values(message: dict[str, Any], kind: str, robot: Robot) -> tuple[An
                            "3 numbers each")
     frame = message.get("frame", "base")
     if frame not in ("base", "tool"):
-        raise RequestError("invalid", f"frame {frame!r} is not one of base, tool")
+        raise RequestError("invalid", f"frame {show(frame)} is not one of base, tool")
     v, w = _vector(message["v"], "v", 3), _vector(message["w"], "w", 3)
     for name, vector, limit, unit in (("v", v, robot.cartesian.speed, "m/s"),
                                       ("w", w, robot.cartesian.angular_speed, "rad/s")):

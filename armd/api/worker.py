@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 
 import msgpack
 
-from armd.api.codec import decode_map
+from armd.api.codec import decode_map, show
 from armd.api.validate import parse_fk, parse_ik
 from armd.errors import RequestError
 from armd.kinematics import service
@@ -113,8 +113,8 @@ def resume(number: int) -> Step:
 
 
 def _internal(kind: str, exc: Exception) -> Step:
-    return Step(0, _pack({"error": "internal", "message": f"the {kind} worker failed: {exc!r}"}),
-                ok=False)
+    message = f"the {kind} worker failed: {show(exc)}"
+    return Step(0, _pack({"error": "internal", "message": message}), ok=False)
 
 
 def _pack(message: dict[str, Any]) -> bytes:

@@ -278,7 +278,12 @@ def _time_law(length: float, angle: float, limits: CartesianLimits,
     inp.max_acceleration = [bound(limits.acceleration, limits.angular_acceleration, 2)]
     inp.max_jerk = [bound(limits.jerk, limits.angular_jerk, 3)]
     trajectory = ruckig.Trajectory(1)
-    ruckig.Ruckig(1).calculate(inp, trajectory)
+    try:
+        result = ruckig.Ruckig(1).calculate(inp, trajectory)
+    except (ruckig.RuckigError, RuntimeError, ValueError) as exc:
+        raise PathError(f"no time law fits this line at this speed ({exc})") from exc
+    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise PathError(f"no time law fits this line at this speed ({result})")
     return trajectory
 
 

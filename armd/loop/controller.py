@@ -365,11 +365,12 @@ class ControlLoop:
             self._clock.close()
         try:
             self.backend.stop()
-        finally:
-            try:
-                self.backend.close()
-            except Exception:  # the stop path never raises
-                log.exception("backend close failed")
+        except Exception:  # the stop path never raises
+            log.exception("backend stop failed")
+        try:
+            self.backend.close()
+        except Exception:
+            log.exception("backend close failed")
 
     async def _tick(self, t: float) -> None:
         self._now = t
