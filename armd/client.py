@@ -197,8 +197,10 @@ class Arm:
 
     Args:
         name: the arm's name (its key prefix ``armd/<name>/``).
-        connect: zenoh endpoint(s) of the daemon (or of a router).
-        zenoh_config: a zenoh JSON5 config file instead of the defaults.
+        connect: zenoh endpoint(s) of the daemon (or of a router); default: the
+            config file's, or without one ``tcp/127.0.0.1:7447``.
+        zenoh_config: a zenoh JSON5 config file instead of the defaults (TLS,
+            credentials: see docs/security.md).
         timeout: how long to wait for the daemon to answer [s].
         client_id: this client's id in control arbitration (default: a random one).
         priority: its priority: a goal or stream of a higher priority than the
@@ -209,10 +211,12 @@ class Arm:
     """
 
     def __init__(
-        self, name: str = "desk6", connect: str | Sequence[str] = DEFAULT_ENDPOINT,
+        self, name: str = "desk6", connect: str | Sequence[str] | None = None,
         *, zenoh_config: str | Path | None = None, timeout: float = 5.0,
         client_id: str | None = None, priority: int = 0,
     ) -> None:
+        if connect is None:  # the config file's endpoints, else the local daemon
+            connect = [] if zenoh_config is not None else DEFAULT_ENDPOINT
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         self.keys = Keys(name)
         self.timeout = timeout
@@ -570,9 +574,10 @@ class Arm:
             except ArmdTimeout:
                 pass
             if time.monotonic() > deadline:
+                where = ", ".join(endpoints) or "the endpoints of the zenoh config file"
                 raise NotConnected(
-                    f"no armd for arm {self.keys.arm!r} answers on {', '.join(endpoints)}; "
-                    f"is the daemon running (armd --name {self.keys.arm})?"
+                    f"no armd for arm {self.keys.arm!r} answers on {where}; is the daemon "
+                    f"running (armd --name {self.keys.arm}), and are the credentials right?"
                 )
             time.sleep(0.05)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import os
@@ -210,12 +211,24 @@ def _open(options: DaemonOptions, keys: Keys) -> zenoh.Session:
     listen = options.listen
     if listen is None and options.zenoh_config is None:
         listen = (DEFAULT_ENDPOINT,)
-    for endpoint in listen or ():
+    config = zenoh_config(listen, options.connect or None, options.zenoh_config)
+    for endpoint in _listen_endpoints(config):  # the file's too, not only --listen
         if not is_loopback(endpoint):
             log.warning("armd: listening beyond this machine on %s: anyone who reaches it "
-                        "can command the arm", endpoint)
-    config = zenoh_config(listen, options.connect or None, options.zenoh_config)
+                        "can command the arm, unless its zenoh config requires credentials "
+                        "(docs/security.md)", endpoint)
     return open_session(config, f"armd {keys.arm}")
+
+
+def _listen_endpoints(config: zenoh.Config) -> list[str]:
+    """The endpoints a zenoh config listens on (a mode-keyed map counts all of its lists)."""
+    try:
+        value = json.loads(config.get_json("listen/endpoints"))
+    except (ValueError, zenoh.ZError):
+        return []
+    if isinstance(value, dict):
+        return [e for endpoints in value.values() for e in endpoints]
+    return list(value) if isinstance(value, list) else []
 
 
 def _refuse_duplicate(session: zenoh.Session, keys: Keys, expect_peers: bool) -> None:

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -17,7 +18,7 @@ import pytest
 from armd.client import Arm, ArmState
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import load_robot
-from tests.conftest import Daemon, armd_command, free_port, start_daemon
+from tests.conftest import REPO, Daemon, armd_command, free_port, start_daemon
 
 ROBOT = load_robot("desk6")
 HOME = np.array(ROBOT.home)
@@ -202,9 +203,9 @@ BAD_INPUT = [
     ("q below limit", pack({"type": "joint", "q": [*Q_OK[:2], -2.7, *Q_OK[3:]]}),
      "out_of_range", "joint j3: [-2.6, 0.35] rad"),
     ("speed zero", pack({"type": "joint", "q": Q_OK, "speed": 0}), "out_of_range",
-     "speed = 0 is outside (0, 1]"),
+     "speed = 0 is outside [0.01, 1]"),
     ("speed above one", pack({"type": "home", "speed": 1.5}), "out_of_range",
-     "speed = 1.5 is outside (0, 1]"),
+     "speed = 1.5 is outside [0.01, 1]"),
     ("speed nan", pack({"type": "home", "speed": float("nan")}), "invalid",
      "speed must be finite"),
     ("speed not a number", pack({"type": "joint", "q": Q_OK, "speed": "fast"}), "invalid",
@@ -213,7 +214,10 @@ BAD_INPUT = [
      "unknown field 'sped'"),
     ("field on stop", pack({"type": "stop", "now": True}), "invalid", "unknown field 'now'"),
     ("map keyed by a list", b"\x81\x91\x01\x01", "malformed", "cannot be decoded"),
-    ("nested too deeply", b"\x91" * 100_000 + b"\x01", "malformed", "nested too deeply"),
+    ("nested too deeply", b"\x91" * 60_000 + b"\x01", "malformed", "nested too deeply"),
+    ("nested over 16", b"\x91" * 17 + b"\x01", "malformed", "nested more than 16 deep"),
+    ("too big for a goal", pack({"type": "joint", "q": [0.0] * 9000}), "malformed",
+     "the limit is 65536"),
     ("non-string key", pack({1: "joint"}), "invalid", "keys must be strings"),
 ]
 
@@ -373,3 +377,24 @@ def test_a_gripper_goal_on_an_arm_without_one_is_refused(arm: Arm) -> None:
     with pytest.raises(RequestError, match="desk6 has no gripper") as refused:
         arm.gripper("open")
     assert refused.value.code == "unknown_type"
+
+
+def test_listening_beyond_loopback_from_a_config_file_is_logged(tmp_path: Path) -> None:
+    config = tmp_path / "open.json5"
+    port = free_port()
+    config.write_text(f'{{mode: "peer", listen: {{endpoints: ["tcp/0.0.0.0:{port}"]}}, '
+                      'scouting: {multicast: {enabled: false}, gossip: {enabled: false}}}')
+    process = subprocess.Popen([*armd_command("--zenoh-config", str(config))], cwd=REPO,
+                               text=True, stderr=subprocess.PIPE)
+    try:
+        assert process.stderr is not None
+        deadline = time.monotonic() + 30
+        for line in process.stderr:
+            if "listening beyond this machine on tcp/0.0.0.0" in line:
+                break
+            assert time.monotonic() < deadline, "no warning"
+        else:
+            raise AssertionError("armd exited without the warning")
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.communicate(timeout=20)

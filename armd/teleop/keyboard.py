@@ -765,7 +765,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("armd-teleop: needs a terminal on stdin and stdout", file=sys.stderr)
         return 2
     try:
-        arm = Arm(args.arm, args.connect or DEFAULT_ENDPOINT, zenoh_config=args.zenoh_config,
+        arm = Arm(args.arm, args.connect or None, zenoh_config=args.zenoh_config,
                   timeout=2.0)
     except ArmdError as exc:
         print(f"armd-teleop: {exc}", file=sys.stderr)
