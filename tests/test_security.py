@@ -66,7 +66,7 @@ def write_users(tmp: Path) -> None:
 
 def connect(config: Path, timeout: float = 5.0) -> Arm:
     """A client configured by ``config`` alone (no endpoint given to ``Arm``)."""
-    return Arm("desk6", [], zenoh_config=config, timeout=timeout)
+    return Arm("desk6", zenoh_config=config, timeout=timeout)
 
 
 class Daemon:
