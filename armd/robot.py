@@ -119,6 +119,7 @@ class Servo:
 #: What the arm does when the client holding control vanishes, and on SIGTERM.
 LOSS_POLICIES = ("hold", "decelerate", "park")
 SHUTDOWN_POLICIES = ("decelerate", "park")
+FAULT_POLICIES = ("hold", "park")
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,9 @@ class Policies:
             (decelerate, then hold the pose), ``decelerate`` (to rest, idle) or
             ``park`` (move to ``park``).
         on_shutdown: on SIGTERM: ``decelerate`` or ``park``.
+        on_fault: after a fault: ``hold`` (where the fault left it, until a new
+            goal) or ``park`` (once the backend works again, move to ``park``;
+            during the fault nothing can move).
         park: the park pose [rad] (default: home).
         park_speed: fraction of the joint limits used to park, in (0, 1].
         torque_off_when_parked: on shutdown, switch the servos' torque off once
@@ -139,6 +143,7 @@ class Policies:
 
     on_client_loss: str = "decelerate"
     on_shutdown: str = "decelerate"
+    on_fault: str = "hold"
     park: tuple[float, ...] | None = None
     park_speed: float = 0.3
     torque_off_when_parked: bool = False
@@ -428,7 +433,8 @@ def _parse_policies(table: Any, joints: tuple[Joint, ...], where: str) -> Polici
     unknown = sorted(set(table) - known)
     if unknown:
         raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
-    for name, allowed in (("on_client_loss", LOSS_POLICIES), ("on_shutdown", SHUTDOWN_POLICIES)):
+    for name, allowed in (("on_client_loss", LOSS_POLICIES), ("on_shutdown", SHUTDOWN_POLICIES),
+                          ("on_fault", FAULT_POLICIES)):
         if name in table and table[name] not in allowed:
             raise ConfigError(f"{here}: {name} must be one of {', '.join(allowed)}, "
                               f"got {table[name]!r}")
@@ -448,8 +454,9 @@ def _parse_policies(table: Any, joints: tuple[Joint, ...], where: str) -> Polici
     torque_off = table.get("torque_off_when_parked", False)
     if not isinstance(torque_off, bool):
         raise ConfigError(f"{here}: torque_off_when_parked must be true or false")
-    return Policies(table.get("on_client_loss", "decelerate"), table.get("on_shutdown",
-                    "decelerate"), park, float(speed), torque_off)
+    return Policies(table.get("on_client_loss", "decelerate"),
+                    table.get("on_shutdown", "decelerate"), table.get("on_fault", "hold"), park,
+                    float(speed), torque_off)
 
 
 def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:

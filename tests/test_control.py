@@ -144,3 +144,46 @@ def test_on_sigterm_the_arm_parks_and_only_then_the_torque_goes_off(
     np.testing.assert_allclose((ticks - 2048) * 2 * np.pi / 4096, park, atol=0.02, err_msg=err)
     assert all(bus.read_register(i, "torque_enable") == 0 for i in range(1, 7))  # then off
     assert "parked; torque off" in err, err
+
+
+def test_after_a_fault_the_arm_parks_once_the_backend_works_again() -> None:
+    import asyncio
+    import dataclasses
+
+    from armd.backends.mock import MockBackend
+    from armd.errors import BackendError
+    from armd.kinematics import Kinematics
+    from armd.loop import ControlLoop, JointGoal, LoopConfig, Mode
+    from armd.robot import Policies
+    from tests.test_loop import Sink
+
+    park = (0.0, 1.0, -1.3, 1.8708, 1.5708, 0.0)
+    robot = dataclasses.replace(DESK6, policies=Policies(on_fault="park", park=park))
+    sink, backend = Sink(), MockBackend(robot.home)
+    loop = ControlLoop(robot, backend, Kinematics(robot), LoopConfig(rate=500.0), sink)
+
+    async def main() -> None:
+        runner = asyncio.create_task(loop.run())
+        await loop.started.wait()
+        loop.submit(JointGoal(tuple(AWAY), speed=0.5))
+        await asyncio.sleep(0.3)
+        backend.fail_reads = BackendError("bus unplugged")
+        while loop.mode is not Mode.FAULT:
+            await asyncio.sleep(0.01)
+        held = loop.commanded_q
+        await asyncio.sleep(0.3)
+        assert loop.commanded_q == held  # nothing moves during the fault
+        backend.fail_reads = None
+        for _ in range(1000):
+            if loop.mode is Mode.IDLE and np.allclose(loop.commanded_q, park, atol=1e-9):
+                break
+            await asyncio.sleep(0.01)
+        loop.request_shutdown()
+        await asyncio.wait_for(runner, 10)
+
+    asyncio.run(main())
+    np.testing.assert_allclose(loop.commanded_q, park, atol=1e-9)
+    parks = [e for e in sink.events if e["kind"] == "goal" and e["type"] == "park"]
+    assert [e["status"] for e in parks] == ["active", "succeeded"]
+    kinds = [e["kind"] for e in sink.events]
+    assert kinds.index("fault_cleared") < kinds.index("goal", kinds.index("fault_cleared"))

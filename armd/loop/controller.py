@@ -297,12 +297,18 @@ class ControlLoop:
         self._shutdown_at = time.monotonic()
         policies = self.robot.policies
         if policies.on_shutdown == "park" and self.mode is not Mode.FAULT:
-            park = JointGoal(policies.park or self.robot.home, policies.park_speed, type="park")
-            self._parking = _GoalRecord(self._next_id, park)
-            self._next_id += 1
+            self._parking = self._park_record()
             self._requests.append(self._parking)
             return
         self.request_stop()
+
+    def _park_record(self) -> _GoalRecord:
+        """A goal to the robot's park pose, at its park speed, with a fresh id."""
+        policies = self.robot.policies
+        park = JointGoal(policies.park or self.robot.home, policies.park_speed, type="park")
+        record = _GoalRecord(self._next_id, park)
+        self._next_id += 1
+        return record
 
     # -- running ---------------------------------------------------------------
 
@@ -842,6 +848,8 @@ class ControlLoop:
         cleared, self.faults = self.faults, ()
         self.sink.event({"kind": "fault_cleared", "t": t, "faults": list(cleared)})
         self._set_mode(t, Mode.IDLE)
+        if self.robot.policies.on_fault == "park" and self._shutdown_at is None:
+            self._requests.append(self._park_record())  # from where it is, jerk-limited
 
     def _internal_error(self, t: float, exc: Exception) -> None:
         """A bug in a tick: log it, fault (the backend holds the arm), keep ticking."""
