@@ -12,14 +12,16 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from armd.client import Arm
+from armd.client import Arm, ArmState
 from armd.errors import NotConnected
 
 REPO = Path(__file__).resolve().parent.parent
@@ -98,3 +100,36 @@ def arm(sim_daemon: Daemon) -> Iterator[Arm]:
     with sim_daemon.arm() as client:
         client.home(timeout=20)
         yield client
+
+
+class Recorder:
+    """Collects the state samples and events a client receives, thread-safely."""
+
+    def __init__(self, arm: Arm) -> None:
+        self.states: list[ArmState] = []
+        self.events: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._off = [arm.subscribe(self._state), arm.on_event(self._event)]
+
+    def _state(self, state: ArmState) -> None:
+        with self._lock:
+            self.states.append(state)
+
+    def _event(self, event: dict[str, Any]) -> None:
+        with self._lock:
+            self.events.append(event)
+
+    def close(self) -> None:
+        """Stop recording."""
+        for off in self._off:
+            off()
+
+    def snapshot(self) -> tuple[list[ArmState], list[dict[str, Any]]]:
+        """Copies of what was recorded so far."""
+        with self._lock:
+            return list(self.states), list(self.events)
+
+    def goal_statuses(self, goal_id: int) -> list[str]:
+        """The statuses goal ``goal_id`` went through, in order."""
+        with self._lock:
+            return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]

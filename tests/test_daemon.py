@@ -6,7 +6,6 @@ import itertools
 import math
 import signal
 import subprocess
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -19,36 +18,15 @@ from armd.client import Arm, ArmState
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import load_robot
 from tests.conftest import REPO, Daemon, armd_command, free_port, start_daemon
+from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
 HOME = np.array(ROBOT.home)
 FAR = np.array([1.2, 0.6, -0.8, 0.9, 0.4, -1.5])  # about 1.3 s from home at full speed
 
 
-class Recorder:
-    """Collects state samples and events from a client's subscriptions."""
-
-    def __init__(self, arm: Arm) -> None:
-        self.states: list[ArmState] = []
-        self.events: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._off = [arm.subscribe(self._state), arm.on_event(self._event)]
-
-    def _state(self, state: ArmState) -> None:
-        with self._lock:
-            self.states.append(state)
-
-    def _event(self, event: dict[str, Any]) -> None:
-        with self._lock:
-            self.events.append(event)
-
-    def close(self) -> None:
-        for off in self._off:
-            off()
-
-    def goal_statuses(self, goal_id: int) -> list[str]:
-        with self._lock:
-            return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]
+class Recorder(SharedRecorder):
+    """The shared recorder, with the mode changes of a goal."""
 
     def modes(self, since_goal: int | None = None) -> list[str]:
         """Mode changes, from the activation of goal ``since_goal`` on (all if None).

@@ -31,10 +31,11 @@ from armd.backends.mock import MockBackend
 from armd.client import Arm, ArmState
 from armd.errors import ArmdTimeout, BackendError, NotConnected, RequestError
 from armd.kinematics import Kinematics
-from armd.loop import ControlLoop, JointGoal, LoopConfig, Mode, StateSample
+from armd.loop import ControlLoop, JointGoal, Mode, StateSample
 from armd.robot import FloatArray, load_robot
 from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
-from tests.conftest import REPO, Daemon, free_port, start_daemon
+from tests.conftest import REPO, Daemon, Recorder, free_port, start_daemon
+from tests.test_loop import run_loop as run_mock_loop
 
 ROBOT = load_robot("desk6")
 KINEMATICS = Kinematics(ROBOT)
@@ -106,20 +107,7 @@ Script = Callable[[ControlLoop, Sink, FaultyBackend], Awaitable[None]]
 
 
 def run_loop(script: Script) -> tuple[ControlLoop, Sink, FaultyBackend]:
-    sink = Sink()
-    backend = FaultyBackend(ROBOT.home)
-    loop = ControlLoop(ROBOT, backend, KINEMATICS, LoopConfig(rate=500.0), sink)
-
-    async def main() -> None:
-        runner = asyncio.create_task(loop.run())
-        await loop.started.wait()
-        try:
-            await script(loop, sink, backend)
-        finally:
-            loop.request_shutdown()
-            await asyncio.wait_for(runner, 10)
-
-    asyncio.run(main())
+    loop, sink, backend = run_mock_loop(script, backend=FaultyBackend(ROBOT.home), sink=Sink())
     return loop, sink, backend
 
 
@@ -283,32 +271,6 @@ def test_a_backend_read_blocking_100_ms_mid_motion_keeps_to_the_wall_clock() -> 
 
 # -- real processes: clients killed, the router killed -----------------------------------
 
-class Recorder:
-    """Every state sample a client receives."""
-
-    def __init__(self, arm: Arm) -> None:
-        self.states: list[ArmState] = []
-        self.events: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._undo = [arm.subscribe(self._state), arm.on_event(self._event)]
-
-    def _state(self, state: ArmState) -> None:
-        with self._lock:
-            self.states.append(state)
-
-    def _event(self, event: dict[str, Any]) -> None:
-        with self._lock:
-            self.events.append(event)
-
-    def stop(self) -> None:
-        for undo in self._undo:
-            undo()
-
-    def snapshot(self) -> tuple[list[ArmState], list[dict[str, Any]]]:
-        with self._lock:
-            return list(self.states), list(self.events)
-
-
 def assert_wire_limits(states: list[ArmState]) -> None:
     assert len(states) > 20
     dq = np.array([s.dq_cmd for s in states])
@@ -389,7 +351,7 @@ def test_a_client_killed_mid_twist_stream_is_stopped_by_the_watchdog(
     finally:
         client.kill()
         client.communicate()
-        recorder.stop()
+        recorder.close()
     states, events = recorder.snapshot()
     ended = [e for e in events if e["kind"] == "stream" and e["status"] == "ended"]
     assert ended and ended[-1]["reason"].startswith("watchdog"), ended
@@ -429,7 +391,7 @@ def test_a_client_killed_while_waiting_on_a_goal_leaves_the_goal_running(
     finally:
         client.kill()
         client.communicate()
-        recorder.stop()
+        recorder.close()
     assert statuses[-1] == "succeeded", statuses
     np.testing.assert_allclose(arm.state().q, FAR, atol=ROBOT.goal_tolerance)
     assert_wire_limits(recorder.snapshot()[0])
@@ -514,7 +476,7 @@ def test_the_router_vanishing_mid_stream_stops_the_arm_and_service_resumes(
         stop_sending.set()
         sender.join(2)
         assert_wire_limits(recorder.snapshot()[0])
-        recorder.stop()
+        recorder.close()
 
         router = start_router(router_endpoint)  # same endpoint: both sides reconnect
         assert answers(client, 20.0), "the old client never got an answer again"

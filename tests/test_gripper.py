@@ -9,10 +9,9 @@ from typing import Any
 import numpy as np
 
 from armd.backends.mock import MockBackend
-from armd.kinematics import Kinematics
-from armd.loop import ControlLoop, GripperGoal, JointGoal, LoopConfig, Mode
+from armd.loop import ControlLoop, GripperGoal, JointGoal, Mode
 from armd.robot import load_robot
-from tests.test_loop import Sink
+from tests.test_loop import Sink, run_loop
 
 SO101 = load_robot("so101")
 assert SO101.gripper is not None
@@ -23,20 +22,7 @@ ARM_TARGET = tuple(np.array(SO101.home) + np.array([0.4, -0.3, 0.3, 0.2, -0.5, 0
 
 def run(script: Callable[[ControlLoop, Sink, MockBackend], Awaitable[None]]) -> Sink:
     """Run an so101 loop on the mock backend while ``script`` drives it."""
-    sink = Sink()
-    backend = MockBackend(SO101.home)
-    loop = ControlLoop(SO101, backend, Kinematics(SO101), LoopConfig(rate=250.0), sink)
-
-    async def main() -> None:
-        runner = asyncio.create_task(loop.run())
-        await loop.started.wait()
-        try:
-            await script(loop, sink, backend)
-        finally:
-            loop.request_shutdown()
-            await asyncio.wait_for(runner, 10)
-
-    asyncio.run(main())
+    sink: Sink = run_loop(script, rate=250.0, robot=SO101)[1]
     return sink
 
 

@@ -13,10 +13,8 @@ import math
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import numpy as np
 import pytest
@@ -27,7 +25,7 @@ from armd.client import Arm, ArmState
 from armd.errors import BusError, ConfigError
 from armd.robot import load_robot
 from armd.teleop.leader import JointMap, LeaderArm, LeaderFollower, LeaderOptions
-from tests.conftest import REPO, Daemon, start_daemon
+from tests.conftest import REPO, Daemon, Recorder, start_daemon
 
 ROBOT = load_robot("so101")
 HOME = np.array(ROBOT.home)
@@ -53,28 +51,6 @@ def wait_for(what: str, check: Callable[[], bool], timeout: float = 10.0) -> Non
     while not check():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.02)
-
-
-class Recorder:
-    """Every follower state sample and event while recording."""
-
-    def __init__(self, arm: Arm) -> None:
-        self.states: list[ArmState] = []
-        self.events: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._undo = [arm.subscribe(self._state), arm.on_event(self._event)]
-
-    def _state(self, state: ArmState) -> None:
-        with self._lock:
-            self.states.append(state)
-
-    def _event(self, event: dict[str, Any]) -> None:
-        with self._lock:
-            self.events.append(event)
-
-    def stop(self) -> None:
-        for undo in self._undo:
-            undo()
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +160,7 @@ def test_a_far_follower_is_first_brought_to_the_leader_by_a_goal(
             time.sleep(0.3)
             code, out, err = tool.finish(signal.SIGTERM)
     finally:
-        recorder.stop()
+        recorder.close()
     assert code == 0, err
     assert "moving it there first" in out
     goals = [e for e in recorder.events if e["kind"] == "goal" and e["type"] == "joint"]

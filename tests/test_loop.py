@@ -25,7 +25,7 @@ from armd.loop import (
     StateSample,
     StopGoal,
 )
-from armd.robot import load_robot
+from armd.robot import Robot, load_robot
 from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
 
 ROBOT = load_robot("desk6")
@@ -55,13 +55,20 @@ class Sink:
 
 
 def run_loop(
-    script: Callable[[ControlLoop, Sink, MockBackend], Awaitable[None]], rate: float = 500.0,
-    initial_q: Sequence[float] = ROBOT.home,
-) -> tuple[ControlLoop, Sink, MockBackend]:
-    """Run a loop on the mock backend while ``script`` drives it, then shut it down."""
-    sink = Sink()
-    backend = MockBackend(initial_q)
-    loop = ControlLoop(ROBOT, backend, KINEMATICS, LoopConfig(rate=rate), sink)
+    script: Callable[[ControlLoop, Any, Any], Awaitable[None]], rate: float = 500.0,
+    initial_q: Sequence[float] | None = None, robot: Robot = ROBOT,
+    backend: MockBackend | None = None, sink: Any = None,
+) -> tuple[ControlLoop, Any, Any]:
+    """Run a loop of ``robot`` on a mock backend while ``script`` drives it, then shut it down.
+
+    ``backend`` and ``sink`` default to a :class:`MockBackend` at ``initial_q``
+    (default home) and a :class:`Sink`.
+    """
+    sink = Sink() if sink is None else sink
+    if backend is None:
+        backend = MockBackend(robot.home if initial_q is None else initial_q)
+    kinematics = KINEMATICS if robot is ROBOT else Kinematics(robot)
+    loop = ControlLoop(robot, backend, kinematics, LoopConfig(rate=rate), sink)
 
     async def main() -> None:
         runner = asyncio.create_task(loop.run())

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -18,32 +17,15 @@ from armd.client import Arm, ArmState
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
 from tests.conftest import REPO, Daemon
+from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
 KIN = Kinematics(ROBOT)
 HOME = np.array(ROBOT.home)
 
 
-class Recorder:
-    """Every state sample and event while recording."""
-
-    def __init__(self, arm: Arm) -> None:
-        self.states: list[ArmState] = []
-        self.events: list[dict[str, Any]] = []
-        self._lock = threading.Lock()
-        self._undo = [arm.subscribe(self._state), arm.on_event(self._event)]
-
-    def _state(self, state: ArmState) -> None:
-        with self._lock:
-            self.states.append(state)
-
-    def _event(self, event: dict[str, Any]) -> None:
-        with self._lock:
-            self.events.append(event)
-
-    def stop(self) -> None:
-        for undo in self._undo:
-            undo()
+class Recorder(SharedRecorder):
+    """The shared recorder, with the stream events."""
 
     def stream_events(self) -> list[tuple[str, str]]:
         return [(e["status"], e.get("reason", "")) for e in self.events if e["kind"] == "stream"]
@@ -60,7 +42,7 @@ class Recorder:
 def recorder(arm: Arm) -> Iterator[Recorder]:
     rec = Recorder(arm)
     yield rec
-    rec.stop()
+    rec.close()
 
 
 def assert_within_limits(states: list[ArmState]) -> None:
