@@ -34,7 +34,6 @@ import contextlib
 import gc
 import os
 import platform
-import socket
 import sys
 import threading
 import time
@@ -50,6 +49,7 @@ from armd.api.keys import Keys
 from armd.api.server import ApiServer, info_to_wire
 from armd.api.transport import open_session, zenoh_config
 from armd.backends.sim import SimBackend
+from armd.bench.process import free_port, positive_float
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.loop import ControlLoop, Distribution, JointGoal, LoopConfig, LoopStats, Mode
@@ -125,11 +125,11 @@ class LoopBenchOptions:
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench loop`` flags to ``parser``."""
-    parser.add_argument("--duration", type=_positive_float, default=10.0, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=10.0, metavar="S",
                         help="recorded seconds per run (default 10)")
-    parser.add_argument("--rates", type=_positive_float, nargs="+", default=[500.0, 1000.0],
+    parser.add_argument("--rates", type=positive_float, nargs="+", default=[500.0, 1000.0],
                         metavar="HZ", help="armd loop rates to run (default 500 1000)")
-    parser.add_argument("--baseline-rate", type=_positive_float, default=500.0, metavar="HZ",
+    parser.add_argument("--baseline-rate", type=positive_float, default=500.0, metavar="HZ",
                         help="rate of the naive asyncio.sleep run; goals are judged here "
                         "(default 500)")
     parser.add_argument("--robot", default="desk6",
@@ -142,13 +142,6 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", type=int, nargs="?", const=10, metavar="PRIO",
                         help="add runs at the baseline rate with armd --gc-freeze, "
                         "--sched-fifo PRIO (default 10; skipped if not permitted) and both")
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
 class RecordingStats(LoopStats):
@@ -267,7 +260,7 @@ class _Link:
     """
 
     def __init__(self, keys: Keys) -> None:
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.endpoint = endpoint
         self.keys = keys
         self.session = open_session(zenoh_config(listen=[endpoint]), "bench daemon")
@@ -328,13 +321,6 @@ def _matching(publisher: zenoh.Publisher) -> bool:
     """
     status: Any = publisher.matching_status
     return bool(getattr(status, "matching", status))
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 async def _drive(control: ControlLoop, poses: Sequence[tuple[float, ...]]) -> None:

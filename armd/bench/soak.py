@@ -25,25 +25,22 @@ import argparse
 import contextlib
 import os
 import signal
-import socket
 import statistics
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import IO, TextIO
+from typing import TextIO
 
 import numpy as np
 
+from armd.bench.process import daemon_process, positive_float
 from armd.client import Arm, ArmState
-from armd.errors import ArmdError, ArmdTimeout, GoalFailed, NotConnected, RequestError
+from armd.errors import ArmdError, ArmdTimeout, GoalFailed, RequestError
 
 ARM_NAME = "soak"
-START_TIMEOUT = 30.0  # [s]
 
 
 @dataclass(frozen=True)
@@ -79,28 +76,21 @@ class SoakOptions:
 
 def add_soak_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench soak`` flags to ``parser``."""
-    parser.add_argument("--duration", type=_positive_float, default=600.0, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=600.0, metavar="S",
                         help="how long clients keep connecting and leaving (default 600)")
     parser.add_argument("--robot", default="desk6",
                         help="robot name under robots/ or a robot.toml path (default desk6)")
     parser.add_argument("--backend", default="sim", choices=["sim", "mock"],
                         help="the daemon's backend (default sim)")
-    parser.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
+    parser.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                         help="the daemon's loop rate (default the robot's: 500 Hz for desk6)")
-    parser.add_argument("--interval", type=_positive_float, default=1.0, metavar="S",
+    parser.add_argument("--interval", type=positive_float, default=1.0, metavar="S",
                         help="seconds between memory samples (default 1)")
-    parser.add_argument("--window", type=_positive_float, default=10.0, metavar="S",
+    parser.add_argument("--window", type=positive_float, default=10.0, metavar="S",
                         help="seconds per row of the timing table (default 10)")
     parser.add_argument("--warmup", type=float, default=10.0, metavar="S",
                         help="seconds left out of the memory comparison (default 10)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the random goals")
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
-    return value
 
 
 # -- what is measured ----------------------------------------------------------------
@@ -296,47 +286,6 @@ class _Clients:
 # -- the daemon ----------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-@contextlib.contextmanager
-def _daemon(options: SoakOptions, log: IO[str]) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    command = [sys.executable, "-m", "armd.cli", "--listen", endpoint, "--backend",
-               options.backend, "--robot", options.robot, "--name", ARM_NAME]
-    if options.rate is not None:
-        command += ["--rate", f"{options.rate:g}"]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log, text=True,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        yield process, endpoint
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
-def _connect(process: subprocess.Popen[str], endpoint: str, log: IO[str]) -> Arm:
-    deadline = time.monotonic() + START_TIMEOUT
-    while True:
-        if process.poll() is not None:
-            log.seek(0)
-            raise RuntimeError(f"armd exited early ({process.returncode}): {log.read()[-2000:]}")
-        with contextlib.suppress(NotConnected):
-            return Arm(ARM_NAME, endpoint, timeout=2.0)
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"armd did not answer on {endpoint} in {START_TIMEOUT:g} s")
-        time.sleep(0.1)
-
-
 # -- the bench -----------------------------------------------------------------------
 
 
@@ -349,9 +298,12 @@ def run_soak(options: SoakOptions, out: TextIO | None = None) -> SoakResult:
     """
     stream = sys.stdout if out is None else out
     result = SoakResult(options)
-    with tempfile.TemporaryFile("w+") as log, _daemon(options, log) as (process, endpoint):
-        observer_arm = _connect(process, endpoint, log)
-        with observer_arm:
+    args = ["--backend", options.backend, "--robot", options.robot]
+    if options.rate is not None:
+        args += ["--rate", f"{options.rate:g}"]
+    with daemon_process(ARM_NAME, args) as daemon:
+        process, endpoint = daemon.process, daemon.endpoint
+        with daemon.connect() as observer_arm:
             result.rate = float(observer_arm.info()["rate"])
             observer = _Observer(result.rate)
             observer_arm.subscribe(observer)

@@ -41,26 +41,22 @@ goals are informational, and the command exits 0 whatever the numbers say.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
 import platform
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import IO, Any, NamedTuple, TextIO
+from typing import Any, NamedTuple, TextIO
 
 import numpy as np
 import numpy.typing as npt
 
+from armd.bench.process import daemon_process, positive_float
 from armd.client import Arm, ArmState
-from armd.errors import NotConnected, RequestError
+from armd.errors import RequestError
 
 __all__ = [
     "RunResult", "SineMotion", "StreamBenchOptions", "add_stream_arguments", "format_report",
@@ -76,7 +72,6 @@ SETTLE = 0.05
 #: Time left for the last state samples to arrive after a run [s].
 DRAIN = 0.3
 #: Longest wait for the daemon to answer after its start [s].
-START_TIMEOUT = 30.0
 #: Largest lag of the commanded motion behind the targets searched for, and its step [s].
 MAX_LAG, LAG_STEP = 0.5, 0.002
 #: Jerk above this fraction of its limit counts as saturated [-].
@@ -124,28 +119,21 @@ class StreamBenchOptions:
 
 def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench stream`` flags to ``parser``."""
-    parser.add_argument("--duration", type=_positive_float, default=5.0, metavar="S",
+    parser.add_argument("--duration", type=positive_float, default=5.0, metavar="S",
                         help="streaming seconds per run (default 5)")
-    parser.add_argument("--rates", type=_positive_float, nargs="+", default=[10.0, 30.0, 100.0],
+    parser.add_argument("--rates", type=positive_float, nargs="+", default=[10.0, 30.0, 100.0],
                         metavar="HZ", help="input rates to stream at (default 10 30 100)")
-    parser.add_argument("--loop-rate", type=_positive_float, default=500.0, metavar="HZ",
+    parser.add_argument("--loop-rate", type=positive_float, default=500.0, metavar="HZ",
                         help="the daemon's control-loop rate (default 500)")
-    parser.add_argument("--amplitude", type=_positive_float, default=0.3, metavar="RAD",
+    parser.add_argument("--amplitude", type=positive_float, default=0.3, metavar="RAD",
                         help="sine amplitude on every joint (default 0.3)")
-    parser.add_argument("--frequency", type=_positive_float, default=0.5, metavar="HZ",
+    parser.add_argument("--frequency", type=positive_float, default=0.5, metavar="HZ",
                         help=f"sine frequency of the first joint; joint j runs at "
                         f"(1 + {FREQUENCY_STEP:g} j) times it (default 0.5)")
     parser.add_argument("--robot", default="desk6",
                         help="robot name under robots/ or a robot.toml path (default desk6)")
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the goal-per-target baseline runs")
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
 # -- the motion and the limits ------------------------------------------------------
@@ -511,57 +499,6 @@ def _lag(sent: Sent, states: States, window: npt.NDArray[np.bool_]) -> float:
 # -- the daemon ------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-@contextlib.contextmanager
-def _daemon(options: StreamBenchOptions) -> Iterator[Arm]:
-    """A sim daemon in a subprocess on a free loopback port, and a client connected to it."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    command = [sys.executable, "-m", "armd.cli", "--listen", endpoint, "--backend", "sim",
-               "--robot", options.robot, "--rate", f"{options.loop_rate:g}", "--name", ARM_NAME]
-    with tempfile.TemporaryFile("w+") as log:
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log, text=True,
-                                   env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        try:
-            arm = _connect(process, endpoint, log)
-            with arm:
-                yield arm
-        finally:
-            _terminate(process)
-
-
-def _connect(process: subprocess.Popen[str], endpoint: str, log: IO[str]) -> Arm:
-    """A client of the daemon once it answers."""
-    deadline = time.monotonic() + START_TIMEOUT
-    while True:
-        if process.poll() is not None:
-            log.seek(0)
-            raise RuntimeError(f"armd exited early ({process.returncode}): {log.read()[-2000:]}")
-        with contextlib.suppress(NotConnected):
-            return Arm(ARM_NAME, endpoint, timeout=2.0)
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"armd did not answer on {endpoint} in {START_TIMEOUT:g} s")
-        time.sleep(0.1)
-
-
-def _terminate(process: subprocess.Popen[str]) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-
-
-# -- the bench -------------------------------------------------------------------
-
-
 def run_stream_bench(options: StreamBenchOptions, out: TextIO | None = None) -> list[RunResult]:
     """Start a daemon, run each rate (stream, then the goal baseline) and print the report.
 
@@ -575,7 +512,8 @@ def run_stream_bench(options: StreamBenchOptions, out: TextIO | None = None) -> 
     stream = sys.stdout if out is None else out
     print(_environment(options), file=stream, flush=True)
     results = []
-    with _daemon(options) as arm:
+    args = ["--backend", "sim", "--robot", options.robot, "--rate", f"{options.loop_rate:g}"]
+    with daemon_process(ARM_NAME, args) as daemon, daemon.connect() as arm:
         info = arm.info()
         limits = Limits.from_info(info)
         motion = SineMotion(info["home"], limits, options.amplitude, options.frequency)
