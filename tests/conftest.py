@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -133,3 +133,16 @@ class Recorder:
         """The statuses goal ``goal_id`` went through, in order."""
         with self._lock:
             return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]
+
+
+def wait_for_state(arm: Arm, check: Callable[[ArmState], bool], timeout: float = 10.0
+                   ) -> ArmState:
+    """The first state sample of ``arm`` that passes ``check``, within ``timeout`` [s]."""
+    deadline = time.monotonic() + timeout
+    while True:
+        state = arm.state()
+        if check(state):
+            return state
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no such state within {timeout} s; last: {state.mode} "
+                                 f"{state.faults}")

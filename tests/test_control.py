@@ -6,7 +6,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from armd.bus.emulator import VirtualBus
-from armd.client import Arm, ArmState
+from armd.client import Arm
 from armd.errors import RequestError
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon, start_daemon
+from tests.conftest import REPO, Daemon, start_daemon, wait_for_state
 
 DESK6 = load_robot("desk6")
 HOME = np.array(DESK6.home)
@@ -36,15 +36,6 @@ def robot_with(tmp: Path, name: str, policies: str) -> Path:
     text = toml.read_text().replace("\nbaud = 1000000\n", "\nbaud = 1000000\nlatency = 0.02\n")
     toml.write_text(text + "\n[policies]\n" + policies + "\n")
     return toml
-
-
-def wait_for(arm: Arm, check: Callable[[ArmState], bool], timeout: float = 10.0) -> ArmState:
-    deadline = time.monotonic() + timeout
-    while True:
-        state = arm.state()
-        if check(state):
-            return state
-        assert time.monotonic() < deadline, f"not reached; last: {state.mode}"
 
 
 def test_a_lease_refuses_others_unless_they_rank_higher_and_a_stop_always_wins(
@@ -107,11 +98,11 @@ def test_the_lease_ends_when_its_owner_dies_and_the_loss_policy_runs(
             time.sleep(0.3)
             client.kill()  # its liveliness token goes with it
             client.wait()
-            state = wait_for(watcher, lambda s: s.raw["control"] is None, timeout=15)
+            state = wait_for_state(watcher, lambda s: s.raw["control"] is None, timeout=15)
             lost = [e for e in events if e["kind"] == "control" and e["status"] == "lost"]
             assert lost and lost[0]["owner"] == "doomed" and lost[0]["policy"] == "park"
             park = np.array([0.0, 1.0, -1.3, 1.8708, 1.5708, 0.0])
-            state = wait_for(watcher, lambda s: s.mode == "idle"
+            state = wait_for_state(watcher, lambda s: s.mode == "idle"
                              and np.allclose(s.q_cmd, park, atol=1e-6), timeout=20)
             assert state.goal is not None and state.goal["status"] == "succeeded"
     finally:

@@ -23,7 +23,7 @@ from armd.bus.feetech import ServoError
 from armd.client import Arm, ArmState
 from armd.errors import NotConnected
 from armd.robot import load_robot
-from tests.conftest import REPO, free_port
+from tests.conftest import REPO, free_port, wait_for_state
 
 SO101 = load_robot("so101")
 IDS = list(SO101.bus.ids)  # type: ignore[union-attr]
@@ -74,22 +74,10 @@ def serial(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SerialDaemon]:
     assert code == 0, err
 
 
-def wait_for(arm: Arm, check: Callable[[ArmState], bool], timeout: float = 10.0) -> ArmState:
-    """The first state that passes ``check``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        state = arm.state()
-        if check(state):
-            return state
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no such state within {timeout} s; last: {state.mode} "
-                                 f"{state.faults}")
-
-
 def recovered(serial: SerialDaemon) -> None:
     """Clear every injected fault and wait until the loop is out of fault."""
     serial.bus.clear_faults()
-    wait_for(serial.arm, lambda s: s.mode != "fault", timeout=15)
+    wait_for_state(serial.arm, lambda s: s.mode != "fault", timeout=15)
 
 
 def test_start_up_holds_the_arm_where_it_is_then_goals_are_reached(
@@ -130,7 +118,7 @@ def fault_of(serial: SerialDaemon, inject: Callable[[], Any]) -> ArmState:
     arm.move_joints(SO101.home, speed=0.3, wait=False)  # in motion when it strikes
     time.sleep(0.3)
     inject()
-    state = wait_for(arm, lambda s: s.mode == "fault")
+    state = wait_for_state(arm, lambda s: s.mode == "fault")
     held = arm.state().q_cmd
     time.sleep(0.3)
     np.testing.assert_allclose(arm.state().q_cmd, held, atol=1e-9)  # holding, not moving
@@ -147,7 +135,7 @@ def test_a_servo_fault_names_the_servo_holds_and_recovers_without_moving(
     state = fault_of(serial, lambda: inject(serial.bus))
     assert all(word in state.faults[0] for word in words), state.faults
     recovered(serial)
-    after = wait_for(serial.arm, lambda s: s.mode == "idle")
+    after = wait_for_state(serial.arm, lambda s: s.mode == "idle")
     np.testing.assert_allclose(after.q_cmd, after.q, atol=3 * TICK)  # restarts where it is
     assert serial.arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
 
@@ -158,7 +146,7 @@ def test_the_port_vanishing_and_returning(serial: SerialDaemon) -> None:
     time.sleep(1.0)
     assert serial.arm.state().mode == "fault"  # nothing to talk to: still in fault
     serial.bus.reappear()
-    after = wait_for(serial.arm, lambda s: s.mode == "idle", timeout=15)
+    after = wait_for_state(serial.arm, lambda s: s.mode == "idle", timeout=15)
     np.testing.assert_allclose(after.q_cmd, after.q, atol=3 * TICK)
     assert serial.arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
 
@@ -183,10 +171,10 @@ def test_a_bus_slower_than_the_loop_runs_every_other_tick_and_says_so(
         serial: SerialDaemon) -> None:
     assert serial.arm.state().raw["backend"]["every"] == 1
     serial.bus.reply_delay(0.004)  # a tick is 4 ms at 250 Hz: replies now take all of it
-    slow = wait_for(serial.arm, lambda s: s.raw["backend"]["every"] >= 2)
+    slow = wait_for_state(serial.arm, lambda s: s.raw["backend"]["every"] >= 2)
     assert slow.mode != "fault"  # slower, not broken
     assert slow.raw["backend"]["rate"] <= 0.6 * 250
     assert serial.arm.move_joints(SO101.home, speed=0.5, timeout=30).status == "succeeded"
     serial.bus.clear_faults()
-    fast = wait_for(serial.arm, lambda s: s.raw["backend"]["every"] == 1, timeout=15)
+    fast = wait_for_state(serial.arm, lambda s: s.raw["backend"]["every"] == 1, timeout=15)
     assert fast.raw["backend"]["rate"] > 0.8 * 250
