@@ -790,13 +790,16 @@ class ControlLoop:
 
     def _current(self, t: float) -> Setpoint:
         """The commanded state at loop time ``t``: where a new plan must start."""
+        gripper = self._gripper
         if self._motion is not None:
             setpoint = self._motion.sample(t)
-        else:
+        elif gripper is not None and gripper.driving:  # written into below: a copy
             setpoint = Setpoint(self._setpoint.q.copy(), self._setpoint.dq.copy(),
                                 self._setpoint.ddq.copy())
-        if self._gripper is not None:
-            self._gripper.apply(setpoint, t)
+        else:
+            return self._setpoint  # at rest: nothing to sample (no copy every tick)
+        if gripper is not None:
+            gripper.apply(setpoint, t)
         return setpoint
 
     def _arm_joints(self) -> FloatArray:
