@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
 import os
+import resource
+import signal
 import subprocess
 import sys
 import threading
@@ -431,7 +434,7 @@ def test_import_replaces_a_previous_file_keeping_a_backup(tmp_path: Path) -> Non
 
 
 def lerobot_with(motor: str, **changes: Any) -> dict[str, Any]:
-    message = json.loads(json.dumps(LEROBOT_SO101))
+    message: dict[str, Any] = json.loads(json.dumps(LEROBOT_SO101))
     for key, value in changes.items():
         if value is None:
             del message[motor][key]
@@ -472,7 +475,7 @@ def test_bad_armd_files(tmp_path: Path) -> None:
 
 
 def test_lerobot_names_must_match_the_robot(tmp_path: Path, robot: Robot) -> None:
-    message = json.loads(json.dumps(LEROBOT_SO101))
+    message: dict[str, Any] = json.loads(json.dumps(LEROBOT_SO101))
     message["jaw"] = message.pop("gripper")
     path = write_json(tmp_path / "koch.json", message)
     with pytest.raises(ConfigError, match="unknown jaw; missing gripper"):
@@ -535,3 +538,86 @@ def test_a_range_across_the_servo_wrap_is_refused(bus: VirtualBus, tmp_path: Pat
     assert code == 0, text
     assert "wrist_roll: the position jumped across the servo's 0/4095 wrap" in text
     assert calibration.load(tmp_path / "c.json").joints["wrist_roll"].range == RANGES[5]
+
+
+# -- (d) a save that fails keeps the previous calibration --------------------------------
+
+
+def file_size_limit(limit: int) -> Callable[[], None]:
+    """A ``preexec_fn``: files larger than ``limit`` bytes cannot be written (EFBIG).
+
+    SIGXFSZ is ignored, as the kernel would otherwise kill the process instead of
+    failing the write.
+    """
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+def test_a_file_size_limit_keeps_the_previous_calibration(tmp_path: Path) -> None:
+    """`armd calibrate` with writes failing (EFBIG): old file byte-identical, exit 1, one line."""
+    source = write_json(tmp_path / "lr.json", LEROBOT_SO101)
+    out = tmp_path / "cal.json"
+    assert run_cli("--import-lerobot", str(source), "--out", str(out)).returncode == 0
+    before = out.read_bytes()
+    result = subprocess.run(
+        [sys.executable, "-m", "armd.cli", "calibrate", "--import-lerobot", str(source),
+         "--name", "other", "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+        timeout=60, preexec_fn=file_size_limit(len(before) // 2))
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert result.stdout == (f"armd calibrate: cannot write the calibration to {out}: "
+                             "File too large; the previous calibration there is unchanged\n")
+    assert "Traceback" not in result.stderr, result.stderr
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cal.json", "lr.json"]
+
+
+def full_disk(monkeypatch: pytest.MonkeyPatch, folder: Path, call: str = "write") -> None:
+    """``os.<call>`` fails with ENOSPC on files under ``folder`` (others work as before)."""
+    real = getattr(os, call)
+
+    def failing(fd: int, *args: Any) -> Any:
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(folder)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd, *args)
+    monkeypatch.setattr(os, call, failing)
+
+
+@pytest.mark.parametrize("call", ["write", "fsync"])
+def test_a_full_disk_after_the_interactive_flow_keeps_the_previous_calibration(
+        bus: VirtualBus, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, call: str) -> None:
+    out = tmp_path / "cal.json"
+    out.write_text('{"previous": true}\n')
+    full_disk(monkeypatch, tmp_path, call)
+    code, text = run_main(["--port", bus.port, "--out", str(out)], Script(full_script(bus)))
+    assert code == 1, text
+    assert text.splitlines()[-1] == (f"armd calibrate: cannot write the calibration to {out}: "
+                                     "No space left on device; the previous calibration "
+                                     "there is unchanged")
+    assert out.read_text() == '{"previous": true}\n'
+    assert [p.name for p in tmp_path.iterdir()] == ["cal.json"]
+
+
+def test_a_failed_first_save_writes_nothing(tmp_path: Path, robot: Robot,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    full_disk(monkeypatch, tmp_path)
+    path = tmp_path / "new.json"
+    with pytest.raises(calibration.SaveError, match="No space left on device; nothing was"):
+        calibration.save(random_calibration(np.random.default_rng(3), robot.joint_names), path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_backup_is_a_copy_where_hard_links_fail(tmp_path: Path, robot: Robot,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_link(*_: Any) -> None:
+        raise OSError(errno.EPERM, os.strerror(errno.EPERM))
+    monkeypatch.setattr(os, "link", no_link)
+    path = tmp_path / "c.json"
+    rng = np.random.default_rng(5)
+    first, second = (random_calibration(rng, robot.joint_names) for _ in range(2))
+    assert calibration.save(first, path, backup=True) is None
+    assert calibration.save(second, path, backup=True) == tmp_path / "c.json.bak"
+    assert calibration.load(tmp_path / "c.json.bak") == first
+    assert calibration.load(path) == second
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "c.json.bak"]

@@ -433,12 +433,14 @@ def summary(calibration: Calibration, robot: Robot) -> str:
 
 
 def write(calibration: Calibration, robot: Robot, path: Path, out: Print) -> None:
-    """Save ``calibration`` (keeping a previous file as ``.bak``) and print its summary."""
-    if path.exists():
-        backup = path.with_suffix(path.suffix + ".bak")
-        path.replace(backup)
-        out(f"the previous calibration is now {backup}")
-    cal.save(calibration, path)
+    """Save ``calibration`` (keeping a previous file as ``.bak``) and print its summary.
+
+    Raises:
+        SaveError: the file could not be written; a previous one is left as it was.
+    """
+    backup = cal.save(calibration, path, backup=True)
+    if backup is not None:
+        out(f"the previous calibration is kept as {backup}")
     out(summary(calibration, robot))
     for warning in limit_warnings(calibration, robot):
         out(warning)
@@ -570,7 +572,10 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None, ask: Ask = terminal_ask,
          out: Print = print) -> int:
-    """``armd calibrate``: 0 when written, 1 when a servo or the port failed or the user quit.
+    """``armd calibrate``: 0 when written, 1 when it was not.
+
+    Not written: a servo or the port failed, the user quit, or the file could not
+    be saved (disk full...; a previous file is then left as it was).
 
     Raises:
         ConfigError: a bad robot, option or file (``armd`` exits 2 with its message).
@@ -579,15 +584,15 @@ def main(argv: Sequence[str] | None = None, ask: Ask = terminal_ask,
     robot = load_robot(ns.robot)
     arm = ns.name or robot.name
     path = ns.out or cal.default_path(arm)
-    if ns.import_lerobot is not None:
-        write(import_lerobot(robot, ns.import_lerobot, arm), robot, path, out)
-        return 0
-    if not ns.port:
+    if ns.import_lerobot is None and not ns.port:
         raise ConfigError("armd calibrate needs --port DEVICE (see `armd scan`), "
                           "or --import-lerobot FILE")
     try:
-        asyncio.run(calibrate(robot, ns.port, arm, path, ask, out, ns.invert))
-    except (BusError, Aborted) as exc:
+        if ns.import_lerobot is not None:
+            write(import_lerobot(robot, ns.import_lerobot, arm), robot, path, out)
+        else:
+            asyncio.run(calibrate(robot, ns.port, arm, path, ask, out, ns.invert))
+    except (BusError, Aborted, cal.SaveError) as exc:
         out(f"armd calibrate: {exc}")
         return 1
     except KeyboardInterrupt:

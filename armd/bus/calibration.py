@@ -19,6 +19,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import secrets
+import shutil
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from armd.errors import ConfigError
+from armd.errors import ArmdError, ConfigError
 from armd.robot import FloatArray
 
 FORMAT = "armd-calibration"
@@ -145,18 +147,133 @@ def default_path(arm: str) -> Path:
     return folder / f"{arm}.json"
 
 
-def save(calibration: Calibration, path: Path) -> None:
-    """Write ``calibration`` as JSON (atomically: a crash never leaves half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+class SaveError(ArmdError, OSError):
+    """A calibration could not be written; the previous file, if any, is unchanged."""
+
+
+def save(calibration: Calibration, path: Path, backup: bool = False) -> Path | None:
+    """Write ``calibration`` as JSON, atomically and durably.
+
+    The file is written under a temporary name in the same folder, flushed to
+    disk (``fsync``) and renamed over ``path``, and the folder is synced so the
+    rename survives a power cut.  A failure (disk full, file-size limit, no
+    permission) removes the temporary file and leaves ``path`` as it was.
+
+    Args:
+        calibration: what to write.
+        path: the file; its folder is created if need be.
+        backup: keep the previous file as ``<path>.bak`` (a hard link, or a
+            copy where links are not possible): the previous file itself is
+            never moved or removed before the new one is in place.
+
+    Returns:
+        The backup's path, or None when none was made (no previous file, or
+        ``backup`` false).
+
+    Raises:
+        SaveError: the new file could not be written (why, in one line).
+    """
     message = {
         "format": FORMAT, "version": VERSION, "arm": calibration.arm,
         "robot": calibration.robot, "ticks_per_turn": calibration.ticks_per_turn,
         "source": calibration.source,
         "joints": {name: _joint_to_json(j) for name, j in calibration.joints.items()},
     }
-    partial = path.with_suffix(path.suffix + ".tmp")
-    partial.write_text(json.dumps(message, indent=2) + "\n")
-    partial.replace(path)
+    data = (json.dumps(message, indent=2) + "\n").encode()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SaveError(f"cannot create the folder {path.parent}: {_why(exc)}") from exc
+    partial = _write_partial(path, data)
+    kept, doing = None, f"keep a backup of {path}"
+    try:
+        if backup and path.exists():
+            kept = _keep_backup(path)
+        doing = f"replace {path}"
+        os.replace(partial, path)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise SaveError(f"cannot {doing}: {_why(exc)}; {_unchanged(path)}") from exc
+    _sync_folder(path.parent)
+    return kept
+
+
+def _write_partial(path: Path, data: bytes) -> Path:
+    """``data`` in a new, synced file beside ``path``; its path.
+
+    Raises:
+        SaveError: the file could not be written (it is removed again).
+    """
+    partial = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    except OSError as exc:
+        raise SaveError(f"cannot write the calibration to {path}: {_why(exc)}; "
+                        f"{_unchanged(path)}") from exc
+    try:
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise SaveError(f"cannot write the calibration to {path}: {_why(exc)}; "
+                        f"{_unchanged(path)}") from exc
+    return partial
+
+
+def _keep_backup(path: Path) -> Path:
+    """Keep the current ``path`` as ``<path>.bak`` without touching ``path``; the backup.
+
+    A hard link (no space needed); a synced copy where the filesystem has none.
+
+    Raises:
+        OSError: neither worked (a partial backup is removed again).
+    """
+    backup = path.with_name(path.name + ".bak")
+    staged = path.with_name(f".{backup.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        try:
+            os.link(path, staged)
+        except OSError:  # no hard links here (FAT, some network filesystems): copy
+            with open(path, "rb") as source, open(staged, "xb") as copy:
+                shutil.copyfileobj(source, copy)
+                copy.flush()
+                os.fsync(copy.fileno())
+        os.replace(staged, backup)
+    except OSError:
+        staged.unlink(missing_ok=True)
+        raise
+    return backup
+
+
+def _sync_folder(folder: Path) -> None:
+    """Flush a folder's entries to disk (best effort: not every platform can)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except (OSError, AttributeError):
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # the file's data is synced; only the rename's durability is at stake
+    finally:
+        os.close(fd)
+
+
+def _unchanged(path: Path) -> str:
+    """What a failed save left: the previous file, or nothing."""
+    if path.exists():
+        return "the previous calibration there is unchanged"
+    return "nothing was written"
+
+
+def _why(exc: OSError) -> str:
+    """An OSError in a few words (``No space left on device``), without the file name."""
+    return exc.strerror or str(exc)
 
 
 def load(path: Path, ticks_per_turn: int = 4096, robot: str = "so101") -> Calibration:
