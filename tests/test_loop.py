@@ -288,11 +288,32 @@ def test_a_motion_the_arm_does_not_follow_is_aborted_with_a_stop() -> None:
     _, sink, _ = run_loop(script)
     modes = [e["mode"] for e in sink.events if e["kind"] == "mode"]
     assert modes == ["moving", "stopping", "idle"]  # a jerk-limited stop, not a freeze
-    # velocity continuous throughout: it changes by at most a_max per elapsed time
+    # the joints that follow: velocity continuous, it changes by at most a_max per elapsed time
     times = np.array([s.t for s in sink.states])
     velocities = np.array([s.dq_cmd for s in sink.states])
     steps = np.abs(np.diff(velocities, axis=0))
-    assert np.all(steps <= ROBOT.max_acceleration * np.diff(times)[:, None] * (1 + 1e-6) + 1e-9)
+    free = [0, 1, 3, 4, 5]
+    assert np.all(steps[:, free] <= ROBOT.max_acceleration[free] * np.diff(times)[:, None]
+                  * (1 + 1e-6) + 1e-9)
+    # the blocked one is commanded where it is, at rest: released, it does not lunge
+    assert sink.states[-1].q_cmd[2] == pytest.approx(ROBOT.home[2], abs=1e-9)
+    assert sink.states[-1].dq_cmd[2] == 0.0
+
+
+def test_a_blocked_joint_released_after_the_abort_does_not_move() -> None:
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        backend.stuck = {2: ROBOT.home[2]}
+        goal = loop.submit(JointGoal(TARGET))
+        while loop.mode is not Mode.IDLE or len(sink.goal_events(goal)) < 2:
+            await asyncio.sleep(0.01)
+        backend.stuck = {}  # the obstacle is gone
+        await asyncio.sleep(0.3)
+
+    _, sink, _ = run_loop(script)
+    idle_at = max(i for i, s in enumerate(sink.states) if s.mode is not Mode.IDLE) + 1
+    after = np.array([s.q for s in sink.states[idle_at:]])
+    assert len(after) > 50
+    assert np.max(np.abs(after - after[0])) < 1e-6  # nothing moves without a new goal
 
 
 def test_a_line_the_tool_strays_from_is_aborted_with_a_stop() -> None:

@@ -3,9 +3,10 @@
 One tick, on the clock's grid:
 
 1. read the measured state from the backend (a failure puts the loop in fault);
-2. apply the goals and stop requests that arrived since the last tick, in
-   order (each one planned from the commanded state at this tick, so motion
-   stays continuous);
+2. apply the goals and stop requests that arrived since the last tick: a
+   stop first (it cancels what arrived before it), then the rest in order,
+   each planned from the commanded state at this tick, so motion stays
+   continuous;
 3. sample the active motion at the tick's grid time (trajectory time follows
    the wall clock: a missed tick is a longer step, not a lag);
 4. check the setpoint (finite, inside position limits) and write it;
@@ -14,6 +15,15 @@ One tick, on the clock's grid:
 
 The loop owns the state machine (:class:`Mode`) and never knows which backend
 or transport is on either side.
+
+Requests come from other threads (the API's ingestion): :meth:`ControlLoop.submit`,
+:meth:`ControlLoop.stream` and :meth:`ControlLoop.request_stop` are thread-safe and
+cheap.  A stop is not queued behind anything: it raises a counter (the stop
+epoch) that the next tick reads, and every request carries the epoch it arrived
+in, so one that arrived before a stop is canceled however late it is applied.
+The inbox is bounded (:data:`MAX_PENDING_GOALS`), and within a tick a stream
+message followed by a newer request is never planned, so a tick's work for
+requests is bounded whatever arrives.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -62,6 +73,8 @@ from armd.trajectory import (
 )
 
 log = logging.getLogger(__name__)
+
+BoolArray = np.typing.NDArray[np.bool_]
 
 #: Time the backend must work again after a failure before the fault clears [s].
 RECOVERY_HOLDOFF = 0.5
@@ -144,21 +157,21 @@ class LoopSink(Protocol):
 class _GoalRecord:
     """A goal being tracked through its life cycle."""
 
-    __slots__ = ("goal", "id", "reached_at", "status", "target")
+    __slots__ = ("epoch", "goal", "id", "reached_at", "status", "target")
 
     goal: Goal
 
-    def __init__(self, goal_id: int, goal: Goal) -> None:
+    def __init__(self, goal_id: int, goal: Goal, epoch: int = 0) -> None:
         self.id = goal_id
         self.goal = goal
+        self.epoch = epoch  # the stop epoch it arrived in
         self.status = GoalStatus.ACCEPTED
         self.target: FloatArray | None = None  # where a motion goal ends [rad]
         self.reached_at: float | None = None  # loop time the motion ended [s]
 
 
-_STOP_REQUEST = object()  # marker in the request queue for a stop without a goal
-
-#: Goals waiting for the next tick beyond which new ones are refused.
+#: Requests (goals, stream messages) waiting for the next tick beyond which new ones
+#: are refused (goals) or dropped and counted (stream messages).
 MAX_PENDING_GOALS = 64
 #: Ended stream sessions remembered (their late messages are ignored).
 CLOSED_SESSIONS = 64
@@ -202,15 +215,19 @@ class ControlLoop:
         #: called with (lateness, compute) [s] right after each tick (e.g. garbage collection)
         self.after_tick: Callable[[float, float], None] | None = None
         self._clock: PeriodicClock | None = None
-        self._requests: deque[Any] = deque()
-        self._pending_goals = 0
+        self._inbox_lock = threading.Lock()
+        self._requests: deque[tuple[int, _GoalRecord | StreamCommand]] = deque()
+        self._stop_epoch = 0  # stops requested so far (any thread raises it)
+        self._applied_epoch = 0  # ... of which the ticks have applied
+        self.stream_dropped = 0  # stream messages dropped: the inbox was full
+        self._reanchor = False  # an abort: rest where the arm is, not where it was told
         self._next_id = _first_goal_id()
         self._goal: _GoalRecord | None = None  # the arm's
         self._motion: Motion | PathMotion | VelocityTracker | None = None
         self._gripper = None if robot.gripper is None else GripperChannel(robot)
         self._gripper_goal: _GoalRecord | None = None
         self._stream: StreamSession | None = None
-        self._closed_sessions: deque[str] = deque(maxlen=CLOSED_SESSIONS)
+        self._closed_sessions: deque[tuple[str, str]] = deque(maxlen=CLOSED_SESSIONS)
         self._twist = TwistSolver(kinematics, robot.max_velocity,
                                   np.zeros(robot.dof, dtype=bool) if self._gripper is None
                                   else np.arange(robot.dof) == self._gripper.index)
@@ -231,10 +248,20 @@ class ControlLoop:
         """The latest commanded joint positions [rad] (the default IK seed)."""
         return tuple(float(x) for x in self._setpoint.q)
 
-    # -- requests (called on the event loop's thread) ------------------------------
+    @property
+    def stop_epoch(self) -> int:
+        """How many stops were requested so far: stamp a request with it when it arrives."""
+        return self._stop_epoch
 
-    def submit(self, goal: Goal) -> int:
+    # -- requests (thread-safe: called from the API's threads) ---------------------
+
+    def submit(self, goal: Goal, epoch: int | None = None) -> int:
         """Queue a validated goal for the next tick and return its id.
+
+        Args:
+            goal: the goal.
+            epoch: the :attr:`stop_epoch` when the request arrived (default: now);
+                a stop requested since then cancels the goal.
 
         Raises:
             RequestError: the arm cannot take goals now (fault, shutting down, flooded).
@@ -243,14 +270,14 @@ class ControlLoop:
             raise RequestError("unavailable", "the daemon is shutting down")
         if self.mode is Mode.FAULT and not isinstance(goal, StopGoal | HoldGoal):
             raise RequestError("unavailable", f"the arm is in fault: {'; '.join(self.faults)}")
-        if self._pending_goals >= MAX_PENDING_GOALS:
-            raise RequestError(
-                "unavailable", f"{MAX_PENDING_GOALS} goals are already waiting for the next tick"
-            )
-        record = _GoalRecord(self._next_id, goal)
-        self._next_id += 1
-        self._pending_goals += 1
-        self._requests.append(record)
+        with self._inbox_lock:
+            if len(self._requests) >= MAX_PENDING_GOALS:
+                raise RequestError("unavailable", f"{MAX_PENDING_GOALS} requests are already "
+                                   "waiting for the next tick")
+            record = _GoalRecord(self._next_id, goal,
+                                 self._stop_epoch if epoch is None else epoch)
+            self._next_id += 1
+            self._requests.append((record.epoch, record))
         return record.id
 
     async def wait_running(self, runner: asyncio.Task[None]) -> None:
@@ -266,23 +293,42 @@ class ControlLoop:
             runner.result()  # raises the start-up error
             raise BackendError("the control loop ended before it started")
 
-    def stream(self, command: StreamCommand) -> None:
-        """Follow a stream message from the next tick (only the newest of a session counts)."""
-        pending = self._requests[-1] if self._requests else None
-        if isinstance(pending, StreamCommand) and pending.session == command.session:
-            if command.seq > pending.seq:
-                self._requests[-1] = command  # latest value: the older one is never followed
-            self._count_ignored(command.session)
-            return
-        if len(self._requests) >= MAX_PENDING_GOALS:
-            self._count_ignored(command.session)
-            return
-        self._requests.append(command)
+    def stream(self, command: StreamCommand, epoch: int | None = None) -> None:
+        """Follow a stream message from the next tick (only the newest of a session counts).
 
-    def request_stop(self) -> None:
-        """Stop now, jerk-limited; always obeyed, whatever the mode."""
-        if not self._requests or self._requests[-1] is not _STOP_REQUEST:
-            self._requests.append(_STOP_REQUEST)  # back-to-back stops are one stop
+        Args:
+            command: the validated message.
+            epoch: the :attr:`stop_epoch` when it arrived (default: now).
+        """
+        with self._inbox_lock:
+            epoch = self._stop_epoch if epoch is None else epoch
+            if self._requests:
+                last_epoch, pending = self._requests[-1]
+                if isinstance(pending, StreamCommand) and pending.key == command.key:
+                    if command.seq > pending.seq and epoch >= last_epoch:
+                        self._requests[-1] = (epoch, command)  # the older is never followed
+                    self.stream_dropped += 1
+                    return
+            if len(self._requests) >= MAX_PENDING_GOALS:
+                self.stream_dropped += 1
+                return
+            self._requests.append((epoch, command))
+
+    def request_stop(self) -> int:
+        """Stop at the next tick, jerk-limited; always obeyed, whatever the mode.
+
+        Returns:
+            The new :attr:`stop_epoch`.
+        """
+        with self._inbox_lock:
+            self._stop_epoch += 1
+            return self._stop_epoch
+
+    def _push(self, record: _GoalRecord) -> None:
+        """Queue a goal of the loop's own (a park), after any stop already requested."""
+        with self._inbox_lock:
+            record.epoch = self._stop_epoch
+            self._requests.append((record.epoch, record))
 
     def request_shutdown(self) -> None:
         """Stop (or park, as the robot's ``on_shutdown`` says), then end :meth:`run`.
@@ -298,7 +344,7 @@ class ControlLoop:
         policies = self.robot.policies
         if policies.on_shutdown == "park" and self.mode is not Mode.FAULT:
             self._parking = self._park_record()
-            self._requests.append(self._parking)
+            self._push(self._parking)
             return
         self.request_stop()
 
@@ -352,7 +398,8 @@ class ControlLoop:
                 self.request_stop()
                 return False
         gripper_moving = self._gripper is not None and self._gripper.motion is not None
-        at_rest = self._motion is None and not gripper_moving and not self._requests
+        at_rest = (self._motion is None and not gripper_moving and not self._requests
+                   and self._applied_epoch == self._stop_epoch)
         return at_rest or elapsed > self.config.shutdown_timeout
 
     def _relax_when_parked(self) -> None:
@@ -448,29 +495,46 @@ class ControlLoop:
     # -- state machine ---------------------------------------------------------
 
     def _apply_requests(self, t: float) -> None:
-        """Apply what arrived since the last tick, in order.
+        """Apply what arrived since the last tick: a stop first, then the rest in order.
 
-        A joint goal followed by another request in the same batch never starts:
-        planning it only to replace it within the tick would waste the tick.
+        What arrived before the latest stop is canceled (goals) or ignored
+        (stream messages).  A joint goal or a stream message followed by a
+        request that replaces it in the same batch is never planned: planning
+        it only to replace it within the tick would waste the tick.
         """
-        batch = list(self._requests)
-        self._requests.clear()
-        self._pending_goals = 0
-        for i, request in enumerate(batch):
-            if request is _STOP_REQUEST:
-                self._begin_stop(t, None, "stop requested")
-                continue
+        with self._inbox_lock:
+            batch = list(self._requests)
+            self._requests.clear()
+            epoch = self._stop_epoch
+        if epoch != self._applied_epoch:
+            self._applied_epoch = epoch
+            for arrived, request in batch:
+                if arrived < epoch:
+                    self._drop_before_stop(request)
+            batch = [entry for entry in batch if entry[0] >= epoch]
+            self._begin_stop(t, None, "stop requested")
+        requests = [request for _, request in batch]
+        for i, request in enumerate(requests):
+            later = _superseding(request, requests[i + 1:])
             if isinstance(request, StreamCommand):
-                self._apply_stream(t, request)
-                continue
-            later = _superseding(request, batch[i + 1:])
-            if later is None:
+                if later is None:
+                    self._apply_stream(t, request)
+                else:
+                    self._count_ignored(request.key)
+            elif later is None:
                 self._apply_goal(t, request)
-            elif later is _STOP_REQUEST:
-                self._set_status(request, GoalStatus.CANCELED, reason="stop requested")
             else:
                 self._set_status(request, GoalStatus.PREEMPTED,
                                  reason=f"preempted by goal {later.id}")
+
+    def _drop_before_stop(self, request: _GoalRecord | StreamCommand) -> None:
+        """A request that arrived before a stop: never followed."""
+        if isinstance(request, StreamCommand):
+            self._count_ignored(request.key)
+        elif isinstance(request.goal, StopGoal):  # the stop that followed does what it asked
+            self._set_status(request, GoalStatus.SUCCEEDED)
+        else:
+            self._set_status(request, GoalStatus.CANCELED, reason="a stop arrived after it")
 
     def _apply_goal(self, t: float, record: _GoalRecord) -> None:
         goal = record.goal
@@ -539,8 +603,19 @@ class ControlLoop:
         self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6))
         self._set_mode(t, Mode.MOVING)
 
-    def _begin_stop(self, t: float, record: _GoalRecord | None, reason: str) -> None:
-        """Stop or hold: decelerate from the commanded state, then rest."""
+    def _begin_stop(self, t: float, record: _GoalRecord | None, reason: str,
+                    close_stream: bool = True, anchor: BoolArray | None = None) -> None:
+        """Stop or hold: decelerate from the commanded state, then rest.
+
+        Args:
+            t: loop time [s].
+            record: the stop or hold goal, or None for a stop request.
+            reason: why, for the goal it ends.
+            close_stream: end the stream session for good (not after the watchdog).
+            anchor: joints (a mask) that did not follow their command: they stop
+                where they are measured, at rest, and the rest re-anchors at the
+                end, so releasing a blocked joint never makes it lunge.
+        """
         if record is None:
             if self._goal is not None and not self._goal.status.terminal:
                 self._set_status(self._goal, GoalStatus.CANCELED, reason=reason)
@@ -548,7 +623,7 @@ class ControlLoop:
             self._replace_goal(record, GoalStatus.CANCELED, reason)
             self._set_status(record, GoalStatus.ACTIVE)
         self._stop_gripper(t, reason)
-        self._end_stream(t, reason)
+        self._end_stream(t, reason, close=close_stream)
         holding = record is not None and isinstance(record.goal, HoldGoal)
         self._rest_mode = Mode.HOLDING if holding else Mode.IDLE
         if self.mode is Mode.FAULT:  # the backend already holds the arm where it is
@@ -557,6 +632,9 @@ class ControlLoop:
                                  "the backend holds it")
             return
         current = self._current(t)
+        if anchor is not None:
+            current = self._anchored(current, anchor)
+            self._reanchor = True
         if current.is_at_rest():
             self._motion = None
             self._setpoint = Setpoint.at_rest(current.q)
@@ -564,6 +642,30 @@ class ControlLoop:
             return
         self._motion = self.planner.to_rest(current, t)
         self._set_mode(t, Mode.STOPPING)
+
+    def _anchored(self, setpoint: Setpoint, joints: BoolArray) -> Setpoint:
+        """``setpoint`` with ``joints`` (a mask) moved to where they are measured, at rest."""
+        q, dq, ddq = setpoint.q.copy(), setpoint.dq.copy(), setpoint.ddq.copy()
+        q[joints] = self._measured.q[joints]
+        dq[joints] = 0.0
+        ddq[joints] = 0.0
+        return Setpoint(q, dq, ddq)
+
+    def _reanchor_at_rest(self) -> None:
+        """After an abort, at rest: a joint still away from its command is commanded where it is.
+
+        Only joints further than the goal tolerance move their command: the
+        others keep theirs (re-anchoring a joint that merely sags under load
+        would let it sag further).
+        """
+        self._reanchor = False
+        away = np.abs(self._measured.q - self._setpoint.q) > self.robot.goal_tolerance
+        if self._gripper is not None:
+            away[self._gripper.index] = False  # its grasp is held on purpose
+        if np.any(away):
+            self._setpoint = self._anchored(self._setpoint, away)
+            names = [self.robot.joint_names[i] for i in np.flatnonzero(away)]
+            log.info("re-anchored %s where measured after the abort", ", ".join(names))
 
     def _stop_gripper(self, t: float, reason: str) -> None:
         if self._gripper is not None:
@@ -594,13 +696,27 @@ class ControlLoop:
         if goal_moving and record is not None:
             log.warning("goal %d aborted: %s", record.id, reason)
             self._set_status(record, GoalStatus.ABORTED, reason=reason)
-        self._begin_stop(t, None, reason)
+        self._begin_stop(t, None, reason, anchor=self._lagging_mask())
+
+    def _following_error(self) -> FloatArray:
+        """|measured - commanded| per joint [rad], the gripper's counted as 0."""
+        error: FloatArray = np.abs(self._measured.q - self._setpoint.q)
+        if self._gripper is not None:
+            error[self._gripper.index] = 0.0
+        return error
+
+    def _lagging_mask(self) -> BoolArray:
+        """Joints that do not follow: further from their command than half the tolerance.
+
+        A joint that merely lags a fast motion stays well inside that and is
+        braked from its command as usual (anchoring it would be a jump).
+        """
+        mask: BoolArray = self._following_error() > 0.5 * self.robot.following_tolerance
+        return mask
 
     def _lagging_joint(self) -> str:
         """Why a joint is too far from its command, or ''."""
-        error = np.abs(self._measured.q - self._setpoint.q)
-        if self._gripper is not None:
-            error[self._gripper.index] = 0.0
+        error = self._following_error()
         i = int(np.argmax(error))
         if error[i] <= self.robot.following_tolerance:
             return ""
@@ -697,11 +813,11 @@ class ControlLoop:
     def _apply_stream(self, t: float, command: StreamCommand) -> None:
         """Follow one stream message, or ignore it (and count it) when it is stale."""
         stream = self._stream
-        if command.session in self._closed_sessions or self.mode is Mode.FAULT \
+        if command.key in self._closed_sessions or self.mode is Mode.FAULT \
                 or self._shutdown_at is not None:
-            self._count_ignored(command.session)
+            self._count_ignored(command.key)
             return
-        if stream is not None and stream.session == command.session:
+        if stream is not None and stream.key == command.key:
             if command.seq <= stream.seq:  # older, even after a watchdog stop: never followed
                 stream.ignored += 1
                 return
@@ -760,28 +876,36 @@ class ControlLoop:
                   f"(timeout {stream.timeout:g} s)")
         log.warning("stream %r ended: %s", stream.session, reason)
         self._end_stream(t, reason, close=False)  # the sender may start again
-        self._begin_stop(t, None, reason)
+        self._begin_stop(t, None, reason, close_stream=False)
 
     def _end_stream(self, t: float, reason: str, close: bool = True) -> None:
-        """End the active stream; ``close``: its later messages are ignored."""
+        """End the stream; ``close``: for good, its later messages are ignored.
+
+        A session the watchdog ended (not closed) is closed by the next stop or
+        goal all the same: a stop ends the session whatever state it is in.
+        """
         stream = self._stream
-        if stream is None or not stream.active:
+        if stream is None:
+            return
+        if close and stream.key not in self._closed_sessions:
+            self._closed_sessions.append(stream.key)
+        if not stream.active:
             return
         stream.active, stream.reason = False, reason
-        if close:
-            self._closed_sessions.append(stream.session)
         self.sink.event({"kind": "stream", "t": t, "status": "ended",
                          "session": stream.session, "reason": reason})
         if self.mode is Mode.STREAMING:
             self._set_mode(t, Mode.IDLE)
 
-    def _count_ignored(self, session: str) -> None:
-        if self._stream is not None and self._stream.session == session:
+    def _count_ignored(self, key: tuple[str, str]) -> None:
+        if self._stream is not None and self._stream.key == key:
             self._stream.ignored += 1
         else:
             self.stream_ignored += 1
 
     def _come_to_rest(self, t: float) -> None:
+        if self._reanchor:
+            self._reanchor_at_rest()
         record = self._goal
         if (record is not None and isinstance(record.goal, StopGoal | HoldGoal)
                 and not record.status.terminal):
@@ -852,7 +976,7 @@ class ControlLoop:
         self.sink.event({"kind": "fault_cleared", "t": t, "faults": list(cleared)})
         self._set_mode(t, Mode.IDLE)
         if self.robot.policies.on_fault == "park" and self._shutdown_at is None:
-            self._requests.append(self._park_record())  # from where it is, jerk-limited
+            self._push(self._park_record())  # from where it is, jerk-limited
 
     def _internal_error(self, t: float, exc: Exception) -> None:
         """A bug in a tick: log it, fault (the backend holds the arm), keep ticking."""
@@ -907,27 +1031,32 @@ def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:
     return None if record is None else GoalRef(record.id, record.status.value)
 
 
-def _superseding(record: _GoalRecord, later: list[Any]) -> Any:
-    """The first later request of the same tick that replaces ``record``, or None.
+def _superseding(request: _GoalRecord | StreamCommand,
+                 later: list[_GoalRecord | StreamCommand]) -> Any:
+    """The first later request of the same tick that replaces ``request``, or None.
 
     Planning a motion only to replace it within the tick would waste the tick:
-    an arm motion gives way to any later arm goal or stop, a gripper goal to a
-    later gripper goal, a stop, or a goal naming every joint.
+    an arm motion or a stream message gives way to any later arm goal (or, for
+    a stream message, a later one of any stream), a gripper goal to a later
+    gripper goal, a stop or hold goal, or a goal naming every joint.
     """
-    goal = record.goal
+    if isinstance(request, StreamCommand):
+        for other in later:
+            if isinstance(other, StreamCommand) or not isinstance(other.goal, GripperGoal):
+                return other
+        return None
+    goal = request.goal
     if not isinstance(goal, JointGoal | PathGoal | GripperGoal):
         return None
-    for request in later:
-        if request is _STOP_REQUEST:
-            return request
-        if isinstance(request, StreamCommand):
+    for other_request in later:
+        if isinstance(other_request, StreamCommand):
             continue  # it may be ignored: the goal is applied, then preempted if need be
-        other = request.goal
+        other_goal = other_request.goal
         if isinstance(goal, GripperGoal):
-            takes_gripper = (isinstance(other, GripperGoal | StopGoal | HoldGoal)
-                             or (isinstance(other, JointGoal) and other.type != "pose"))
+            takes_gripper = (isinstance(other_goal, GripperGoal | StopGoal | HoldGoal)
+                             or (isinstance(other_goal, JointGoal) and other_goal.type != "pose"))
             if takes_gripper:
-                return request
-        elif not isinstance(other, GripperGoal):
-            return request
+                return other_request
+        elif not isinstance(other_goal, GripperGoal):
+            return other_request
     return None

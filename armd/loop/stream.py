@@ -58,6 +58,9 @@ class StreamCommand:
             (velocity), or the twist (vx, vy, vz [m/s], wx, wy, wz [rad/s]).
         frame: ``base`` or ``tool``: the frame of a twist.
         speed: fraction of the joint limits used to follow, in (0, 1].
+        sender: who sent it (its zenoh session's id, or "" when it did not say):
+            a session belongs to its sender, so another sender's messages,
+            whatever their ``seq``, never lock it out.
     """
 
     session: str
@@ -67,6 +70,12 @@ class StreamCommand:
     values: FloatArray = field(repr=False)
     frame: str = "base"
     speed: float = 1.0
+    sender: str = ""
+
+    @property
+    def key(self) -> tuple[str, str]:
+        """The stream it belongs to: (sender, session)."""
+        return (self.sender, self.session)
 
 
 class VelocityTracker:
@@ -264,11 +273,12 @@ class StreamSession:
         reason: why it ended, once it has.
     """
 
-    __slots__ = ("active", "ignored", "last_at", "reason", "received", "seq", "session",
+    __slots__ = ("active", "ignored", "key", "last_at", "reason", "received", "seq", "session",
                  "timeout", "type")
 
     def __init__(self, command: StreamCommand, t: float) -> None:
         self.session = command.session
+        self.key = command.key
         self.type = command.type
         self.seq = command.seq - 1
         self.timeout = command.timeout
