@@ -10,15 +10,16 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from armd.bench.abuse import AbuseOptions, add_abuse_arguments, run_abuse_bench
 from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
 from armd.bench.soak import SoakOptions, SoakResult, add_soak_arguments, run_soak
 from armd.bench.stream import StreamBenchOptions, add_stream_arguments, run_stream_bench
 
 __all__ = [
-    "IkBenchOptions", "LoopBenchOptions", "RunResult", "SoakOptions", "SoakResult",
-    "StreamBenchOptions", "bench_parser", "main", "run_ik_bench", "run_loop_bench", "run_soak",
-    "run_stream_bench",
+    "AbuseOptions", "IkBenchOptions", "LoopBenchOptions", "RunResult", "SoakOptions",
+    "SoakResult", "StreamBenchOptions", "bench_parser", "main", "run_abuse_bench",
+    "run_ik_bench", "run_loop_bench", "run_soak", "run_stream_bench",
 ]
 
 
@@ -56,6 +57,15 @@ def bench_parser() -> argparse.ArgumentParser:
         "the daemon's RSS over time, lateness and compute percentiles per window, the tick "
         "accounting, clients served, requests answered and errors by code.")
     add_soak_arguments(soak)
+    abuse = sub.add_parser(
+        "abuse", help="floods of misbehaving clients: ticks held, state silence, stop latency",
+        description="Start a sim daemon (subprocess) and keep the arm moving on a slow joint "
+        "goal while other processes flood it (big and small stream messages, 50 clients, ik "
+        "batches that hog the worker, 2,000 linear goals), one flood per --duration, with a "
+        "stop every --stop-interval; print per flood the ticks held, state samples and "
+        "silence, stop latency, setpoint step and acceleration over the limits, the daemon's "
+        "RSS and an honest ik client's latency.")
+    add_abuse_arguments(abuse)
     return parser
 
 
@@ -78,5 +88,8 @@ def main(argv: Sequence[str]) -> int:
         return 0
     if ns.bench == "soak":
         run_soak(SoakOptions.from_namespace(ns))
+        return 0
+    if ns.bench == "abuse":
+        run_abuse_bench(AbuseOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover
