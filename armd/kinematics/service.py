@@ -8,14 +8,30 @@ cheaply.  The worker builds its own :class:`Kinematics` and :class:`IkSolver`
 from the robot definition once, at start; if it dies, the service starts a new
 one and the request in flight gets an ``unavailable`` error.
 
+The worker never outlives the daemon, even one killed by SIGKILL: on Linux the
+kernel kills it when the daemon's thread that started it ends
+(``PR_SET_PDEATHSIG``; the service starts it from the thread that creates or
+restarts the service, the daemon's main thread), and everywhere it watches its
+parent's pid and exits when it changes.  ``spawn`` also starts multiprocessing's
+resource tracker (``popen_spawn_posix`` always does), which unlinks the pool's
+named semaphores from ``/dev/shm`` when their owner dies unclean; it holds no
+process of its own alive and exits as soon as the daemon and the worker, the
+holders of its pipe, are gone.
+
 The functions below the service's class run in the worker.
 """
 
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import logging
 import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -63,17 +79,26 @@ class KinematicsService:
 
     def __init__(self, robot_path: str) -> None:
         self._robot_path = robot_path
+        self._started: Future[bool] = Future()
         self._pool = self._start()
         self.restarts = 0  # times the worker died and was replaced
 
     def _start(self) -> ProcessPoolExecutor:
+        """A new pool whose worker is started now, from this (long-lived) thread.
+
+        The worker is killed when the thread that starts it ends (see the module's
+        docstring), so it is started here rather than by whichever thread
+        happens to submit first.
+        """
         context = multiprocessing.get_context("spawn")  # no fork of a threaded process
-        return ProcessPoolExecutor(1, mp_context=context, initializer=_init_worker,
-                                   initargs=(self._robot_path,))
+        pool = ProcessPoolExecutor(1, mp_context=context, initializer=_init_worker,
+                                   initargs=(self._robot_path, os.getpid()))
+        self._started = pool.submit(_ping)
+        return pool
 
     def warm_up(self) -> Future[bool]:
-        """Start the worker now, so the first query does not pay for its imports."""
-        return self._pool.submit(_ping)
+        """The worker's first answer: await it so the first query does not pay for imports."""
+        return self._started
 
     async def call(self, function: Callable[..., T], *args: Any) -> T:
         """Run ``function(*args)`` in the worker and await its result.
@@ -92,6 +117,24 @@ class KinematicsService:
             future = pool.submit(function, *args)
         try:
             return await asyncio.wrap_future(future)
+        except BrokenProcessPool as exc:
+            self._restart(pool)
+            raise RequestError("unavailable", "the kinematics worker died while answering; "
+                               "a new one has been started: send the request again") from exc
+
+    def run(self, function: Callable[..., T], *args: Any) -> T:
+        """Run ``function(*args)`` in the worker and wait for its result (blocking).
+
+        For the daemon's kinematics thread; see :meth:`call` for the errors.
+        """
+        pool = self._pool
+        try:
+            future = pool.submit(function, *args)
+        except BrokenProcessPool:
+            pool = self._restart(pool)
+            future = pool.submit(function, *args)
+        try:
+            return future.result()
         except BrokenProcessPool as exc:
             self._restart(pool)
             raise RequestError("unavailable", "the kinematics worker died while answering; "
@@ -116,9 +159,54 @@ class KinematicsService:
 _solvers: dict[str, IkSolver] = {}  # frame -> solver ("" is the tool's)
 
 
-def _init_worker(robot_path: str) -> None:
+#: How often the worker checks that its parent is alive [s].
+PARENT_POLL = 0.5
+#: ``prctl`` option: the signal this process gets when its parent thread ends.
+PR_SET_PDEATHSIG = 1
+
+
+def _init_worker(robot_path: str, parent: int) -> None:
+    """Tie the worker's life to the daemon ``parent`` (a pid), then build its solvers."""
+    _end_with_parent(parent)
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
+
+
+def _end_with_parent(parent: int) -> None:
+    """End this process when ``parent`` ends, however it ends.
+
+    SIGINT is ignored: a Ctrl-C in the terminal reaches the whole process
+    group, and the daemon, not the worker, decides what it means (the daemon
+    then closes the pool).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _parent_death_signal(signal.SIGKILL)
+    if os.getppid() != parent:  # it died before the signal was asked for
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), name="armd-parent-watch",
+                     daemon=True).start()
+
+
+def _parent_death_signal(signum: int) -> bool:
+    """Ask Linux to send ``signum`` here when the parent thread ends; False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(PR_SET_PDEATHSIG, signum, 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parent(parent: int, period: float = PARENT_POLL) -> None:
+    """Exit the process once its parent is no longer ``parent`` (checked every ``period`` s).
+
+    The portable backstop to :func:`_parent_death_signal`: an orphan is
+    re-parented (to init or a subreaper), which changes ``os.getppid()``.
+    """
+    while os.getppid() == parent:
+        time.sleep(period)
+    os._exit(1)
 
 
 def _ping() -> bool:
