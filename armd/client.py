@@ -17,7 +17,7 @@ anything but ``succeeded`` raises :class:`GoalFailed` from ``wait``.
 
 from __future__ import annotations
 
-import os
+import itertools
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -175,7 +175,8 @@ class Streamer:
         self.seq += 1
         message.update(session=self.session, seq=self.seq, timeout=self.timeout,
                        speed=self.speed, client=self.arm.client)
-        self._publisher.put(msgpack.packb(message, use_bin_type=True))
+        self._publisher.put(msgpack.packb(message, use_bin_type=True),
+                            source_info=self.arm.source_info())
 
     def close(self) -> None:
         """Undeclare the publisher (the daemon's watchdog takes over)."""
@@ -220,8 +221,7 @@ class Arm:
         endpoints = [connect] if isinstance(connect, str) else list(connect)
         self.keys = Keys(name)
         self.timeout = timeout
-        self.client = {"id": client_id or f"c{os.getpid():x}-{time.time_ns() & 0xFFFFFFFF:x}",
-                       "priority": int(priority)}
+        self.client: dict[str, Any] = {"id": client_id, "priority": int(priority)}
         self._lock = threading.Condition()
         self._state: ArmState | None = None
         self._goals: dict[int, tuple[str, str]] = {}
@@ -230,6 +230,10 @@ class Arm:
         self._daemon_gone = False
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
+        # by default the client's id is its zenoh session's: the daemon ties the lease,
+        # the stream sessions and the kinematics work it queues to that session
+        self.client["id"] = client_id or str(self.session.zid())
+        self._sn = itertools.count(1)
         try:
             self._subs: list[Any] = [
                 self.session.declare_subscriber(self.keys.state, self._on_state),
@@ -457,7 +461,7 @@ class Arm:
             wait: block until the arm reports it is at rest.
             timeout: how long to wait [s].
         """
-        self.session.put(self.keys.stop, b"", encoding=ENCODING)
+        self.session.put(self.keys.stop, b"", encoding=ENCODING, source_info=self.source_info())
         if not wait:
             return
         deadline = time.monotonic() + timeout
@@ -547,12 +551,17 @@ class Arm:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def source_info(self) -> zenoh.SourceInfo:
+        """The source info naming this client's zenoh session as a request's sender."""
+        return zenoh.SourceInfo(self.session.id, next(self._sn))
+
     # -- internals -------------------------------------------------------------
 
     def _query(self, key: str, message: Any, timeout: float | None = None) -> dict[str, Any]:
         payload = None if message is None else msgpack.packb(message, use_bin_type=True)
         timeout = self.timeout if timeout is None else timeout
-        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout)
+        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout,
+                                   source_info=self.source_info())
         for reply in replies:
             if reply.ok is not None:
                 return decode(reply.ok.payload.to_bytes(), limit=None)  # type: ignore[no-any-return]

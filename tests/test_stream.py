@@ -120,6 +120,7 @@ def test_stale_and_out_of_order_messages_are_ignored_and_counted(arm: Arm) -> No
     put(arm, {**base, "seq": 5, "q": target})
     time.sleep(0.2)
     put(arm, {**base, "seq": 3, "q": HOME.tolist()})  # older: ignored
+    time.sleep(0.05)
     put(arm, {**base, "seq": 5, "q": HOME.tolist()})  # repeated: ignored
     time.sleep(0.3)
     state = arm.state()

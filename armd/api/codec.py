@@ -17,9 +17,14 @@ from armd.errors import RequestError
 ENCODING = "application/msgpack"
 #: Largest request accepted [bytes]: an fk/ik batch (answered in the worker).
 MAX_REQUEST_BYTES = 1 << 20
-#: Largest goal, stream or control request [bytes] (decoded on the loop's thread;
-#: a goal is a few hundred).
+#: Largest goal or control request [bytes] (a goal is a few hundred).
 MAX_COMMAND_BYTES = 1 << 16
+#: Largest stream message [bytes] (a joint target is about 150); a larger one is
+#: dropped unread, before any decoding.
+MAX_STREAM_BYTES = 1 << 14
+#: Most entries one list or map of a goal, stream or control request may have: the
+#: decoder refuses more before building them, so a command costs little to decode.
+MAX_COMMAND_ITEMS = 1024
 #: Deepest nesting of maps and lists a request may have (armd's are 3 deep).
 MAX_DEPTH = 16
 
@@ -41,8 +46,14 @@ def encode(message: Any) -> bytes:
     return _packer.pack(message)  # type: ignore[no-any-return]
 
 
-def decode(payload: bytes, limit: int | None = MAX_REQUEST_BYTES) -> Any:
+def decode(payload: bytes, limit: int | None = MAX_REQUEST_BYTES,
+           items: int | None = None) -> Any:
     """Unpack a request (bounded by ``limit`` bytes) or a reply (``limit=None``).
+
+    Args:
+        payload: the bytes.
+        limit: largest payload [bytes], or None for a reply.
+        items: most entries a list or map may have (and characters a string), or None.
 
     Raises:
         RequestError: ``malformed`` when the bytes are not (exactly one) msgpack object,
@@ -53,7 +64,12 @@ def decode(payload: bytes, limit: int | None = MAX_REQUEST_BYTES) -> Any:
     if not payload:
         raise RequestError("malformed", "payload is empty; expected a msgpack map")
     try:
-        message = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        if items is None:
+            message = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        else:
+            message = msgpack.unpackb(payload, raw=False, strict_map_key=False,
+                                      max_array_len=items, max_map_len=items,
+                                      max_str_len=4 * items, max_bin_len=4 * items)
     except msgpack.StackError as exc:
         raise RequestError("malformed", "payload is nested too deeply") from exc
     except (msgpack.ExtraData, msgpack.FormatError, ValueError) as exc:
@@ -91,13 +107,16 @@ def show(value: Any) -> str:
         return f"<{type(value).__name__}>"
 
 
-def decode_map(payload: bytes, what: str, limit: int = MAX_REQUEST_BYTES) -> dict[str, Any]:
+def decode_map(payload: bytes, what: str, limit: int = MAX_REQUEST_BYTES,
+               items: int | None = None) -> dict[str, Any]:
     """Unpack a request of at most ``limit`` bytes that must be a map with string keys.
+
+    ``items`` bounds the entries of each list or map (see :func:`decode`).
 
     Raises:
         RequestError: ``malformed`` or ``invalid`` (not a map, non-string keys).
     """
-    message = decode(payload, limit)
+    message = decode(payload, limit, items)
     if not isinstance(message, dict):
         raise RequestError(
             "invalid", f"{what} must be a msgpack map, got {type(message).__name__}"

@@ -10,6 +10,10 @@ A client proves it is still there with a liveliness token
 ``armd/<arm>/clients/<id>``: when the owner's token goes away (the program
 ended, crashed, or lost the network), the lease ends and the robot's
 ``on_client_loss`` policy runs (hold, decelerate or park).
+
+The lease is bound to the zenoh session that took it (the session id its
+requests carry, see :func:`armd.api.ingest.sender_of`): a request from another
+session that names the owner's id is refused like anyone else's.
 """
 
 from __future__ import annotations
@@ -49,16 +53,22 @@ class Lease:
         owner: the client holding it.
         name: a human-readable label (``teleop on bench-pc``), for refusals.
         since: wall-clock time it was taken [s since the epoch].
+        session: the zenoh session id that took it ("" when it gave none).
     """
 
     owner: Client
     name: str
     since: float
+    session: str = ""
 
     def to_wire(self) -> dict[str, Any]:
         """The lease as ``control`` replies and ``info`` show it."""
         return {"owner": self.owner.id, "priority": self.owner.priority, "name": self.name,
-                "since": self.since}
+                "since": self.since, "session": self.session}
+
+    def held_by(self, client: Client, session: str) -> bool:
+        """True when ``client``, sending from ``session``, is the owner."""
+        return client.id == self.owner.id and (not self.session or session == self.session)
 
 
 def parse_client(value: Any) -> Client | None:
@@ -95,7 +105,7 @@ class Arbiter:
         self.present: set[str] = set()  # client ids whose liveliness tokens exist
         self.refused = 0  # goals and streams refused for want of control
 
-    def take(self, client: Client, name: str) -> Lease:
+    def take(self, client: Client, name: str, session: str = "") -> Lease:
         """Give ``client`` the lease, if it is free, its own, or held at a lower priority.
 
         Raises:
@@ -107,22 +117,24 @@ class Arbiter:
                                f"armd/<arm>/clients/{client.id}: declare it before taking "
                                f"control (armd.client.Arm does)")
         lease = self.lease
-        if lease is not None and lease.owner.id != client.id \
+        if lease is not None and not lease.held_by(client, session) \
                 and client.priority <= lease.owner.priority:
             raise RequestError("unavailable", f"the arm is controlled by {self._who(lease)}; "
                                f"a higher priority than {lease.owner.priority} takes over")
-        self.lease = Lease(client, name or client.id, time.time())
+        self.lease = Lease(client, name or client.id, time.time(), session)
         return self.lease
 
-    def release(self, client: Client) -> bool:
-        """End ``client``'s lease; False when it held none."""
-        if self.lease is None or self.lease.owner.id != client.id:
+    def release(self, client: Client, session: str = "") -> bool:
+        """End ``client``'s lease (sent from ``session``); False when it held none."""
+        if self.lease is None or not self.lease.held_by(client, session):
             return False
         self.lease = None
         return True
 
-    def check(self, client: Client | None, what: str) -> None:
+    def check(self, client: Client | None, what: str, session: str = "") -> None:
         """Refuse ``what`` (a goal, a stream) from ``client`` unless it may move the arm.
+
+        ``session`` is the zenoh session id the request came from.
 
         Raises:
             RequestError: ``unavailable``, naming the owner.
@@ -130,7 +142,7 @@ class Arbiter:
         lease = self.lease
         if lease is None:
             return
-        if client is not None and (client.id == lease.owner.id
+        if client is not None and (lease.held_by(client, session)
                                    or client.priority > lease.owner.priority):
             return
         self.refused += 1

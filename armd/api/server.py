@@ -1,40 +1,57 @@
 """The daemon's zenoh side: declares the arm's keys and bridges them to the loop.
 
-zenoh runs callbacks on its own threads.  Each callback does one thing: hand
-the query or sample to the asyncio loop with ``call_soon_threadsafe``.  All
-decoding, validation, loop calls and replies then happen on the loop's thread,
-between ticks, so the control loop needs no locks.  Publishing uses
+Nothing a client sends runs on the control loop's thread.  zenoh's callbacks
+only stamp and file what arrives (:mod:`armd.api.ingest`); the ingestion thread
+decodes, validates and arbitrates it, then hands commands to the loop through
+its thread-safe, bounded inbox and answers the queries; fk/ik queries and
+pose/linear planning go to the kinematics worker through a fair scheduler
+(:mod:`armd.api.scheduler`).  A stop raises the loop's stop flag straight from
+its callback.  The loop's thread only publishes state and events, with
 ``CongestionControl.DROP``: a slow subscriber loses samples, it never blocks a
 tick.
+
+Commands act only on requests addressed to their own key: a goal or control
+query reaching ``armd/<arm>/goal`` through a wildcard (``armd/**``) is refused
+with ``wildcard``, and a stream message put on a wildcard is dropped.  A stop is
+the exception: a put on ``armd/*/stop`` stops every arm it reaches, because
+stopping more arms than meant is safe and the reverse is not.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
+import dataclasses
+import functools
 import logging
-from collections.abc import Callable
+import time
 from typing import Any
 
 import zenoh
 
 from armd import __version__
-from armd.api import worker
-from armd.api.codec import ENCODING, MAX_COMMAND_BYTES, decode_map, encode, show
+from armd.api.codec import (
+    ENCODING,
+    MAX_COMMAND_BYTES,
+    MAX_COMMAND_ITEMS,
+    MAX_STREAM_BYTES,
+    decode_map,
+    encode,
+    show,
+)
 from armd.api.control import Arbiter, Client, Lease, parse_client
+from armd.api.ingest import Arrival, Intake, peek_stop, sender_of
+from armd.api.jobs import PlanJob, QueryJob, pack, reply, reply_error
 from armd.api.keys import PROTOCOL, Keys
+from armd.api.scheduler import KinematicsScheduler, describe
 from armd.api.validate import STREAM_TYPES, LinearGoal, PoseGoal, parse_goal, parse_stream
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
-from armd.kinematics.service import KinematicsService, plan_line, solve_ik
+from armd.kinematics.service import KinematicsService
 from armd.loop import (
     ControlLoop,
     Goal,
     GoalRef,
     HoldGoal,
     JointGoal,
-    Mode,
-    PathGoal,
     StateSample,
     StopGoal,
 )
@@ -42,8 +59,8 @@ from armd.robot import Robot
 
 log = logging.getLogger(__name__)
 
-#: fk/ik queries answered at once, beyond which new ones are refused.
-MAX_QUERIES_IN_FLIGHT = 32
+#: Shortest time between two events reporting dropped or bad input [s].
+EVENT_INTERVAL = 1.0
 
 
 def state_to_wire(sample: StateSample) -> dict[str, Any]:
@@ -111,7 +128,7 @@ def info_to_wire(
 
 
 class ApiServer:
-    """Declares ``armd/<arm>/*`` on a session and serves them from the loop.
+    """Declares ``armd/<arm>/*`` on a session and serves them beside the loop.
 
     Implements the loop's sink (``state`` and ``event``).
 
@@ -129,33 +146,31 @@ class ApiServer:
         self._control: ControlLoop | None = None
         self._kinematics: KinematicsService | None = None
         self._frames: list[str] = []
-        self._aio: asyncio.AbstractEventLoop | None = None
+        self._intake: Intake | None = None
+        self._scheduler: KinematicsScheduler | None = None
         self._declared: list[Any] = []
         self._state_pub = session.declare_publisher(
             keys.state, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
         self._event_pub = session.declare_publisher(
             keys.event, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
-        self._arrivals = 0  # goals and stops received, numbered in order
-        self._latest_command = 0  # arrival number of the latest goal or stop given to the loop
-        self._queries_in_flight = 0  # fk/ik queries handed to the worker, not yet answered
+        self._newest_goal = 0  # arrival number of the newest goal given to the loop
         self.arbiter = Arbiter()
         self._lease_wire: dict[str, Any] | None = None  # the lease as state shows it
-        self.requests = 0  # requests handled (goal, info, stop)
-        self.stream_messages = 0  # stream messages received
-        self.stream_rejected = 0  # ... that were not valid
-        self._last_stream_error = -1e9  # loop time of the last stream-error event [s]
-        self.rejected = 0  # requests answered with an error
+        self.stream_rejected = 0  # stream messages that were not valid
+        self.wildcards = 0  # commands refused or dropped for naming no arm
+        self._last_report = -1e9  # monotonic time of the last input event [s]
         self.publish_errors = 0  # state or event samples zenoh refused
 
-    # -- the loop's sink ---------------------------------------------------------
+    # -- the loop's sink (the loop's thread; events also from the ingestion thread) --
 
     def state(self, sample: StateSample) -> None:  # noqa: D102
         wire = state_to_wire(sample)
         wire["control"] = self._lease_wire
+        wire["intake"] = self._intake_wire()
         self._put(self._state_pub, encode(wire))
 
     def event(self, event: dict[str, Any]) -> None:  # noqa: D102
-        self._put(self._event_pub, encode(event))
+        self._put(self._event_pub, pack(event))
 
     def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
         """Publish without ever raising into the tick (a closing session, say)."""
@@ -164,241 +179,204 @@ class ApiServer:
         except zenoh.ZError:
             self.publish_errors += 1
 
+    def _intake_wire(self) -> dict[str, Any] | None:
+        """What ingestion and the kinematics scheduler dropped or refused, for state."""
+        intake, scheduler, control = self._intake, self._scheduler, self._control
+        if intake is None or scheduler is None or control is None:
+            return None
+        counters = intake.counters
+        return {"streams_replaced": counters.streams_replaced,
+                "streams_dropped": control.stream_dropped, "oversized": counters.oversized,
+                "refused": counters.refused, "unanswered": counters.unanswered,
+                "stream_rejected": self.stream_rejected, "wildcards": self.wildcards,
+                "kinematics": describe(scheduler.counters)}
+
     # -- serving ---------------------------------------------------------------
 
     def serve(
         self, control: ControlLoop, robot: Robot, kinematics: KinematicsService, frames: list[str]
     ) -> None:
-        """Declare the queryables, the stop subscriber and the liveliness token.
+        """Start ingestion and declare the queryables, subscribers and liveliness token.
 
-        Call on the event loop's thread once the control loop is running.
+        Call once the control loop is running.
         """
         self._control = control
         self._robot = robot
         self._kinematics = kinematics
         self._frames = frames
-        self._aio = asyncio.get_running_loop()
-        keys, session = self.keys, self.session
+        self._scheduler = KinematicsScheduler()
+        self._intake = Intake(lambda: control.stop_epoch, {
+            "stream": self._handle_stream, "goal": self._handle_goal,
+            "control": self._handle_control, "info": self._handle_info,
+            "fk": functools.partial(self._handle_kinematics, "fk"),
+            "ik": functools.partial(self._handle_kinematics, "ik"),
+            "token": self._handle_token,
+        }, self._refuse)
+        keys, session, intake = self.keys, self.session, self._intake
+
+        def filed(kind: str) -> Any:
+            def callback(query: zenoh.Query) -> None:
+                intake.offer(kind, sender_of(query.source_info), query)
+            return callback
+
         self._declared += [
-            session.declare_queryable(keys.info, self._handoff(self._on_info)),
-            session.declare_queryable(keys.goal, self._handoff(self._on_goal)),
-            session.declare_queryable(keys.fk, self._handoff(self._on_fk)),
-            session.declare_queryable(keys.ik, self._handoff(self._on_ik)),
-            session.declare_subscriber(keys.stop, self._handoff(self._on_stop)),
-            session.declare_subscriber(keys.stream, self._handoff(self._on_stream)),
-            session.declare_queryable(keys.control, self._handoff(self._on_control)),
+            session.declare_queryable(keys.info, filed("info")),
+            session.declare_queryable(keys.goal, self._on_goal),
+            session.declare_queryable(keys.fk, filed("fk")),
+            session.declare_queryable(keys.ik, filed("ik")),
+            session.declare_subscriber(keys.stop, self._on_stop),
+            session.declare_subscriber(keys.stream, self._on_stream),
+            session.declare_queryable(keys.control, filed("control")),
             session.liveliness().declare_subscriber(
-                f"{keys.clients}/*", self._handoff(self._on_client_token), history=True),
+                f"{keys.clients}/*", self._on_client_token, history=True),
             session.liveliness().declare_token(keys.alive),
         ]
 
     def close(self) -> None:
-        """Undeclare everything; call before the event loop closes."""
+        """Undeclare everything and stop the threads; call before the event loop closes."""
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
             except Exception:  # closing never raises
                 log.exception("undeclare failed")
         self._declared.clear()
+        for service in (self._intake, self._scheduler):
+            if service is not None:
+                service.close()
         for publisher in (self._state_pub, self._event_pub):
             publisher.undeclare()
 
-    def _handoff(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
-        """A zenoh callback that only passes its argument to the event loop."""
-        aio = self._aio
-        assert aio is not None
+    # -- zenoh's callbacks: a few µs each, nothing decoded -------------------------
 
-        def callback(item: Any) -> None:
-            with contextlib.suppress(RuntimeError):  # the loop is closing: drop it
-                aio.call_soon_threadsafe(handler, item)
-
-        return callback
-
-    def _on_info(self, query: zenoh.Query) -> None:
-        self.requests += 1
-        query.reply(self.keys.info, self._info, encoding=ENCODING)
-        query.drop()
+    def _on_stop(self, sample: zenoh.Sample) -> None:
+        """Any payload, on this arm's stop key or a wildcard: the next tick stops."""
+        assert self._control is not None
+        self._control.request_stop()
 
     def _on_goal(self, query: zenoh.Query) -> None:
-        self.requests += 1
+        """A small stop or hold goal raises the stop flag at once, then is filed as usual."""
+        assert self._control is not None and self._intake is not None
+        payload = query.payload
+        if payload is not None and len(payload) <= 256 and str(query.key_expr) == self.keys.goal \
+                and peek_stop(payload.to_bytes()):
+            self._control.request_stop()  # first: the goal's own epoch comes after it
+        self._intake.offer("goal", sender_of(query.source_info), query)
+
+    def _on_stream(self, sample: zenoh.Sample) -> None:
+        assert self._intake is not None
+        if str(sample.key_expr) != self.keys.stream:
+            self.wildcards += 1
+            return
+        self._intake.offer_stream(sender_of(sample.source_info), sample, MAX_STREAM_BYTES)
+
+    def _on_client_token(self, sample: zenoh.Sample) -> None:
+        """A client's liveliness token came or went (filed like a request, never refused)."""
+        assert self._intake is not None
+        client_id = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._intake.offer_token(client_id, sample.kind == zenoh.SampleKind.PUT)
+
+    # -- the ingestion thread --------------------------------------------------
+
+    def _refuse(self, kind: str, item: Any, why: str) -> None:
+        if isinstance(item, zenoh.Query):
+            reply_error(item, {"error": "unavailable", "message": f"{kind} refused: {why}"})
+
+    def _handle_info(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
+        reply(query, self.keys.info, self._info)
+
+    def _handle_goal(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         assert self._control is not None and self._robot is not None
-        assert self._aio is not None
-        arrival = self._arrive()
         try:
-            payload = b"" if query.payload is None else query.payload.to_bytes()
-            message = decode_map(payload, "goal", MAX_COMMAND_BYTES)
+            self._exact(query, self.keys.goal, "goal")
+            message = self._decode(query, "goal")
             client = parse_client(message.pop("client", None))
             goal = parse_goal(message, self._robot, self._control.commanded_q, self._frames)
             if not isinstance(goal, StopGoal | HoldGoal):  # stopping is never arbitrated
-                self.arbiter.check(client, f"a {goal.type} goal")
-            if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the task replies
-                self._aio.create_task(self._answer_planned_goal(query, goal, arrival))
+                self.arbiter.check(client, f"a {goal.type} goal", sender)
+            if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the job replies
+                self._plan(sender, goal, query, arrival)
                 return
-            self._start(query, goal, arrival)
+            self._start(query, goal, arrival, {})
         except RequestError as exc:
-            self._reply_error(query, exc.to_wire())
+            reply_error(query, exc.to_wire())
         except Exception as exc:  # a bug must not leave the caller without an answer
             log.exception("goal request failed")
-            self._reply_error(query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {show(exc)}"})
+            reply_error(query, {"error": "internal",
+                                "message": f"the daemon failed on this goal: {show(exc)}"})
 
-    def _arrive(self) -> int:
-        """Number the goal or stop just received (arrival order)."""
-        self._arrivals += 1
-        return self._arrivals
-
-    def _start(self, query: zenoh.Query, goal: Goal, arrival: int, **extra: Any) -> None:
-        """Hand a goal to the loop and reply with its id."""
+    def _plan(self, sender: str, goal: PoseGoal | LinearGoal, query: zenoh.Query,
+              arrival: Arrival) -> None:
+        assert self._scheduler is not None and self._kinematics is not None
         assert self._control is not None
-        goal_id = self._control.submit(goal)
-        self._latest_command = max(self._latest_command, arrival)
-        self._reply_accepted(query, goal_id, goal.type, **extra)
+        self._scheduler.add(PlanJob(sender, goal, query, self._kinematics, self._control,
+                                    lambda: self._newest_goal, self._start, arrival))
 
-    async def _answer_planned_goal(self, query: zenoh.Query, goal: PoseGoal | LinearGoal,
-                                   arrival: int) -> None:
-        """Plan a pose or linear goal in the worker, then start it, if still wanted.
+    def _start(self, query: zenoh.Query, goal: Goal, arrival: Arrival,
+               extra: dict[str, Any]) -> None:
+        """Hand a goal to the loop and reply with its id (the ingestion or scheduler thread)."""
+        assert self._control is not None
+        goal_id = self._control.submit(goal, arrival.epoch)
+        self._newest_goal = max(self._newest_goal, arrival.number)
+        reply(query, self.keys.goal,
+              pack({"id": goal_id, "status": "accepted", "type": goal.type, **extra}))
 
-        It is not started when a stop or a goal that arrived after it has
-        already reached the loop (the caller changed its mind while it was
-        planned), nor once its ``plan_timeout`` has passed (the caller gave up).
-        """
-        assert self._aio is not None
-        received = self._aio.time()
+    def _exact(self, query: zenoh.Query, key: str, what: str) -> None:
+        """Refuse a command that reached ``key`` through a wildcard key expression."""
+        asked = str(query.key_expr)
+        if asked != key:
+            self.wildcards += 1
+            raise RequestError("wildcard", f"a {what} must name its arm: send it to {key}, "
+                               f"not {asked} (a wildcard would start it on every arm)")
+
+    @staticmethod
+    def _decode(query: zenoh.Query, what: str) -> dict[str, Any]:
+        payload = b"" if query.payload is None else query.payload.to_bytes()
+        return decode_map(payload, what, MAX_COMMAND_BYTES, MAX_COMMAND_ITEMS)
+
+    def _handle_kinematics(self, kind: str, sender: str, query: zenoh.Query,
+                           arrival: Arrival) -> None:
+        assert self._scheduler is not None and self._kinematics is not None
+        assert self._control is not None
+        key = self.keys.fk if kind == "fk" else self.keys.ik
         try:
-            if isinstance(goal, PoseGoal):
-                joint_goal, extra = await self._plan_pose(goal)
-            else:
-                joint_goal, extra = await self._plan_line(goal)
-            if self._latest_command > arrival:
-                raise RequestError("canceled", f"a stop or a newer goal arrived while this "
-                                   f"{goal.type} goal was planned; it was not started")
-            took = self._aio.time() - received
-            if took > goal.plan_timeout:
-                raise RequestError("unavailable", f"planning took {took:.2f} s, longer than "
-                                   f"plan_timeout ({goal.plan_timeout:g} s); the goal was not "
-                                   f"started")
-            self._start(query, joint_goal, arrival, **extra)
+            self._scheduler.add(QueryJob(sender, kind, query, key, self._kinematics,
+                                         self._control.commanded_q, arrival))
         except RequestError as exc:
-            self._reply_error(query, {**exc.to_wire(), **exc.details})
-        except Exception as exc:
-            log.exception("%s goal failed", goal.type)
-            self._reply_error(query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {show(exc)}"})
+            reply_error(query, exc.to_wire())
 
-    async def _plan_pose(self, goal: PoseGoal) -> tuple[Goal, dict[str, Any]]:
-        """IK from the commanded pose; the joint goal that reaches the pose."""
-        assert self._kinematics is not None
-        [result] = await self._kinematics.call(solve_ik, [goal.target], goal.frame)
-        if not result["success"]:
-            raise RequestError(
-                "unreachable",
-                f"no joint positions reach the pose: {result['reason']} (nearest: "
-                f"{result['position_error']:.4g} m, {result['orientation_error']:.4g} rad away)",
-                {key: result[key] for key in ("reason", "q", "position_error",
-                                              "orientation_error")})
-        return JointGoal(tuple(result["q"]), goal.speed, type="pose"), {"q": result["q"]}
-
-    async def _plan_line(self, goal: LinearGoal) -> tuple[Goal, dict[str, Any]]:
-        """The whole line, planned and checked from the commanded pose at rest."""
-        assert self._kinematics is not None and self._control is not None
-        control = self._control
-        if control.mode not in (Mode.IDLE, Mode.HOLDING):
-            raise RequestError("unavailable", f"a linear move starts from rest; the arm is "
-                               f"{control.mode.value}: wait for it or stop it first")
-        plan = await self._kinematics.call(
-            plan_line, control.commanded_q, goal.p, goal.quat_xyzw, goal.mode, goal.relative,
-            goal.reference, goal.speed, control.config.rate)
-        if "error" in plan:
-            raise RequestError("unreachable", f"the straight line cannot be followed: "
-                               f"{plan['error']}", {"reason": plan["error"]})
-        extra = {key: plan[key] for key in ("duration", "length", "slowed")}
-        return PathGoal(plan["q"], plan["dt"], plan["line"]), extra
-
-    def _reply_accepted(self, query: zenoh.Query, goal_id: int, kind: str, **extra: Any) -> None:
-        reply = {"id": goal_id, "status": "accepted", "type": kind, **extra}
-        query.reply(self.keys.goal, encode(reply), encoding=ENCODING)
-        query.drop()
-
-    def _reply_error(self, query: zenoh.Query, error: dict[str, Any]) -> None:
-        self.rejected += 1
-        query.reply_err(encode(error), encoding=ENCODING)
-        query.drop()
-
-    def _on_fk(self, query: zenoh.Query) -> None:
-        self._answer_kinematics(query, "fk")
-
-    def _on_ik(self, query: zenoh.Query) -> None:
-        self._answer_kinematics(query, "ik")
-
-    def _answer_kinematics(self, query: zenoh.Query, kind: str) -> None:
-        """Hand the request's bytes to the worker, which does everything else."""
-        self.requests += 1
-        assert self._aio is not None
-        if self._queries_in_flight >= MAX_QUERIES_IN_FLIGHT:
-            self._reply_error(query, {"error": "unavailable", "message": (
-                f"{MAX_QUERIES_IN_FLIGHT} fk/ik queries are already being answered; "
-                f"send this one again later")})
-            return
-        self._aio.create_task(self._reply_when_done(query, kind))
-
-    async def _reply_when_done(self, query: zenoh.Query, kind: str) -> None:
-        """Run the query's slices in the worker (goals may go in between), then reply."""
-        assert self._kinematics is not None and self._control is not None
-        self._queries_in_flight += 1
-        try:
-            payload = b"" if query.payload is None else query.payload.to_bytes()
-            step = await self._kinematics.call(worker.start, kind, payload,
-                                               self._control.commanded_q)
-            while step.job:
-                step = await self._kinematics.call(worker.resume, step.job)
-        except RequestError as exc:
-            step = worker.Step(0, encode(exc.to_wire()), ok=False)
-        except Exception as exc:
-            log.exception("%s query failed", kind)
-            step = worker.Step(0, encode({"error": "internal",
-                                          "message": f"the {kind} query failed: {show(exc)}"}),
-                               ok=False)
-        finally:
-            self._queries_in_flight -= 1
-        if step.ok:
-            query.reply(self.keys.fk if kind == "fk" else self.keys.ik, step.reply,
-                        encoding=ENCODING)
-            query.drop()
-        else:
-            self.rejected += 1
-            query.reply_err(step.reply, encoding=ENCODING)
-            query.drop()
-
-    def _on_stream(self, sample: zenoh.Sample) -> None:
+    def _handle_stream(self, sender: str, sample: zenoh.Sample, arrival: Arrival) -> None:
         """A stream message: validated here (a few numbers), followed from the next tick.
 
         A stream has no reply; a bad message is counted and reported in an
         event (at most one per second), and the stream goes on.
         """
         assert self._control is not None and self._robot is not None
-        self.stream_messages += 1
         try:
-            message = decode_map(sample.payload.to_bytes(), "stream message", MAX_COMMAND_BYTES)
+            message = decode_map(sample.payload.to_bytes(), "stream message", MAX_STREAM_BYTES,
+                                 MAX_COMMAND_ITEMS)
             client = parse_client(message.pop("client", None))
             command = parse_stream(message, self._robot)
-            self.arbiter.check(client, "a stream")
+            self.arbiter.check(client, "a stream", sender)
         except RequestError as exc:
             self.stream_rejected += 1
-            assert self._aio is not None
-            now = self._aio.time()
-            if now - self._last_stream_error >= 1.0:
-                self._last_stream_error = now
-                self.event({"kind": "stream", "status": "rejected", "error": exc.code,
-                            "message": exc.message, "rejected": self.stream_rejected})
+            self._report({"kind": "stream", "status": "rejected", "error": exc.code,
+                          "message": exc.message, "rejected": self.stream_rejected})
             return
-        self._control.stream(command)
+        self._control.stream(dataclasses.replace(command, sender=sender), arrival.epoch)
 
-    def _on_control(self, query: zenoh.Query) -> None:
+    def _report(self, event: dict[str, Any]) -> None:
+        """An event about bad or dropped input, at most one per :data:`EVENT_INTERVAL`."""
+        now = time.monotonic()
+        if now - self._last_report >= EVENT_INTERVAL:
+            self._last_report = now
+            intake = self._intake_wire()
+            self.event({**event, **({} if intake is None else {"intake": intake})})
+
+    def _handle_control(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         """``{"take": CLIENT, "name"?}``, ``{"release": CLIENT}`` or ``{}``: the lease after it."""
-        self.requests += 1
         try:
-            payload = b"" if query.payload is None else query.payload.to_bytes()
-            message = decode_map(payload, "control request", MAX_COMMAND_BYTES) if payload else {}
+            self._exact(query, self.keys.control, "control request")
+            message = self._decode(query, "control request") if query.payload else {}
             unknown = sorted(set(message) - {"take", "release", "name"})
             if unknown:
                 raise RequestError("invalid", f"unknown field {show(unknown[0])} in a control "
@@ -409,18 +387,18 @@ class ApiServer:
                     raise RequestError("invalid", "name must be a string of at most 120 "
                                        "characters")
                 self._lease_changed("taken", self.arbiter.take(self._client(message["take"]),
-                                                               name))
+                                                               name, sender))
             elif "release" in message:
                 held = self.arbiter.lease
-                if self.arbiter.release(self._client(message["release"])) and held is not None:
+                if self.arbiter.release(self._client(message["release"]), sender) \
+                        and held is not None:
                     self._lease_changed("released", held)
         except RequestError as exc:
-            self._reply_error(query, exc.to_wire())
+            reply_error(query, exc.to_wire())
             return
         current = self.arbiter.lease
-        reply = {"lease": None if current is None else current.to_wire()}
-        query.reply(self.keys.control, encode(reply), encoding=ENCODING)
-        query.drop()
+        reply(query, self.keys.control,
+              pack({"lease": None if current is None else current.to_wire()}))
 
     @staticmethod
     def _client(value: Any) -> Client:
@@ -430,12 +408,13 @@ class ApiServer:
                                "{\"id\": str, \"priority\"?: int}")
         return client
 
-    def _on_client_token(self, sample: zenoh.Sample) -> None:
-        """A client's liveliness token came or went; its going ends its lease."""
-        client_id = str(sample.key_expr).rsplit("/", 1)[-1]
-        if sample.kind == zenoh.SampleKind.PUT:
+    def _handle_token(self, client_id: str, present: bool, arrival: Arrival) -> None:
+        """A client's liveliness token came or went; its going ends its lease and its work."""
+        if present:
             self.arbiter.appeared(client_id)
             return
+        if self._scheduler is not None:
+            self._scheduler.forget(client_id)
         lease = self.arbiter.vanished(client_id)
         if lease is not None:
             self._lease_changed("lost", lease)
@@ -466,9 +445,3 @@ class ApiServer:
         except RequestError as exc:  # in fault, shutting down: the loop already holds
             log.warning("client-loss policy not applied: %s", exc)
             self._control.request_stop()
-
-    def _on_stop(self, sample: zenoh.Sample) -> None:
-        self.requests += 1
-        assert self._control is not None
-        self._latest_command = self._arrive()  # cancels goals still being planned
-        self._control.request_stop()

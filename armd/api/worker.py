@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 
 #: Longest stretch of work [s] before the worker hands back for other requests.
 SLICE = 0.05
+#: Age [s] after which an unfinished job is forgotten (the daemon dropped it).
+JOB_LIFETIME = 60.0
 
 
 class Step(NamedTuple):
@@ -56,6 +58,7 @@ class _Job:
     frame: str | None
     batch: bool
     results: list[dict[str, Any]] = field(default_factory=list)
+    created: float = field(default_factory=time.monotonic)
 
 
 _jobs: dict[int, _Job] = {}
@@ -84,6 +87,7 @@ def start(kind: str, payload: bytes, commanded_q: tuple[float, ...]) -> Step:
     except Exception as exc:  # a bug must not leave the caller without an answer
         log.exception("%s query failed", kind)
         return _internal(kind, exc)
+    _forget_old_jobs()
     number = next(_job_numbers)
     _jobs[number] = _Job(kind, items, frame, batch)
     return resume(number)
@@ -91,7 +95,10 @@ def start(kind: str, payload: bytes, commanded_q: tuple[float, ...]) -> Step:
 
 def resume(number: int) -> Step:
     """Solve the next slice of job ``number``; the reply once the last item is done."""
-    job = _jobs[number]
+    job = _jobs.get(number)
+    if job is None:
+        return Step(0, _pack({"error": "unavailable", "message": "the query waited too long "
+                              "between slices and was forgotten"}), ok=False)
     solve = service.solve_fk if job.kind == "fk" else service.solve_ik
     deadline = time.perf_counter() + SLICE
     try:
@@ -110,6 +117,13 @@ def resume(number: int) -> Step:
     reply = {"frame": frame, many: job.results} if job.batch else {"frame": frame,
                                                                     **job.results[0]}
     return Step(0, _pack(reply), ok=True)
+
+
+def _forget_old_jobs() -> None:
+    """Drop jobs the daemon stopped resuming (their caller went away or waited too long)."""
+    now = time.monotonic()
+    for number in [n for n, job in _jobs.items() if now - job.created > JOB_LIFETIME]:
+        del _jobs[number]
 
 
 def _internal(kind: str, exc: Exception) -> Step:

@@ -1,0 +1,330 @@
+"""Ingestion: what arrives on the bus, bounded and checked before the loop sees it.
+
+zenoh calls back on its own threads, at whatever rate and size senders choose.
+A callback here does a few microseconds of work and never decodes a payload of
+any size: it reads the sender (the zenoh session id a request carries in its
+source info, or ``""`` for a sender that gives none), stamps the arrival
+(:class:`Arrival`: its number, the loop's stop epoch, the time) and files the
+item in that sender's :class:`Mailbox`:
+
+- a stream message replaces the sender's previous one if that one was not yet
+  read (only the newest counts; the one replaced is counted as dropped);
+- a request (goal, control, info) joins the sender's queue of at most
+  :data:`MAX_QUEUED` ; beyond it, or beyond :data:`MAX_SENDERS` senders, it is
+  refused with ``unavailable`` (or dropped and counted when even the refusals
+  overflow).
+
+One ingestion thread then serves the mailboxes round-robin, one item per
+sender per round, decoding and validating each (the handlers), within a CPU
+budget (:data:`BUSY_SHARE` of one core): a flood costs the control loop at most
+that share of the interpreter, and one sender never delays another by more
+than one item.  Between items it lets go of the interpreter, so the loop's
+thread never waits for it for more than one item's work (tens of µs).
+
+Stops do not wait for any of this: the daemon's stop subscriber raises the
+loop's stop flag in its callback, and so does a small stop or hold goal (it is
+recognised by :func:`peek_stop` before it is queued), so a stop lands at the
+next tick whatever else is queued.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from armd.api.control import parse_client
+
+log = logging.getLogger(__name__)
+
+#: Requests (goals, control, info) one sender may have waiting [-].
+MAX_QUEUED = 8
+#: Senders served at once; requests from more are refused until some are done [-].
+MAX_SENDERS = 64
+#: Refusals waiting to be sent, beyond which excess requests are dropped unanswered [-].
+MAX_REFUSALS = 256
+#: Share of one core the ingestion thread may spend handling items [-].
+BUSY_SHARE = 0.3
+#: Most CPU time the budget may save up [s] (a burst after a quiet spell).
+BURST = 0.02
+#: Largest goal payload :func:`peek_stop` looks into [bytes] (a stop goal is ~20).
+PEEK_BYTES = 256
+#: Client liveliness changes waiting, beyond which new tokens are ignored (their
+#: going is always kept) [-].
+MAX_TOKENS = 1024
+
+
+@dataclass(frozen=True, slots=True)
+class Arrival:
+    """When and in which order something arrived.
+
+    Attributes:
+        number: arrival order across every key [-].
+        epoch: the control loop's stop epoch at arrival: a stop requested after
+            it cancels it.
+        received: monotonic time of arrival [s].
+    """
+
+    number: int
+    epoch: int
+    received: float
+
+
+@dataclass
+class Mailbox:
+    """One sender's items waiting for the ingestion thread."""
+
+    stream: tuple[Any, Arrival] | None = None
+    requests: deque[tuple[str, Any, Arrival]] = field(default_factory=deque)
+
+    @property
+    def empty(self) -> bool:
+        """True when nothing waits."""
+        return self.stream is None and not self.requests
+
+
+@dataclass
+class IntakeCounters:
+    """What ingestion dropped or refused, for state and the rate-limited event."""
+
+    streams_replaced: int = 0  # stream messages replaced by a newer one before being read
+    oversized: int = 0  # payloads over their key's size limit, never decoded
+    refused: int = 0  # requests refused: their sender's queue, or the senders, were full
+    unanswered: int = 0  # requests dropped without an answer: even the refusals were full
+    handled: int = 0  # items handled
+    throttled: float = 0.0  # time the thread waited for its CPU budget [s]
+
+    def to_wire(self) -> dict[str, float]:
+        """The counters as state's ``intake`` map."""
+        return {"streams_replaced": self.streams_replaced, "oversized": self.oversized,
+                "refused": self.refused, "unanswered": self.unanswered,
+                "handled": self.handled, "throttled_s": round(self.throttled, 3)}
+
+
+Handler = Callable[[str, Any, Arrival], None]
+
+
+class Intake:
+    """Per-sender mailboxes filled by zenoh's callbacks and served by one thread.
+
+    Args:
+        stop_epoch: the control loop's stop epoch now (read at each arrival).
+        handlers: item kind -> ``handler(sender, item, arrival)``, run on the
+            ingestion thread; ``"stream"`` handles stream samples.
+        refuse: ``refuse(kind, item, why)`` answers a request that was not queued
+            (on the ingestion thread).
+    """
+
+    def __init__(self, stop_epoch: Callable[[], int], handlers: dict[str, Handler],
+                 refuse: Callable[[str, Any, str], None]) -> None:
+        self._stop_epoch = stop_epoch
+        self._handlers = handlers
+        self._refuse = refuse
+        self._numbers = itertools.count(1)
+        self._lock = threading.Lock()
+        self._mailboxes: dict[str, Mailbox] = {}
+        self._refusals: deque[tuple[str, Any, str]] = deque()
+        self._tokens: dict[str, bool] = {}  # client id -> token present (the latest news)
+        self._wake = threading.Event()
+        self._running = True
+        self.counters = IntakeCounters()
+        self._thread = threading.Thread(target=self._serve, name="armd-ingest", daemon=True)
+        self._thread.start()
+
+    # -- zenoh's threads ---------------------------------------------------------
+
+    def arrival(self) -> Arrival:
+        """Stamp something arriving now (thread-safe)."""
+        return Arrival(next(self._numbers), self._stop_epoch(), time.monotonic())
+
+    def offer_stream(self, sender: str, sample: Any, limit: int) -> None:
+        """File a stream sample: it replaces the sender's unread one.
+
+        Args:
+            sender: the sender's id.
+            sample: the zenoh sample (its payload is read on the ingestion thread).
+            limit: largest payload accepted [bytes]; a larger one is never decoded.
+        """
+        if len(sample.payload) > limit:
+            self.counters.oversized += 1
+            return
+        arrival = self.arrival()
+        with self._lock:
+            box = self._mailbox(sender)
+            if box is None:
+                self.counters.streams_replaced += 1
+                return
+            if box.stream is not None:
+                self.counters.streams_replaced += 1
+            box.stream = (sample, arrival)
+        self._wake.set()
+
+    def offer(self, kind: str, sender: str, item: Any, arrival: Arrival | None = None) -> None:
+        """File a request of ``kind`` from ``sender``, or queue its refusal."""
+        arrival = arrival or self.arrival()
+        with self._lock:
+            box = self._mailbox(sender)
+            if box is None or len(box.requests) >= MAX_QUEUED:
+                self._queue_refusal(kind, item, sender, box is None)
+            else:
+                box.requests.append((kind, item, arrival))
+        self._wake.set()
+
+    def offer_token(self, client_id: str, present: bool) -> None:
+        """File a client liveliness token's coming or going (only the latest news counts).
+
+        Never refused: a lease must end when its owner goes, whatever floods.
+        """
+        with self._lock:
+            if present and client_id not in self._tokens and len(self._tokens) >= MAX_TOKENS:
+                self.counters.refused += 1
+                return
+            self._tokens[client_id] = present
+        self._wake.set()
+
+    def _mailbox(self, sender: str) -> Mailbox | None:
+        """The sender's mailbox (made if need be), or None when too many senders wait."""
+        box = self._mailboxes.get(sender)
+        if box is None and len(self._mailboxes) < MAX_SENDERS:
+            box = self._mailboxes[sender] = Mailbox()
+        return box
+
+    def _queue_refusal(self, kind: str, item: Any, sender: str, too_many: bool) -> None:
+        self.counters.refused += 1
+        if len(self._refusals) >= MAX_REFUSALS:
+            self.counters.unanswered += 1  # dropping the query ends it: the caller times out
+            return
+        who = "sender" if sender else "sender without a zenoh source id"
+        why = (f"{MAX_SENDERS} senders are already waiting" if too_many else
+               f"this {who} already has {MAX_QUEUED} requests waiting")
+        self._refusals.append((kind, item, f"{why}; send again once they are answered"))
+
+    # -- the ingestion thread ----------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the thread (items still waiting are dropped: their queries end)."""
+        self._running = False
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        with self._lock:
+            self._mailboxes.clear()
+            self._refusals.clear()
+
+    def _serve(self) -> None:
+        budget = _Budget(BUSY_SHARE, BURST)
+        while self._running:
+            work = self._round()
+            if not work:
+                self._wake.wait(0.1)
+                self._wake.clear()
+                continue
+            for run in work:
+                self.counters.throttled += budget.wait()
+                started = time.perf_counter()
+                run()
+                budget.spend(time.perf_counter() - started)
+                time.sleep(0)  # let the loop's thread have the interpreter
+
+    def _round(self) -> list[Callable[[], None]]:
+        """Take the waiting refusals and one item per sender (its stream message first)."""
+        work: list[Callable[[], None]] = []
+        with self._lock:
+            while self._refusals:
+                work.append(functools.partial(self._refuse, *self._refusals.popleft()))
+            if self._tokens:
+                tokens, self._tokens = self._tokens, {}
+                arrival = self.arrival()
+                work += [self._bind("token", client_id, present, arrival)
+                         for client_id, present in tokens.items()]
+            for sender in list(self._mailboxes):
+                box = self._mailboxes[sender]
+                if box.stream is not None:
+                    sample, arrival = box.stream
+                    box.stream = None
+                    work.append(self._bind("stream", sender, sample, arrival))
+                if box.requests:
+                    kind, item, arrival = box.requests.popleft()
+                    work.append(self._bind(kind, sender, item, arrival))
+                if box.empty:
+                    del self._mailboxes[sender]
+        return work
+
+    def _bind(self, kind: str, sender: str, item: Any, arrival: Arrival) -> Callable[[], None]:
+        handler = self._handlers[kind]
+
+        def run() -> None:
+            self.counters.handled += 1
+            try:
+                handler(sender, item, arrival)
+            except Exception:  # a bug in one item must not end ingestion
+                log.exception("ingestion of a %s failed", kind)
+
+        return run
+
+
+class _Budget:
+    """A CPU-time bucket: earns ``share`` of the wall clock, holds at most ``burst`` [s]."""
+
+    def __init__(self, share: float, burst: float) -> None:
+        self.share, self.burst = share, burst
+        self.left = burst
+        self._last = time.perf_counter()
+
+    def wait(self) -> float:
+        """Sleep until the bucket is not in debt; returns the time slept [s]."""
+        now = time.perf_counter()
+        self.left = min(self.burst, self.left + (now - self._last) * self.share)
+        self._last = now
+        if self.left >= 0:
+            return 0.0
+        pause = -self.left / self.share
+        time.sleep(pause)
+        return pause
+
+    def spend(self, seconds: float) -> None:
+        """Take ``seconds`` of work out of the bucket."""
+        self.left -= seconds
+
+
+def sender_of(source_info: Any) -> str:
+    """The sender's id: the zenoh session id in a request's source info, or ``""``.
+
+    armd's client puts its session's id there; a plain zenoh program usually
+    does not, and all such senders then share one mailbox.  The id is what the
+    sender says: on an open bus it can be forged (docs/security.md).
+    """
+    if source_info is None:
+        return ""
+    try:
+        return str(source_info.source_id.zid)
+    except Exception:
+        return ""
+
+
+def peek_stop(payload: bytes) -> bool:
+    """True when a small goal payload is a valid stop or hold goal.
+
+    Checked whole here (a stop or hold goal has only ``type`` and an optional
+    ``client``), so the stop can be raised before the goal is queued; a
+    payload that is anything else, or not valid, goes the usual way.
+    """
+    if len(payload) > PEEK_BYTES:
+        return False
+    try:
+        message = msgpack.unpackb(payload, raw=False, max_array_len=16, max_map_len=16,
+                                  max_str_len=128, max_bin_len=64, max_ext_len=0)
+        if not isinstance(message, dict) or message.get("type") not in ("stop", "hold") \
+                or not set(message) <= {"type", "client"}:
+            return False
+        parse_client(message.get("client"))
+    except Exception:
+        return False
+    return True
