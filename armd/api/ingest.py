@@ -57,6 +57,10 @@ BUSY_SHARE = 0.3
 BURST = 0.02
 #: Largest goal payload :func:`peek_stop` looks into [bytes] (a stop goal is ~20).
 PEEK_BYTES = 256
+#: Items of one kind waiting to be taken in: a callback keeps only the newest [-].
+DOORSTEP = 32
+#: Shortest time between two takings-in [s]: bounds their cost under a flood.
+PASS_PERIOD = 0.001
 #: Client liveliness changes waiting, beyond which new tokens are ignored (their
 #: going is always kept) [-].
 MAX_TOKENS = 1024
@@ -112,24 +116,35 @@ class IntakeCounters:
 Handler = Callable[[str, Any, Arrival], None]
 
 
+#: Screens an item at the ingestion thread's door: returns its sender, or None to drop it.
+Screen = Callable[[Any], str | None]
+
+
 class Intake:
-    """Per-sender mailboxes filled by zenoh's callbacks and served by one thread.
+    """Per-sender mailboxes filled from zenoh's callbacks and served by one thread.
 
     Args:
         stop_epoch: the control loop's stop epoch now (read at each arrival).
         handlers: item kind -> ``handler(sender, item, arrival)``, run on the
             ingestion thread; ``"stream"`` handles stream samples.
+        screens: item kind -> a cheap check run when the item is taken in
+            (the sender, or None to drop it).
         refuse: ``refuse(kind, item, why)`` answers a request that was not queued
             (on the ingestion thread).
     """
 
     def __init__(self, stop_epoch: Callable[[], int], handlers: dict[str, Handler],
-                 refuse: Callable[[str, Any, str], None]) -> None:
+                 screens: dict[str, Screen], refuse: Callable[[str, Any, str], None]) -> None:
         self._stop_epoch = stop_epoch
         self._handlers = handlers
+        self._screens = screens
         self._refuse = refuse
         self._numbers = itertools.count(1)
         self._lock = threading.Lock()
+        self._doorstep = {kind: deque[tuple[Any, int, float]](maxlen=DOORSTEP)
+                          for kind in handlers if kind != "token"}
+        self._knocks = dict.fromkeys(self._doorstep, 0)  # items put on the doorstep
+        self._taken = dict.fromkeys(self._doorstep, 0)  # ... and taken in from it
         self._mailboxes: dict[str, Mailbox] = {}
         self._refusals: deque[tuple[str, Any, str]] = deque()
         self._tokens: dict[str, bool] = {}  # client id -> token present (the latest news)
@@ -139,44 +154,17 @@ class Intake:
         self._thread = threading.Thread(target=self._serve, name="armd-ingest", daemon=True)
         self._thread.start()
 
-    # -- zenoh's threads ---------------------------------------------------------
+    # -- zenoh's threads: under a microsecond of work --------------------------------
 
-    def arrival(self) -> Arrival:
-        """Stamp something arriving now (thread-safe)."""
-        return Arrival(next(self._numbers), self._stop_epoch(), time.monotonic())
+    def knock(self, kind: str, item: Any) -> None:
+        """Leave ``item`` on the doorstep (its newest :data:`DOORSTEP` are kept).
 
-    def offer_stream(self, sender: str, sample: Any, limit: int) -> None:
-        """File a stream sample: it replaces the sender's unread one.
-
-        Args:
-            sender: the sender's id.
-            sample: the zenoh sample (its payload is read on the ingestion thread).
-            limit: largest payload accepted [bytes]; a larger one is never decoded.
+        Called from zenoh's callbacks: no decoding, no lock, nothing that grows.
         """
-        if len(sample.payload) > limit:
-            self.counters.oversized += 1
-            return
-        arrival = self.arrival()
-        with self._lock:
-            box = self._mailbox(sender)
-            if box is None:
-                self.counters.streams_replaced += 1
-                return
-            if box.stream is not None:
-                self.counters.streams_replaced += 1
-            box.stream = (sample, arrival)
-        self._wake.set()
-
-    def offer(self, kind: str, sender: str, item: Any, arrival: Arrival | None = None) -> None:
-        """File a request of ``kind`` from ``sender``, or queue its refusal."""
-        arrival = arrival or self.arrival()
-        with self._lock:
-            box = self._mailbox(sender)
-            if box is None or len(box.requests) >= MAX_QUEUED:
-                self._queue_refusal(kind, item, sender, box is None)
-            else:
-                box.requests.append((kind, item, arrival))
-        self._wake.set()
+        self._doorstep[kind].append((item, self._stop_epoch(), time.monotonic()))
+        self._knocks[kind] += 1
+        if not self._wake.is_set():
+            self._wake.set()
 
     def offer_token(self, client_id: str, present: bool) -> None:
         """File a client liveliness token's coming or going (only the latest news counts).
@@ -189,6 +177,52 @@ class Intake:
                 return
             self._tokens[client_id] = present
         self._wake.set()
+
+    def arrival(self) -> Arrival:
+        """Stamp something arriving now (thread-safe)."""
+        return Arrival(next(self._numbers), self._stop_epoch(), time.monotonic())
+
+    @property
+    def dropped_at_door(self) -> int:
+        """Items that were pushed off the doorstep by newer ones before being taken in."""
+        return sum(self._knocks.values()) - sum(self._taken.values()) - sum(
+            len(d) for d in self._doorstep.values())
+
+    # -- the ingestion thread ----------------------------------------------------
+
+    def _take_in(self) -> None:
+        """Screen what is on the doorstep and file it in the senders' mailboxes."""
+        for kind, doorstep in self._doorstep.items():
+            screen = self._screens.get(kind)
+            while doorstep:
+                item, epoch, received = doorstep.popleft()
+                self._taken[kind] += 1
+                sender = "" if screen is None else screen(item)
+                if sender is None:
+                    continue
+                arrival = Arrival(next(self._numbers), epoch, received)
+                if kind == "stream":
+                    self._file_stream(sender, item, arrival)
+                else:
+                    self._file(kind, sender, item, arrival)
+
+    def _file_stream(self, sender: str, sample: Any, arrival: Arrival) -> None:
+        """A stream sample replaces the sender's unread one."""
+        with self._lock:
+            box = self._mailbox(sender)
+            if box is None or box.stream is not None:
+                self.counters.streams_replaced += 1
+            if box is not None:
+                box.stream = (sample, arrival)
+
+    def _file(self, kind: str, sender: str, item: Any, arrival: Arrival) -> None:
+        """Queue a request of ``kind`` from ``sender``, or its refusal."""
+        with self._lock:
+            box = self._mailbox(sender)
+            if box is None or len(box.requests) >= MAX_QUEUED:
+                self._queue_refusal(kind, item, sender, box is None)
+            else:
+                box.requests.append((kind, item, arrival))
 
     def _mailbox(self, sender: str) -> Mailbox | None:
         """The sender's mailbox (made if need be), or None when too many senders wait."""
@@ -221,6 +255,8 @@ class Intake:
     def _serve(self) -> None:
         budget = _Budget(BUSY_SHARE, BURST)
         while self._running:
+            started = time.perf_counter()
+            self._take_in()
             work = self._round()
             if not work:
                 self._wake.wait(0.1)
@@ -228,10 +264,11 @@ class Intake:
                 continue
             for run in work:
                 self.counters.throttled += budget.wait()
-                started = time.perf_counter()
+                began = time.perf_counter()
                 run()
-                budget.spend(time.perf_counter() - started)
+                budget.spend(time.perf_counter() - began)
                 time.sleep(0)  # let the loop's thread have the interpreter
+            time.sleep(max(0.0, PASS_PERIOD - (time.perf_counter() - started)))
 
     def _round(self) -> list[Callable[[], None]]:
         """Take the waiting refusals and one item per sender (its stream message first)."""

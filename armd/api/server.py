@@ -38,7 +38,7 @@ from armd.api.codec import (
     show,
 )
 from armd.api.control import Arbiter, Client, Lease, parse_client
-from armd.api.ingest import Arrival, Intake, peek_stop, sender_of
+from armd.api.ingest import PEEK_BYTES, Arrival, Intake, peek_stop, sender_of
 from armd.api.jobs import PlanJob, QueryJob, pack, reply, reply_error
 from armd.api.keys import PROTOCOL, Keys
 from armd.api.scheduler import KinematicsScheduler, describe
@@ -127,6 +127,10 @@ def info_to_wire(
     }
 
 
+def _sender(query: zenoh.Query) -> str:
+    return sender_of(query.source_info)
+
+
 class ApiServer:
     """Declares ``armd/<arm>/*`` on a session and serves them beside the loop.
 
@@ -185,7 +189,7 @@ class ApiServer:
         if intake is None or scheduler is None or control is None:
             return None
         counters = intake.counters
-        return {"streams_replaced": counters.streams_replaced,
+        return {"dropped": intake.dropped_at_door, "streams_replaced": counters.streams_replaced,
                 "streams_dropped": control.stream_dropped, "oversized": counters.oversized,
                 "refused": counters.refused, "unanswered": counters.unanswered,
                 "stream_rejected": self.stream_rejected, "wildcards": self.wildcards,
@@ -211,22 +215,21 @@ class ApiServer:
             "fk": functools.partial(self._handle_kinematics, "fk"),
             "ik": functools.partial(self._handle_kinematics, "ik"),
             "token": self._handle_token,
-        }, self._refuse)
+        }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
+            "info": _sender, "fk": _sender, "ik": _sender}, self._refuse)
         keys, session, intake = self.keys, self.session, self._intake
 
-        def filed(kind: str) -> Any:
-            def callback(query: zenoh.Query) -> None:
-                intake.offer(kind, sender_of(query.source_info), query)
-            return callback
+        def knock(kind: str) -> Any:
+            return functools.partial(intake.knock, kind)
 
         self._declared += [
-            session.declare_queryable(keys.info, filed("info")),
-            session.declare_queryable(keys.goal, self._on_goal),
-            session.declare_queryable(keys.fk, filed("fk")),
-            session.declare_queryable(keys.ik, filed("ik")),
+            session.declare_queryable(keys.info, knock("info")),
+            session.declare_queryable(keys.goal, knock("goal")),
+            session.declare_queryable(keys.fk, knock("fk")),
+            session.declare_queryable(keys.ik, knock("ik")),
             session.declare_subscriber(keys.stop, self._on_stop),
-            session.declare_subscriber(keys.stream, self._on_stream),
-            session.declare_queryable(keys.control, filed("control")),
+            session.declare_subscriber(keys.stream, knock("stream")),
+            session.declare_queryable(keys.control, knock("control")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", self._on_client_token, history=True),
             session.liveliness().declare_token(keys.alive),
@@ -246,28 +249,12 @@ class ApiServer:
         for publisher in (self._state_pub, self._event_pub):
             publisher.undeclare()
 
-    # -- zenoh's callbacks: a few µs each, nothing decoded -------------------------
+    # -- zenoh's callbacks: under a microsecond each, nothing decoded --------------
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         """Any payload, on this arm's stop key or a wildcard: the next tick stops."""
         assert self._control is not None
         self._control.request_stop()
-
-    def _on_goal(self, query: zenoh.Query) -> None:
-        """A small stop or hold goal raises the stop flag at once, then is filed as usual."""
-        assert self._control is not None and self._intake is not None
-        payload = query.payload
-        if payload is not None and len(payload) <= 256 and str(query.key_expr) == self.keys.goal \
-                and peek_stop(payload.to_bytes()):
-            self._control.request_stop()  # first: the goal's own epoch comes after it
-        self._intake.offer("goal", sender_of(query.source_info), query)
-
-    def _on_stream(self, sample: zenoh.Sample) -> None:
-        assert self._intake is not None
-        if str(sample.key_expr) != self.keys.stream:
-            self.wildcards += 1
-            return
-        self._intake.offer_stream(sender_of(sample.source_info), sample, MAX_STREAM_BYTES)
 
     def _on_client_token(self, sample: zenoh.Sample) -> None:
         """A client's liveliness token came or went (filed like a request, never refused)."""
@@ -276,6 +263,30 @@ class ApiServer:
         self._intake.offer_token(client_id, sample.kind == zenoh.SampleKind.PUT)
 
     # -- the ingestion thread --------------------------------------------------
+
+    def _screen_stream(self, sample: zenoh.Sample) -> str | None:
+        """A stream sample's sender; None (dropped) when oversized or put on a wildcard."""
+        if str(sample.key_expr) != self.keys.stream:
+            self.wildcards += 1
+            return None
+        if len(sample.payload) > MAX_STREAM_BYTES:
+            assert self._intake is not None
+            self._intake.counters.oversized += 1
+            return None
+        return sender_of(sample.source_info)
+
+    def _screen_goal(self, query: zenoh.Query) -> str | None:
+        """A goal's sender; a valid stop or hold goal raises the stop flag before it is queued.
+
+        Its own arrival epoch is from before the stop it raised, so the record
+        that follows would be canceled by it: the stop's record must come after.
+        """
+        assert self._control is not None
+        payload = query.payload
+        if payload is not None and len(payload) <= PEEK_BYTES \
+                and str(query.key_expr) == self.keys.goal and peek_stop(payload.to_bytes()):
+            self._control.request_stop()
+        return sender_of(query.source_info)
 
     def _refuse(self, kind: str, item: Any, why: str) -> None:
         if isinstance(item, zenoh.Query):
@@ -286,6 +297,9 @@ class ApiServer:
 
     def _handle_goal(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         assert self._control is not None and self._robot is not None
+        if arrival.epoch < self._control.stop_epoch and peek_stop(
+                b"" if query.payload is None else query.payload.to_bytes()):
+            arrival = dataclasses.replace(arrival, epoch=self._control.stop_epoch)
         try:
             self._exact(query, self.keys.goal, "goal")
             message = self._decode(query, "goal")
