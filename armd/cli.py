@@ -7,22 +7,26 @@ command line override the file (``--listen``/``--connect`` replace its lists).
 Relative paths in the file (``zenoh_config``, ``calibration``, a ``robot``
 path) are relative to the file's folder.
 
-Exit codes: 0 clean stop, 2 bad command line or configuration.
+Exit codes: 0 clean stop (also after a SIGINT/SIGTERM at any moment, even
+during start-up), 2 bad command line or configuration.
+
+The daemon's stop signals are caught first thing in :func:`main`, before
+numpy, Pinocchio, MuJoCo and zenoh load (about half a second), so a signal
+then is never fatal; this module therefore imports only what is quick at its
+top (``logging``, ``tomllib``, ``asyncio`` and the rest come later).
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib
-import logging
+import signal
 import sys
-import tomllib
 from collections.abc import Sequence
 from pathlib import Path
+from types import FrameType
 from typing import TYPE_CHECKING, Any
 
-from armd.backends import BACKENDS
 from armd.errors import ArmdError, ConfigError
 
 #: Tool subcommands -> the module whose ``main(argv) -> int`` runs them.
@@ -39,24 +43,86 @@ if TYPE_CHECKING:
     from armd.daemon import DaemonOptions
 
 
+#: The signals that stop the daemon cleanly.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``armd`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
+    tool = args[0] if args and args[0] in SUBCOMMANDS else None
+    # the daemon's first act, before any slow import; the tools keep Python's SIGINT
+    # (KeyboardInterrupt: `armd calibrate` reports an interrupted calibration)
+    early = _EarlySignals() if tool is None else None
+    import logging
+
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
-        if args and args[0] in SUBCOMMANDS:
-            tool = importlib.import_module(SUBCOMMANDS[args[0]])
-            return int(tool.main(args[1:]))
-        return _run_daemon(args)
+        if tool is not None:
+            return int(importlib.import_module(SUBCOMMANDS[tool]).main(args[1:]))
+        assert early is not None
+        return _run_daemon(args, early)
     except ArmdError as exc:
         print(f"armd: error: {exc}", file=sys.stderr)
         return 2
 
 
-def _run_daemon(args: list[str]) -> int:
+class _EarlySignals:
+    """SIGINT/SIGTERM recorded from the very start of the daemon's process.
+
+    Plain :func:`signal.signal` handlers, installed before the heavy imports:
+    they only note the signal, and the daemon honours it as soon as it can.
+    The daemon's own (asyncio) handlers replace them while it runs; they are
+    installed again afterwards, so a signal during the interpreter's exit is
+    not fatal either.  Outside the main thread (where Python allows no
+    handlers) nothing is installed.
+    """
+
+    def __init__(self) -> None:
+        self.received: int | None = None  # the first signal's number
+        self.install()
+
+    def install(self) -> None:
+        """(Re)install the recording handlers."""
+        try:
+            for signum in STOP_SIGNALS:
+                signal.signal(signum, self._record)
+        except ValueError:  # not the main thread
+            pass
+
+    def requested(self) -> bool:
+        """True once a stop signal has arrived."""
+        return self.received is not None
+
+    def _record(self, signum: int, frame: FrameType | None) -> None:
+        if self.received is None:
+            self.received = signum
+
+
+def _run_daemon(args: list[str], early: _EarlySignals) -> int:
+    """Run the daemon, unless a stop signal came first; its exit code."""
+    if early.requested():  # before the heavy imports
+        return _stopped_before_start(early)
+    options = daemon_options(args)  # imports armd.daemon: numpy, Pinocchio, MuJoCo, zenoh
+    if early.requested():
+        return _stopped_before_start(early)
+    import asyncio
+
     from armd.daemon import run_daemon
 
-    return asyncio.run(run_daemon(daemon_options(args)))
+    try:
+        return asyncio.run(run_daemon(options, stop_requested=early.requested))
+    finally:
+        early.install()  # asyncio restored SIG_DFL when its loop closed
+
+
+def _stopped_before_start(early: _EarlySignals) -> int:
+    import logging
+
+    assert early.received is not None
+    name = signal.Signals(early.received).name
+    logging.getLogger("armd").info("armd: %s before start: stopped", name)
+    return 0
 
 
 def daemon_options(args: Sequence[str]) -> DaemonOptions:
@@ -107,6 +173,8 @@ def read_config(path: Path) -> dict[str, Any]:
     Raises:
         ConfigError: naming the file and the bad key or value.
     """
+    import tomllib
+
     try:
         with open(path, "rb") as f:
             table = tomllib.load(f)
@@ -121,6 +189,8 @@ def read_config(path: Path) -> dict[str, Any]:
             raise ConfigError(f"--config {path}: unknown key {key!r}; valid keys: "
                               f"{', '.join(CONFIG_KEYS)}")
         values[dest] = _config_value(path, key, CONFIG_KEYS[dest], value)
+    from armd.backends import BACKENDS  # numpy: not before main() caught the signals
+
     if "backend" in values and values["backend"] not in BACKENDS:
         raise ConfigError(f"--config {path}: backend {values['backend']!r} is not one of "
                           f"{', '.join(BACKENDS)}")
@@ -167,6 +237,8 @@ def _resolve(path: Path, key: str, value: str) -> str:
 
 def daemon_parser() -> argparse.ArgumentParser:
     """The daemon's command line (the contract of DESIGN.md, plus a few extras)."""
+    from armd.backends import BACKENDS  # numpy: not before main() caught the signals
+
     p = argparse.ArgumentParser(
         prog="armd", description="Run the arm control daemon in the foreground. "
         f"Tools: armd {{{','.join(SUBCOMMANDS)}}} --help.")

@@ -75,11 +75,19 @@ class DaemonOptions:
     realtime: RealtimeOptions = field(default_factory=RealtimeOptions)
 
 
-async def run_daemon(options: DaemonOptions) -> int:
-    """Run until SIGINT/SIGTERM; return the process exit code."""
+async def run_daemon(options: DaemonOptions,
+                     stop_requested: Callable[[], bool] = lambda: False) -> int:
+    """Run until SIGINT/SIGTERM; return the process exit code.
+
+    Args:
+        options: the command line's options.
+        stop_requested: whether a stop signal already arrived, before this ran
+            (:mod:`armd.cli` catches them from the process's start): if so, the
+            daemon starts and stops at once, cleanly.
+    """
     notifier = Notifier()
     # first: a signal during start-up must end it cleanly too
-    shutdown = _ShutdownSignals(notifier.stopping)
+    shutdown = _ShutdownSignals(notifier.stopping, stop_requested)
     robot = load_robot(options.robot)
     keys = Keys(options.name or robot.name)
     rate = _check_options(options, robot)
@@ -184,15 +192,21 @@ class _ShutdownSignals:
 
     Args:
         on_first: called once, on the first signal (systemd's ``STOPPING=1``).
+        earlier: whether a signal arrived before these handlers replaced the
+            previous ones (asked once they are in place, so none is missed); if
+            so, it counts as the first signal.
     """
 
-    def __init__(self, on_first: Callable[[], object] = lambda: None) -> None:
+    def __init__(self, on_first: Callable[[], object] = lambda: None,
+                 earlier: Callable[[], bool] = lambda: False) -> None:
         self.requested = False
         self._on_first = on_first
         self._control: ControlLoop | None = None
         aio = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
             aio.add_signal_handler(signum, self._on_signal)
+        if earlier():
+            self._on_signal()
 
     def attach(self, control: ControlLoop) -> None:
         self._control = control

@@ -30,7 +30,8 @@ FAR = [0.8, 1.2, -1.0, 1.0, 1.0, 0.5]
 #: A flooder: plain zenoh, sends PAYLOAD on KEY as fast as it can for SECONDS.
 FLOODER = """
 import json, sys, time, zenoh
-endpoint, key, seconds, payload = sys.argv[1], sys.argv[2], float(sys.argv[3]), bytes.fromhex(sys.argv[4])
+endpoint, key, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+payload = bytes.fromhex(sys.argv[4])
 c = zenoh.Config()
 c.insert_json5("mode", '"peer"')
 c.insert_json5("scouting/multicast/enabled", "false")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, start_daemon
+from tests.conftest import REPO, armd_command, free_port, start_daemon
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 
@@ -131,8 +131,8 @@ def test_no_descendant_outlives_the_daemon(sig: signal.Signals,
 
 def test_a_worker_ends_when_the_process_that_started_it_is_killed() -> None:
     """The portable backstop alone (no PR_SET_PDEATHSIG): the worker watches its parent's pid."""
-    watch = ("import os, sys; from armd.kinematics.service import _watch_parent; "
-             "print(os.getpid(), flush=True); _watch_parent(os.getppid(), 0.05)")
+    watch = ("import os; from armd.kinematics.service import _watch_parent; "
+             "parent = os.getppid(); print(os.getpid(), flush=True); _watch_parent(parent, 0.05)")
     parent = subprocess.Popen(
         [sys.executable, "-c", "import subprocess, sys, time; "
          f"subprocess.Popen([sys.executable, '-c', {watch!r}]); time.sleep(60)"],
@@ -145,3 +145,51 @@ def test_a_worker_ends_when_the_process_that_started_it_is_killed() -> None:
         parent.wait()
     assert survivors({child}, grace=2.0) == []
 
+
+# -- (b) SIGTERM at any moment after start ------------------------------------------------
+
+#: Longest Python itself may take to start, before armd's first line runs [s]: until then
+#: no process can catch a signal.  About 20-60 ms here (site's editable-install finder is
+#: most of it), more on a loaded machine.
+PYTHON_START = 0.1
+
+
+def catches_sigterm(pid: int) -> bool:
+    """True when ``pid`` has a handler for SIGTERM (its ``SigCgt`` mask in /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
+@pytest.mark.parametrize("delay", [0.05, 0.1, 0.2, 0.4, 0.8, 1.5])
+def test_sigterm_at_any_moment_of_start_up_exits_0(delay: float,
+                                                   watched: list[set[int]]) -> None:
+    """SIGTERM ``delay`` s after the process starts: a clean exit 0, nothing left behind.
+
+    The one exception is a signal that arrives while Python itself is still
+    starting (its handler is not installed yet, which only the first
+    :data:`PYTHON_START` s can see): it kills the process, as it would any program.
+    """
+    process = subprocess.Popen(
+        armd_command("--listen", f"tcp/127.0.0.1:{free_port()}", "--backend", "mock"),
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watcher = Watcher(process.pid)
+    time.sleep(delay)
+    caught = catches_sigterm(process.pid)
+    process.send_signal(signal.SIGTERM)
+    try:
+        code = process.wait(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    pids = watcher.stop()
+    watched.append(pids)
+    _, err = process.communicate(timeout=5)
+    assert survivors(pids) == []
+    assert "Traceback" not in err, err
+    if code == -signal.SIGTERM:  # acceptable only before any of armd's code ran
+        assert not caught and delay <= PYTHON_START, (
+            f"killed by SIGTERM {delay} s after the start (a handler was installed: {caught})")
+    else:
+        assert code == 0, err
