@@ -18,6 +18,7 @@ anything but ``succeeded`` raises :class:`GoalFailed` from ``wait``.
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -34,6 +35,9 @@ from armd.api.keys import Keys
 from armd.api.transport import DEFAULT_ENDPOINT, open_session, zenoh_config
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import FloatArray
+from armd.trust import ask, from_daemon, replier
+
+log = logging.getLogger(__name__)
 
 TERMINAL = frozenset({"succeeded", "aborted", "preempted", "canceled"})
 #: How long a newer goal must be in state before a goal with no final event counts
@@ -228,6 +232,8 @@ class Arm:
         self._listeners: list[Callable[[ArmState], None]] = []
         self._event_listeners: list[Callable[[dict[str, Any]], None]] = []
         self._daemon_gone = False
+        self.daemon_zid: str | None = None  # learned at connect: only its answers count
+        self.untrusted = 0  # samples and replies from other sessions, ignored
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
         # by default the client's id is its zenoh session's: the daemon ties the lease,
@@ -558,30 +564,63 @@ class Arm:
     # -- internals -------------------------------------------------------------
 
     def _query(self, key: str, message: Any, timeout: float | None = None) -> dict[str, Any]:
+        """Ask the daemon; only its own answer counts (see :mod:`armd.trust`).
+
+        Raises:
+            RequestError: the daemon's error; ``impostor`` when another session
+                answered a goal or control request too (the arm is then stopped).
+            ArmdTimeout: the daemon did not answer in time.
+        """
         payload = None if message is None else msgpack.packb(message, use_bin_type=True)
         timeout = self.timeout if timeout is None else timeout
-        replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout,
-                                   source_info=self.source_info())
-        for reply in replies:
-            if reply.ok is not None:
-                return decode(reply.ok.payload.to_bytes(), limit=None)  # type: ignore[no-any-return]
-            err = reply.err
-            raw = b"" if err is None else err.payload.to_bytes()
-            if raw == b"Timeout":  # zenoh's own answer when nobody replied in time
-                raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within "
-                                  f"{timeout} s")
-            error = _decode_error(raw)
-            raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
-                               {k: v for k, v in error.items() if k not in ("error", "message")})
-        raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within {timeout} s")
+        answer = ask(self.session, key, payload, timeout, self.source_info(), self.daemon_zid,
+                     encoding=ENCODING)
+        if answer.others:
+            self._impostors(key, answer.others)
+        if answer.reply is None:
+            raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within "
+                              f"{timeout} s")
+        reply = answer.reply
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), limit=None)  # type: ignore[no-any-return]
+        err = reply.err
+        error = _decode_error(b"" if err is None else err.payload.to_bytes())
+        raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
+                           {k: v for k, v in error.items() if k not in ("error", "message")})
+
+    def _impostors(self, key: str, others: list[str]) -> None:
+        """Other sessions answered for the arm: ignore them, and stop a command they saw."""
+        self.untrusted += len(others)
+        who = ", ".join(sorted(set(others)))
+        log.warning("%s was also answered by zenoh session(s) %s, not the daemon %s: ignored",
+                    key, who, self.daemon_zid)
+        if key in (self.keys.goal, self.keys.control):
+            self.stop()
+            raise RequestError("impostor", f"another zenoh session ({who}) answered {key} "
+                               f"besides the daemon ({self.daemon_zid}): the arm was stopped; "
+                               "find the impostor (docs/security.md)")
 
     def _wait_for_daemon(self, endpoints: list[str]) -> dict[str, Any]:
+        """The daemon's ``info``, once one (and only one) session answers for the arm.
+
+        Raises:
+            NotConnected: nobody answers, or two sessions do (the client will not guess).
+        """
         deadline = time.monotonic() + self.timeout
         while True:
-            try:
-                return self.info()
-            except ArmdTimeout:
-                pass
+            answer = ask(self.session, self.keys.info, None, min(self.timeout, 2.0),
+                         self.source_info(), None)
+            reply = answer.reply
+            if reply is not None and reply.ok is not None:
+                if answer.others:
+                    raise NotConnected(
+                        f"more than one zenoh session answers for arm {self.keys.arm!r} "
+                        f"({', '.join(sorted({replier(reply) or '?', *answer.others}))}): "
+                        "refusing to guess which is the daemon (docs/security.md)")
+                info: dict[str, Any] = decode(reply.ok.payload.to_bytes(), limit=None)
+                with self._lock:
+                    self.daemon_zid = replier(reply)
+                return info
             if time.monotonic() > deadline:
                 where = ", ".join(endpoints) or "the endpoints of the zenoh config file"
                 raise NotConnected(
@@ -591,6 +630,9 @@ class Arm:
             time.sleep(0.05)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
+        if not from_daemon(sample, self.daemon_zid):
+            self.untrusted += 1
+            return
         state = ArmState.from_wire(decode(sample.payload.to_bytes()))
         with self._lock:
             self._state = state
@@ -608,6 +650,9 @@ class Arm:
             self._lock.notify_all()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
+        if not from_daemon(sample, self.daemon_zid):
+            self.untrusted += 1
+            return
         event = decode(sample.payload.to_bytes())
         with self._lock:
             if event.get("kind") == "goal":
@@ -627,14 +672,40 @@ class Arm:
 
     def _wait_goal(self, goal_id: int, timeout: float | None,
                    gripper: bool = False) -> tuple[str, str]:
-        """Wait for a terminal status, from events or, as a fallback, from state.
+        """Wait for a terminal status, and have the daemon confirm it.
+
+        Events and state say when a goal has ended; since any process could
+        publish them, the outcome is then asked of the daemon itself (its
+        ``status`` queryable).  A hint the daemon does not confirm is dropped
+        and the wait goes on.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            hint = self._wait_hint(goal_id, deadline, timeout, gripper)
+            confirmed = self._confirm(goal_id)
+            if confirmed is None or confirmed[0] in TERMINAL:
+                return confirmed or hint
+            with self._lock:  # not what the daemon says: wait for its real outcome
+                self._goals[goal_id] = confirmed
+            self.untrusted += 1
+
+    def _confirm(self, goal_id: int) -> tuple[str, str] | None:
+        """The daemon's own word on a goal (status, reason), or None when it cannot say."""
+        try:
+            outcome = self._query(self.keys.status, {"id": goal_id})
+        except (RequestError, ArmdTimeout):
+            return None
+        return outcome["status"], outcome.get("reason", "")
+
+    def _wait_hint(self, goal_id: int, deadline: float | None, timeout: float | None,
+                   gripper: bool) -> tuple[str, str]:
+        """Wait for events or state to say the goal ended.
 
         Events are published without blocking the daemon's tick, so under
         congestion one may be lost.  State always carries the latest goal (arm
         and gripper goals separately): once a newer goal has been there for
         :data:`SUPERSEDED_GRACE` without our goal's final event, ours was replaced.
         """
-        deadline = None if timeout is None else time.monotonic() + timeout
         superseded_since: float | None = None
         with self._lock:
             while True:

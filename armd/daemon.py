@@ -33,6 +33,7 @@ from typing import Any
 
 import zenoh
 
+from armd.api.codec import decode
 from armd.api.keys import Keys
 from armd.api.server import ApiServer, info_to_wire
 from armd.api.transport import DEFAULT_ENDPOINT, is_loopback, open_session, zenoh_config
@@ -45,6 +46,7 @@ from armd.loop import ControlLoop, LoopConfig
 from armd.notify import Notifier, watchdog, watchdog_interval
 from armd.realtime import GcBetweenTicks, RealtimeOptions, apply, describe
 from armd.robot import Robot, load_robot
+from armd.trust import ask, replier
 
 log = logging.getLogger("armd")
 
@@ -248,19 +250,27 @@ def _listen_endpoints(config: zenoh.Config) -> list[str]:
 def _refuse_duplicate(session: zenoh.Session, keys: Keys, expect_peers: bool) -> None:
     """Two daemons for one arm name would fight over it: refuse to start the second.
 
-    With ``--connect``, the links come up in the background; wait for a peer
-    (bounded) so the liveliness query reaches the network it is meant for.
+    Only a live daemon counts: one that answers ``info`` for this arm.  A bare
+    ``alive`` token (or a wildcard one) proves nothing, since any process can
+    declare it.  With ``--connect``, the links come up in the background; wait
+    for a peer (bounded) so the query reaches the network it is meant for.
     """
     deadline = time.monotonic() + PEER_WAIT
     while expect_peers and not session.info.peers_zid() and time.monotonic() < deadline:
         time.sleep(0.02)
-    replies = session.liveliness().get(keys.alive, timeout=1.0)
-    for reply in replies:
-        if reply.ok is not None:
-            raise ConfigError(
-                f"an armd for arm {keys.arm!r} is already running on this zenoh network; "
-                f"stop it or give this one another --name"
-            )
+    answer = ask(session, keys.info, None, 1.0, zenoh.SourceInfo(session.id, 0), None)
+    reply = answer.reply
+    if reply is None or reply.ok is None:
+        return
+    try:
+        running = decode(reply.ok.payload.to_bytes(), limit=None)
+    except RequestError:
+        return
+    if isinstance(running, dict) and running.get("arm") == keys.arm:
+        raise ConfigError(
+            f"an armd for arm {keys.arm!r} is already running on this zenoh network "
+            f"(zenoh id {replier(reply)}); stop it or give this one another --name"
+        )
 
 
 def _endpoints(options: DaemonOptions) -> Sequence[str]:

@@ -61,6 +61,8 @@ PEEK_BYTES = 256
 DOORSTEP = 32
 #: Shortest time between two takings-in [s]: bounds their cost under a flood.
 PASS_PERIOD = 0.001
+#: Period of the ingestion thread's housekeeping [s].
+HOUSEKEEPING = 0.2
 #: Client liveliness changes waiting, beyond which new tokens are ignored (their
 #: going is always kept) [-].
 MAX_TOKENS = 1024
@@ -131,11 +133,14 @@ class Intake:
             (the sender, or None to drop it).
         refuse: ``refuse(kind, item, why)`` answers a request that was not queued
             (on the ingestion thread).
+        housekeeping: called on the ingestion thread every :data:`HOUSEKEEPING` s.
     """
 
     def __init__(self, stop_epoch: Callable[[], int], handlers: dict[str, Handler],
-                 screens: dict[str, Screen], refuse: Callable[[str, Any, str], None]) -> None:
+                 screens: dict[str, Screen], refuse: Callable[[str, Any, str], None],
+                 housekeeping: Callable[[], None] = lambda: None) -> None:
         self._stop_epoch = stop_epoch
+        self._housekeeping = housekeeping
         self._handlers = handlers
         self._screens = screens
         self._refuse = refuse
@@ -254,8 +259,12 @@ class Intake:
 
     def _serve(self) -> None:
         budget = _Budget(BUSY_SHARE, BURST)
+        kept = time.monotonic()
         while self._running:
             started = time.perf_counter()
+            if time.monotonic() - kept >= HOUSEKEEPING:
+                kept = time.monotonic()
+                self._keep_house()
             self._take_in()
             work = self._round()
             if not work:
@@ -269,6 +278,12 @@ class Intake:
                 budget.spend(time.perf_counter() - began)
                 time.sleep(0)  # let the loop's thread have the interpreter
             time.sleep(max(0.0, PASS_PERIOD - (time.perf_counter() - started)))
+
+    def _keep_house(self) -> None:
+        try:
+            self._housekeeping()
+        except Exception:  # a bug in it must not end ingestion
+            log.exception("ingestion housekeeping failed")
 
     def _round(self) -> list[Callable[[], None]]:
         """Take the waiting refusals and one item per sender (its stream message first)."""

@@ -32,6 +32,7 @@ class Keys:
     fk: str = field(init=False)  # queryable: forward kinematics
     alive: str = field(init=False)  # liveliness token
     control: str = field(init=False)  # queryable: take, release or show the control lease
+    status: str = field(init=False)  # queryable: a goal's outcome, from the daemon itself
     clients: str = field(init=False)  # prefix of the clients' liveliness tokens (<prefix>/<id>)
 
     def __post_init__(self) -> None:

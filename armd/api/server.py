@@ -19,8 +19,10 @@ stopping more arms than meant is safe and the reverse is not.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import itertools
 import logging
 import time
 from typing import Any
@@ -61,6 +63,8 @@ log = logging.getLogger(__name__)
 
 #: Shortest time between two events reporting dropped or bad input [s].
 EVENT_INTERVAL = 1.0
+#: Goal outcomes the ``status`` queryable remembers [-].
+OUTCOMES = 1024
 
 
 def state_to_wire(sample: StateSample) -> dict[str, Any]:
@@ -145,7 +149,7 @@ class ApiServer:
     def __init__(self, session: zenoh.Session, keys: Keys, info: dict[str, Any]) -> None:
         self.session = session
         self.keys = keys
-        self._info = encode(info)
+        self._info = encode({**info, "zid": str(session.zid())})  # clients check replies by it
         self._robot: Robot | None = None
         self._control: ControlLoop | None = None
         self._kinematics: KinematicsService | None = None
@@ -157,9 +161,12 @@ class ApiServer:
             keys.state, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
         self._event_pub = session.declare_publisher(
             keys.event, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
+        self._published = itertools.count(1)  # sequence numbers of the samples' source info
+        self._outcomes: collections.OrderedDict[int, dict[str, Any]] = collections.OrderedDict()
         self._newest_goal = 0  # arrival number of the newest goal given to the loop
         self.arbiter = Arbiter()
         self._lease_wire: dict[str, Any] | None = None  # the lease as state shows it
+        self._owner_linked = False  # the lease's session was seen linked to this daemon
         self.stream_rejected = 0  # stream messages that were not valid
         self.wildcards = 0  # commands refused or dropped for naming no arm
         self._last_report = -1e9  # monotonic time of the last input event [s]
@@ -174,12 +181,27 @@ class ApiServer:
         self._put(self._state_pub, encode(wire))
 
     def event(self, event: dict[str, Any]) -> None:  # noqa: D102
+        if event.get("kind") == "goal":
+            self._remember(event)
         self._put(self._event_pub, pack(event))
 
+    def _remember(self, event: dict[str, Any]) -> None:
+        """Keep a goal's latest status for the ``status`` queryable (the newest 1024 goals)."""
+        kept = ("id", "type", "status", "reason", "grasped")
+        outcome: dict[str, Any] = {key: event[key] for key in kept if key in event}
+        self._outcomes[event["id"]] = outcome
+        while len(self._outcomes) > OUTCOMES:
+            self._outcomes.popitem(last=False)
+
     def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
-        """Publish without ever raising into the tick (a closing session, say)."""
+        """Publish without ever raising into the tick (a closing session, say).
+
+        The sample names the daemon's publisher in its source info, so a client
+        can tell the daemon's samples from another process's on the same key.
+        """
         try:
-            publisher.put(payload)
+            publisher.put(payload, source_info=zenoh.SourceInfo(publisher.id,
+                                                                 next(self._published)))
         except zenoh.ZError:
             self.publish_errors += 1
 
@@ -214,9 +236,10 @@ class ApiServer:
             "control": self._handle_control, "info": self._handle_info,
             "fk": functools.partial(self._handle_kinematics, "fk"),
             "ik": functools.partial(self._handle_kinematics, "ik"),
-            "token": self._handle_token,
+            "token": self._handle_token, "status": self._handle_status,
         }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
-            "info": _sender, "fk": _sender, "ik": _sender}, self._refuse)
+            "info": _sender, "fk": _sender, "ik": _sender, "status": _sender}, self._refuse,
+            self._watch_lease)
         keys, session, intake = self.keys, self.session, self._intake
 
         def knock(kind: str) -> Any:
@@ -230,6 +253,7 @@ class ApiServer:
             session.declare_subscriber(keys.stop, self._on_stop),
             session.declare_subscriber(keys.stream, knock("stream")),
             session.declare_queryable(keys.control, knock("control")),
+            session.declare_queryable(keys.status, knock("status")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", self._on_client_token, history=True),
             session.liveliness().declare_token(keys.alive),
@@ -294,6 +318,23 @@ class ApiServer:
 
     def _handle_info(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         reply(query, self.keys.info, self._info)
+
+    def _handle_status(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
+        """``{"id": GOAL}`` -> that goal's latest ``{"id", "type", "status", "reason"?}``."""
+        try:
+            message = self._decode(query, "status query") if query.payload else {}
+            goal_id = message.get("id")
+            if set(message) != {"id"} or isinstance(goal_id, bool) \
+                    or not isinstance(goal_id, int):
+                raise RequestError("invalid", "a status query is {\"id\": GOAL_ID}")
+            outcome = self._outcomes.get(goal_id)
+            if outcome is None:
+                raise RequestError("unknown_goal", f"goal {goal_id} is not one of the "
+                                   f"{OUTCOMES} latest goals of this daemon")
+        except RequestError as exc:
+            reply_error(query, exc.to_wire())
+            return
+        reply(query, self.keys.status, pack(outcome))
 
     def _handle_goal(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         assert self._control is not None and self._robot is not None
@@ -400,8 +441,9 @@ class ApiServer:
                 if not isinstance(name, str) or len(name) > 120:
                     raise RequestError("invalid", "name must be a string of at most 120 "
                                        "characters")
-                self._lease_changed("taken", self.arbiter.take(self._client(message["take"]),
-                                                               name, sender))
+                lease = self.arbiter.take(self._client(message["take"]), name, sender)
+                self._owner_linked = self._linked(sender)  # alive now: it is asking
+                self._lease_changed("taken", lease)
             elif "release" in message:
                 held = self.arbiter.lease
                 if self.arbiter.release(self._client(message["release"]), sender) \
@@ -421,6 +463,31 @@ class ApiServer:
             raise RequestError("invalid", "take and release need the client: "
                                "{\"id\": str, \"priority\"?: int}")
         return client
+
+    def _watch_lease(self) -> None:
+        """End the lease once its session's link to this daemon is gone.
+
+        A liveliness token can be duplicated by another process, which hides the
+        owner's going; the owner's own zenoh link cannot.  This watches sessions
+        linked to the daemon directly (peers on one machine, the usual case);
+        through a router only the owner's token tells.
+        """
+        lease = self.arbiter.lease
+        if lease is None or not lease.session:
+            self._owner_linked = False
+            return
+        if self._linked(lease.session):
+            self._owner_linked = True
+        elif self._owner_linked:
+            self._owner_linked = False
+            if self.arbiter.release(lease.owner, lease.session):
+                log.warning("control: the session of %r is gone", lease.owner.id)
+                self._lease_changed("lost", lease)
+                self._apply_loss_policy()
+
+    def _linked(self, session: str) -> bool:
+        """True when the zenoh session ``session`` has a link to this daemon's session."""
+        return bool(session) and session in {str(zid) for zid in self.session.info.peers_zid()}
 
     def _handle_token(self, client_id: str, present: bool, arrival: Arrival) -> None:
         """A client's liveliness token came or went; its going ends its lease and its work."""
