@@ -271,6 +271,44 @@ def test_acl_viewer_watches_but_cannot_command(acl: tuple[Path, int, Daemon]) ->
         assert_at(operator, home)
 
 
+def operator_session(tmp: Path, port: int) -> zenoh.Session:
+    """A raw session with the operator's credentials, in client mode: the daemon routes
+    for client-mode sessions, so whatever it is allowed to declare reaches the others."""
+    config = render("client-usrpwd.json5", tmp, port, {'mode: "peer"': 'mode: "client"'})
+    return zenoh.open(zenoh.Config.from_file(str(config)))
+
+
+def test_acl_operator_cannot_impersonate_the_daemon(acl: tuple[Path, int, Daemon]) -> None:
+    tmp, port, _ = acl
+    rogue, honest = operator_session(tmp, port), operator_session(tmp, port)
+    try:
+        forged = rogue.declare_queryable("armd/desk6/goal", lambda q: q.reply(
+            "armd/desk6/goal", msgpack.packb({"id": 1, "status": "accepted"})))
+        token = rogue.liveliness().declare_token("armd/desk6/alive")
+        seen: list[bytes] = []
+        sub = honest.declare_subscriber("armd/desk6/state",
+                                        lambda sample: seen.append(sample.payload.to_bytes()))
+        time.sleep(1.0)
+        for _ in range(20):
+            rogue.put("armd/desk6/state", b"forged")
+            time.sleep(0.01)
+        goal = msgpack.packb({"type": "stop"})
+        answers = list(honest.get("armd/desk6/goal", payload=goal, timeout=2.0,
+                                  consolidation=zenoh.ConsolidationMode.NONE))
+        repliers = {str(r.replier_id.zid) for r in answers if r.replier_id is not None}
+        alive = list(honest.liveliness().get("armd/desk6/alive", timeout=1.0))
+        time.sleep(0.3)
+        assert len(repliers) == 1, repliers  # the daemon's answer only
+        assert str(rogue.zid()) not in repliers
+        assert b"forged" not in seen and seen  # the daemon's state only
+        assert len([r for r in alive if r.ok is not None]) == 1
+        for entity in (sub, token, forged):
+            entity.undeclare()
+    finally:
+        rogue.close()
+        honest.close()
+
+
 def test_acl_denies_a_user_it_does_not_name(acl: tuple[Path, int, Daemon]) -> None:
     tmp, port, _ = acl
     stranger = render("client-usrpwd.json5", tmp, port, {
