@@ -414,12 +414,22 @@ class TrajectoryPlanner:
     def _plan(
         self, start: Setpoint, target: FloatArray, limits: KinematicLimits
     ) -> ruckig.Trajectory:
+        """A rest-to-target plan, time-synchronised; each joint on its own if that fails.
+
+        Ruckig's synchronisation step fails for a few states (joints with equal
+        limits in mirrored states); the unsynchronised plan is as smooth and as
+        limited, only the joints arrive one after the other.
+        """
         inp = self._input(start, limits)
         inp.control_interface = ruckig.ControlInterface.Position
         inp.target_position = list(target)
         inp.target_velocity = [0.0] * self.dof
         inp.target_acceleration = [0.0] * self.dof
-        return self._calculate(inp)
+        try:
+            return self._calculate(inp)
+        except PlanningError:
+            inp.synchronization = ruckig.Synchronization.No
+            return self._calculate(inp)
 
     def _plan_rest(
         self, start: Setpoint, limits: KinematicLimits

@@ -437,3 +437,23 @@ def test_nan_target_is_a_planning_error(robot: Robot, planner: TrajectoryPlanner
     target[2] = math.nan
     with pytest.raises(PlanningError, match=r"DoF 2|\[2\]"):
         planner.to_position(Setpoint.at_rest(robot.home), target, 0.0)
+
+
+def test_a_target_ruckig_cannot_synchronise_is_planned_joint_by_joint() -> None:
+    # a streamed target that made Ruckig fail "in step 2" (armd bench abuse, small-stream)
+    robot = load_robot("desk6")
+    planner = TrajectoryPlanner(KinematicLimits.of(robot))
+    start = Setpoint(
+        np.array([9.399415670932422e-05, 1.200093993744231, -1.499906005924836,
+                  1.870956656657174, 1.570956656037513, 0.0001566560375185386]),
+        np.array([-0.01336149818634254, -0.01336145904845392, -0.01336149041417698,
+                  -0.0222691379669715, -0.02226907918652236, -0.02226907918650273]),
+        np.array([1.266246336728031, 1.266244482267886, 1.26624596846169, 2.110409344570396,
+                  2.110406559391338, 2.110406559390407]))
+    target = np.array([0, 1.2, -1.5, 1.8708, 1.5708, 0])
+    motion = planner.to_position(start, target, 0.0)
+    times = np.arange(0.0, motion.duration + 0.002, 0.002)
+    samples = [motion.sample(t) for t in times]
+    np.testing.assert_allclose(samples[-1].q, target, atol=1e-9)
+    assert all(np.all(np.abs(s.dq) <= robot.max_velocity + 1e-9) for s in samples)
+    assert all(np.all(np.abs(s.ddq) <= robot.max_acceleration + 1e-9) for s in samples)
