@@ -439,8 +439,10 @@ def test_nan_target_is_a_planning_error(robot: Robot, planner: TrajectoryPlanner
         planner.to_position(Setpoint.at_rest(robot.home), target, 0.0)
 
 
-def test_a_target_ruckig_cannot_synchronise_is_planned_joint_by_joint() -> None:
-    # a streamed target that made Ruckig fail "in step 2" (armd bench abuse, small-stream)
+def test_the_streamed_target_ruckig_failed_on_is_planned_within_limits() -> None:
+    # the state of a stream that Ruckig failed "in step 2" on (armd bench abuse, small-stream),
+    # as its message printed it: these rounded digits plan, the exact ones did not; the
+    # joint-by-joint fallback of TrajectoryPlanner._plan is for such states
     robot = load_robot("desk6")
     planner = TrajectoryPlanner(KinematicLimits.of(robot))
     start = Setpoint(
