@@ -208,15 +208,20 @@ def outcome(reply: zenoh.Reply) -> str:
 
 
 def query(session: zenoh.Session, key: str, message: Any,
-          timeout: float = QUERY_TIMEOUT) -> tuple[str, Any]:
+          timeout: float = QUERY_TIMEOUT, identify: bool = False) -> tuple[str, Any]:
     """Ask ``key`` and wait for the reply.
+
+    ``identify`` names the session in the query's source info, as armd's own
+    client does: the daemon then shares its work out per sender, while senders
+    that give none (the floods here) share one queue.
 
     Returns:
         The outcome (``ok``, ``timeout`` or an error code) and the decoded reply (None
         unless ok).
     """
     payload = None if message is None else pack(message)
-    for reply in session.get(key, payload=payload, timeout=timeout):
+    source = zenoh.SourceInfo(session.id, 0) if identify else None
+    for reply in session.get(key, payload=payload, timeout=timeout, source_info=source):
         code = outcome(reply)
         return code, unpack(reply.ok.payload.to_bytes()) if reply.ok is not None else None
     return "timeout", None
@@ -496,7 +501,8 @@ class HonestIk:
     def ask(self, timeout: float = QUERY_TIMEOUT) -> tuple[str, float]:
         """One query: its outcome and latency [s]."""
         start = time.monotonic()
-        code, _ = query(self.session, f"armd/{self.arm}/ik", self.target, timeout)
+        code, _ = query(self.session, f"armd/{self.arm}/ik", self.target, timeout,
+                        identify=True)
         return code, time.monotonic() - start
 
     def _run(self) -> None:
