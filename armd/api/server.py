@@ -85,6 +85,7 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "faults": list(sample.faults),
         "backend": sample.backend,
         "stream": sample.stream,
+        "stops": sample.stops,
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,

@@ -29,8 +29,9 @@ Measured per flood, from the bench's own state subscriber:
   the state samples received against ``info.state_rate`` times the window;
 - state silence: the longest gap between two received state samples;
 - stop latency: from the stop's put (client ``time.monotonic()``) to the
-  receipt of the first state showing it (mode ``stopping``, or the goal
-  ``canceled``); a stop not seen within 10 s counts as 10 s and is flagged;
+  receipt of the first state showing it (its ``stops`` count, or for daemons
+  without one the mode ``stopping`` or the goal ``canceled``); a stop not seen
+  within 10 s counts as 10 s and is flagged;
 - setpoint step: max over consecutive samples and joints of
   ``|Δq_cmd| / (velocity limit · Δt)`` (``Δt`` from state ``t``), and the
   acceleration: ``|ddq_cmd|`` and the measured ``|Δdq| / Δt``, over the limit;
@@ -302,6 +303,7 @@ class _PendingStop:
 
     at: float  # client monotonic time of the put [s]
     before: tuple[Any, Any]  # (goal id, status) of the latest state at the put
+    stops: int | None = None  # the state's count of applied stops at the put, if it has one
     seen: float | None = None  # receipt of the first state showing it [s]
     event_seen: float | None = None  # receipt of the first event showing it [s]
     done: threading.Event = field(default_factory=threading.Event)
@@ -311,6 +313,19 @@ class _PendingStop:
         state = None if self.seen is None else self.seen - self.at
         event = None if self.event_seen is None else self.event_seen - self.at
         return state, event
+
+
+def _shows_stop(pending: _PendingStop, mode: str, goal: tuple[Any, Any],
+                stops: int | None) -> bool:
+    """True when a state sample shows the pending stop.
+
+    A daemon that counts applied stops in state shows it there, even when a
+    goal that arrived after the stop moves the arm again within the same tick;
+    otherwise the mode ``stopping`` or a newly canceled goal shows it.
+    """
+    if stops is not None and pending.stops is not None:
+        return stops > pending.stops
+    return mode == "stopping" or (goal[1] == "canceled" and goal != pending.before)
 
 
 class StateRecorder:
@@ -323,6 +338,7 @@ class StateRecorder:
         self.mode = ""
         self.goal: tuple[Any, Any] = (None, None)
         self.stream: dict[str, Any] | None = None
+        self.stops: int | None = None  # state's ``stops`` (daemons that report it)
         self._pending: _PendingStop | None = None
 
     def __call__(self, sample: zenoh.Sample) -> None:
@@ -332,16 +348,18 @@ class StateRecorder:
             return
         loop, goal = state.get("loop") or {}, state.get("goal") or {}
         mode, pair = str(state.get("mode")), (goal.get("id"), goal.get("status"))
+        stops = state.get("stops")
         with self._lock:
             self.mode, self.goal, self.stream = mode, pair, state.get("stream")
+            self.stops = stops if isinstance(stops, int) else None
             self._rows.append((received, float(state["t"]), int(loop.get("ticks", 0)),
                                int(loop.get("missed", 0)),
                                float((loop.get("lateness_us") or {}).get("max", math.nan)),
                                float((loop.get("compute_us") or {}).get("max", math.nan))))
             self._vectors.append((state["q_cmd"], state["dq"], state["ddq_cmd"]))
             pending = self._pending
-        if pending is not None and pending.seen is None and (
-                mode == "stopping" or (pair[1] == "canceled" and pair != pending.before)):
+        if pending is not None and pending.seen is None and _shows_stop(pending, mode, pair,
+                                                                        self.stops):
             pending.seen = received
             pending.done.set()
 
@@ -359,7 +377,7 @@ class StateRecorder:
     def arm_stop(self, at: float) -> _PendingStop:
         """Watch for a stop put at ``at`` (client monotonic [s])."""
         with self._lock:
-            self._pending = _PendingStop(at, self.goal)
+            self._pending = _PendingStop(at, self.goal, self.stops)
             return self._pending
 
     def take(self) -> Recording:

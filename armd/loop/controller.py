@@ -125,6 +125,8 @@ class StateSample(NamedTuple):
         loop: timing report.
         backend: the backend's own health report (a servo bus's), or None.
         stream: the stream followed (or the last one), or None.
+        stops: stop requests applied so far (a stop shows here even when a
+            later goal of the same tick moves the arm again).
     """
 
     t: float
@@ -142,6 +144,7 @@ class StateSample(NamedTuple):
     loop: LoopReport
     backend: dict[str, Any] | None = None
     stream: dict[str, Any] | None = None
+    stops: int = 0
 
 
 class LoopSink(Protocol):
@@ -1024,6 +1027,7 @@ class ControlLoop:
             faults=self.faults, loop=self.stats.report, backend=self.backend.report(),
             stream=None if self._stream is None else self._stream.to_wire(
                 t, self._twist.dropped),
+            stops=self._applied_epoch,
         ))
 
 
