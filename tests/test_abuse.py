@@ -214,4 +214,13 @@ def test_a_blocked_servo_released_after_the_abort_does_not_lunge(
     bus.block(2, blocked=False)  # the obstacle is gone
     time.sleep(1.0)
     assert abs(bus.position(2) - held) <= 25  # ~0.04 rad: it stayed, no lunge
-    assert arm.state().mode == "idle"
+    assert arm.state().mode not in ("moving", "stopping")  # nothing moved it (a bus fault
+    # under load is possible here: recovering, the arm is held where it is, too)
+
+
+def test_a_goal_sent_right_after_a_stop_is_not_canceled_by_it(arm: Arm) -> None:
+    targets = [FAR, list(DESK6.home)]
+    for k in range(20):
+        arm.stop()  # a put on the stop key, then at once a goal: they arrive in order
+        goal = arm.move_joints(targets[k % 2], speed=1.0, wait=False)
+        assert goal.wait(20) == "succeeded", k

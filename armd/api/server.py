@@ -132,6 +132,18 @@ def info_to_wire(
     }
 
 
+def direct(callback: Any) -> Any:
+    """A zenoh callback run on zenoh's own receiving thread, in the order things arrive.
+
+    zenoh-python otherwise runs each subscriber's and queryable's callbacks on
+    a thread of their own, so a goal sent right after a stop could be seen
+    first, and canceled by the very stop that preceded it.  Every callback
+    here does well under a microsecond of work, so running them inline costs
+    zenoh's thread nothing.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def _sender(query: zenoh.Query) -> str:
     return sender_of(query.source_info)
 
@@ -244,19 +256,19 @@ class ApiServer:
         keys, session, intake = self.keys, self.session, self._intake
 
         def knock(kind: str) -> Any:
-            return functools.partial(intake.knock, kind)
+            return direct(functools.partial(intake.knock, kind))
 
         self._declared += [
             session.declare_queryable(keys.info, knock("info")),
             session.declare_queryable(keys.goal, knock("goal")),
             session.declare_queryable(keys.fk, knock("fk")),
             session.declare_queryable(keys.ik, knock("ik")),
-            session.declare_subscriber(keys.stop, self._on_stop),
+            session.declare_subscriber(keys.stop, direct(self._on_stop)),
             session.declare_subscriber(keys.stream, knock("stream")),
             session.declare_queryable(keys.control, knock("control")),
             session.declare_queryable(keys.status, knock("status")),
             session.liveliness().declare_subscriber(
-                f"{keys.clients}/*", self._on_client_token, history=True),
+                f"{keys.clients}/*", direct(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
         ]
 
