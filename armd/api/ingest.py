@@ -1,30 +1,32 @@
 """Ingestion: what arrives on the bus, bounded and checked before the loop sees it.
 
-zenoh calls back on its own threads, at whatever rate and size senders choose.
-A callback here does a few microseconds of work and never decodes a payload of
-any size: it reads the sender (the zenoh session id a request carries in its
-source info, or ``""`` for a sender that gives none), stamps the arrival
-(:class:`Arrival`: its number, the loop's stop epoch, the time) and files the
-item in that sender's :class:`Mailbox`:
+zenoh calls back at whatever rate and size senders choose.  A callback here
+(:meth:`Intake.knock`) only leaves the item on its key's doorstep, a deque
+that keeps the newest :data:`DOORSTEP` items with the stop epoch and time they
+arrived at (:class:`Arrival`); nothing is decoded, nothing grows.
+
+One ingestion thread takes the doorsteps in about every millisecond: a cheap
+screen per item (the sender: the zenoh session id a request carries in its
+source info, or ``""`` for a sender that gives none; the exact key; the size)
+files it in that sender's :class:`Mailbox`:
 
 - a stream message replaces the sender's previous one if that one was not yet
-  read (only the newest counts; the one replaced is counted as dropped);
-- a request (goal, control, info) joins the sender's queue of at most
-  :data:`MAX_QUEUED` ; beyond it, or beyond :data:`MAX_SENDERS` senders, it is
-  refused with ``unavailable`` (or dropped and counted when even the refusals
-  overflow).
+  read (only the newest counts; the one replaced is counted);
+- a request (goal, control, info, fk, ik, status) joins the sender's queue of
+  at most :data:`MAX_QUEUED`; beyond it, or beyond :data:`MAX_SENDERS` senders,
+  it is refused with ``unavailable`` (or dropped and counted when even the
+  refusals overflow).
 
-One ingestion thread then serves the mailboxes round-robin, one item per
-sender per round, decoding and validating each (the handlers), within a CPU
-budget (:data:`BUSY_SHARE` of one core): a flood costs the control loop at most
-that share of the interpreter, and one sender never delays another by more
-than one item.  Between items it lets go of the interpreter, so the loop's
-thread never waits for it for more than one item's work (tens of µs).
+It then serves the mailboxes round-robin, one item per sender per round,
+decoding and validating each (the handlers), within a CPU budget
+(:data:`BUSY_SHARE` of one core), letting go of the interpreter between items:
+a flood costs the control loop at most that share, and one sender never
+delays another by more than one item.
 
 Stops do not wait for any of this: the daemon's stop subscriber raises the
-loop's stop flag in its callback, and so does a small stop or hold goal (it is
-recognised by :func:`peek_stop` before it is queued), so a stop lands at the
-next tick whatever else is queued.
+loop's stop flag in its callback, and a small valid stop or hold goal raises
+it when it is taken in (:func:`peek_stop`), before it is queued behind
+anything, so a stop lands at the next tick whatever else is waiting.
 """
 
 from __future__ import annotations

@@ -18,20 +18,18 @@ or transport is on either side.
 
 Requests come from other threads (the API's ingestion): :meth:`ControlLoop.submit`,
 :meth:`ControlLoop.stream` and :meth:`ControlLoop.request_stop` are thread-safe and
-cheap.  A stop is not queued behind anything: it raises a counter (the stop
-epoch) that the next tick reads, and every request carries the epoch it arrived
-in, so one that arrived before a stop is canceled however late it is applied.
-The inbox is bounded (:data:`MAX_PENDING_GOALS`), and within a tick a stream
-message followed by a newer request is never planned, so a tick's work for
-requests is bounded whatever arrives.
+cheap, and go through the bounded :class:`~armd.loop.inbox.Inbox`, where a stop
+is a counter the next tick reads rather than a queued request.  Within a tick a
+stream message followed by a newer request is never planned, so a tick's work
+for requests is bounded whatever arrives.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import math
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -55,6 +53,7 @@ from armd.loop.commands import (
     StopGoal,
 )
 from armd.loop.gripper import GripperChannel
+from armd.loop.inbox import Inbox
 from armd.loop.stats import LoopReport, LoopStats
 from armd.loop.stream import (
     StreamCommand,
@@ -218,13 +217,10 @@ class ControlLoop:
         #: called with (lateness, compute) [s] right after each tick (e.g. garbage collection)
         self.after_tick: Callable[[float, float], None] | None = None
         self._clock: PeriodicClock | None = None
-        self._inbox_lock = threading.Lock()
-        self._requests: deque[tuple[int, _GoalRecord | StreamCommand]] = deque()
-        self._stop_epoch = 0  # stops requested so far (any thread raises it)
-        self._applied_epoch = 0  # ... of which the ticks have applied
-        self.stream_dropped = 0  # stream messages dropped: the inbox was full
+        self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
+        self._applied_epoch = 0  # stops the ticks have applied
         self._reanchor = False  # an abort: rest where the arm is, not where it was told
-        self._next_id = _first_goal_id()
+        self._ids = itertools.count(_first_goal_id())  # next() is atomic: any thread
         self._goal: _GoalRecord | None = None  # the arm's
         self._motion: Motion | PathMotion | VelocityTracker | None = None
         self._gripper = None if robot.gripper is None else GripperChannel(robot)
@@ -254,7 +250,12 @@ class ControlLoop:
     @property
     def stop_epoch(self) -> int:
         """How many stops were requested so far: stamp a request with it when it arrives."""
-        return self._stop_epoch
+        return self._inbox.stop_epoch
+
+    @property
+    def stream_dropped(self) -> int:
+        """Stream messages dropped or replaced in the inbox before a tick took them."""
+        return self._inbox.dropped
 
     # -- requests (thread-safe: called from the API's threads) ---------------------
 
@@ -273,14 +274,10 @@ class ControlLoop:
             raise RequestError("unavailable", "the daemon is shutting down")
         if self.mode is Mode.FAULT and not isinstance(goal, StopGoal | HoldGoal):
             raise RequestError("unavailable", f"the arm is in fault: {'; '.join(self.faults)}")
-        with self._inbox_lock:
-            if len(self._requests) >= MAX_PENDING_GOALS:
-                raise RequestError("unavailable", f"{MAX_PENDING_GOALS} requests are already "
-                                   "waiting for the next tick")
-            record = _GoalRecord(self._next_id, goal,
-                                 self._stop_epoch if epoch is None else epoch)
-            self._next_id += 1
-            self._requests.append((record.epoch, record))
+        record = _GoalRecord(next(self._ids), goal, self.stop_epoch if epoch is None else epoch)
+        if not self._inbox.add(record, record.epoch):
+            raise RequestError("unavailable", f"{MAX_PENDING_GOALS} requests are already "
+                               "waiting for the next tick")
         return record.id
 
     async def wait_running(self, runner: asyncio.Task[None]) -> None:
@@ -303,19 +300,12 @@ class ControlLoop:
             command: the validated message.
             epoch: the :attr:`stop_epoch` when it arrived (default: now).
         """
-        with self._inbox_lock:
-            epoch = self._stop_epoch if epoch is None else epoch
-            if self._requests:
-                last_epoch, pending = self._requests[-1]
-                if isinstance(pending, StreamCommand) and pending.key == command.key:
-                    if command.seq > pending.seq and epoch >= last_epoch:
-                        self._requests[-1] = (epoch, command)  # the older is never followed
-                    self.stream_dropped += 1
-                    return
-            if len(self._requests) >= MAX_PENDING_GOALS:
-                self.stream_dropped += 1
-                return
-            self._requests.append((epoch, command))
+        def compare(last: _GoalRecord | StreamCommand) -> str:
+            if not isinstance(last, StreamCommand) or last.key != command.key:
+                return "add"
+            return "replace" if command.seq > last.seq else "drop"
+
+        self._inbox.add_latest(command, epoch, compare)
 
     def request_stop(self) -> int:
         """Stop at the next tick, jerk-limited; always obeyed, whatever the mode.
@@ -323,15 +313,12 @@ class ControlLoop:
         Returns:
             The new :attr:`stop_epoch`.
         """
-        with self._inbox_lock:
-            self._stop_epoch += 1
-            return self._stop_epoch
+        return self._inbox.request_stop()
 
     def _push(self, record: _GoalRecord) -> None:
         """Queue a goal of the loop's own (a park), after any stop already requested."""
-        with self._inbox_lock:
-            record.epoch = self._stop_epoch
-            self._requests.append((record.epoch, record))
+        record.epoch = self.stop_epoch
+        self._inbox.add(record, record.epoch)
 
     def request_shutdown(self) -> None:
         """Stop (or park, as the robot's ``on_shutdown`` says), then end :meth:`run`.
@@ -355,8 +342,7 @@ class ControlLoop:
         """A goal to the robot's park pose, at its park speed, with a fresh id."""
         policies = self.robot.policies
         park = JointGoal(policies.park or self.robot.home, policies.park_speed, type="park")
-        record = _GoalRecord(self._next_id, park)
-        self._next_id += 1
+        record = _GoalRecord(next(self._ids), park)
         return record
 
     # -- running ---------------------------------------------------------------
@@ -401,8 +387,8 @@ class ControlLoop:
                 self.request_stop()
                 return False
         gripper_moving = self._gripper is not None and self._gripper.motion is not None
-        at_rest = (self._motion is None and not gripper_moving and not self._requests
-                   and self._applied_epoch == self._stop_epoch)
+        at_rest = (self._motion is None and not gripper_moving and not len(self._inbox)
+                   and self._applied_epoch == self.stop_epoch)
         return at_rest or elapsed > self.config.shutdown_timeout
 
     def _relax_when_parked(self) -> None:
@@ -505,10 +491,7 @@ class ControlLoop:
         request that replaces it in the same batch is never planned: planning
         it only to replace it within the tick would waste the tick.
         """
-        with self._inbox_lock:
-            batch = list(self._requests)
-            self._requests.clear()
-            epoch = self._stop_epoch
+        batch, epoch = self._inbox.take()
         if epoch != self._applied_epoch:
             self._applied_epoch = epoch
             for arrived, request in batch:
