@@ -63,6 +63,8 @@ PEEK_BYTES = 256
 DOORSTEP = 32
 #: Shortest time between two takings-in [s]: bounds their cost under a flood.
 PASS_PERIOD = 0.001
+#: Longest wait between two takings-in while idle [s] (the stream ring is polled).
+IDLE_PERIOD = 0.002
 #: Period of the ingestion thread's housekeeping [s].
 HOUSEKEEPING = 0.2
 #: Client liveliness changes waiting, beyond which new tokens are ignored (their
@@ -152,6 +154,8 @@ class Intake:
                           for kind in handlers if kind != "token"}
         self._knocks = dict.fromkeys(self._doorstep, 0)  # items put on the doorstep
         self._taken = dict.fromkeys(self._doorstep, 0)  # ... and taken in from it
+        self._streams: Any = None  # the stream subscriber's ring channel, once attached
+        self._collect_lock = threading.Lock()
         self._mailboxes: dict[str, Mailbox] = {}
         self._refusals: deque[tuple[str, Any, str]] = deque()
         self._tokens: dict[str, bool] = {}  # client id -> token present (the latest news)
@@ -172,6 +176,43 @@ class Intake:
         self._knocks[kind] += 1
         if not self._wake.is_set():
             self._wake.set()
+
+    def attach_streams(self, subscriber: Any) -> None:
+        """Take stream samples from ``subscriber``, a zenoh subscriber on a RingChannel.
+
+        Stream messages are the one input a sender can flood at line rate with
+        nothing to wait for, so they never enter Python one by one: zenoh's
+        ring keeps the newest :data:`DOORSTEP` and drops the rest in Rust, and
+        the ingestion thread collects what is there each pass.
+        """
+        self._streams = subscriber
+
+    def stop(self, raise_stop: Callable[[], int]) -> None:
+        """A stop arrived (zenoh's receiving thread, in arrival order): raise it.
+
+        The stream samples that arrived before it are collected first, so they
+        carry the epoch before the stop and are never followed after it.
+        """
+        with self._collect_lock:
+            self._collect_streams()
+            raise_stop()
+
+    def collect(self) -> None:
+        """Move what the stream ring holds onto the doorstep (the ingestion thread)."""
+        with self._collect_lock:
+            self._collect_streams()
+
+    def _collect_streams(self) -> None:
+        ring, doorstep = self._streams, self._doorstep["stream"]
+        if ring is None:
+            return
+        epoch, now = self._stop_epoch(), time.monotonic()
+        for _ in range(DOORSTEP):
+            sample = ring.try_recv()
+            if sample is None:
+                return
+            doorstep.append((sample, epoch, now))
+            self._knocks["stream"] += 1
 
     def offer_token(self, client_id: str, present: bool) -> None:
         """File a client liveliness token's coming or going (only the latest news counts).
@@ -267,10 +308,11 @@ class Intake:
             if time.monotonic() - kept >= HOUSEKEEPING:
                 kept = time.monotonic()
                 self._keep_house()
+            self.collect()
             self._take_in()
             work = self._round()
-            if not work:
-                self._wake.wait(0.1)
+            if not work:  # streams come by polling: wait a pass at most
+                self._wake.wait(IDLE_PERIOD if self._streams is not None else 0.1)
                 self._wake.clear()
                 continue
             for run in work:

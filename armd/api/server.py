@@ -40,7 +40,7 @@ from armd.api.codec import (
     show,
 )
 from armd.api.control import Arbiter, Client, Lease, parse_client
-from armd.api.ingest import PEEK_BYTES, Arrival, Intake, peek_stop, sender_of
+from armd.api.ingest import DOORSTEP, PEEK_BYTES, Arrival, Intake, peek_stop, sender_of
 from armd.api.jobs import PlanJob, QueryJob, pack, reply, reply_error
 from armd.api.keys import PROTOCOL, Keys
 from armd.api.scheduler import KinematicsScheduler, describe
@@ -258,19 +258,22 @@ class ApiServer:
         def knock(kind: str) -> Any:
             return direct(functools.partial(intake.knock, kind))
 
+        # the newest stream samples wait in zenoh's ring: a flood never enters Python
+        streams = session.declare_subscriber(keys.stream, zenoh.handlers.RingChannel(DOORSTEP))
         self._declared += [
             session.declare_queryable(keys.info, knock("info")),
             session.declare_queryable(keys.goal, knock("goal")),
             session.declare_queryable(keys.fk, knock("fk")),
             session.declare_queryable(keys.ik, knock("ik")),
             session.declare_subscriber(keys.stop, direct(self._on_stop)),
-            session.declare_subscriber(keys.stream, knock("stream")),
+            streams,
             session.declare_queryable(keys.control, knock("control")),
             session.declare_queryable(keys.status, knock("status")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", direct(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
         ]
+        intake.attach_streams(streams)
 
     def close(self) -> None:
         """Undeclare everything and stop the threads; call before the event loop closes."""
@@ -290,8 +293,8 @@ class ApiServer:
 
     def _on_stop(self, sample: zenoh.Sample) -> None:
         """Any payload, on this arm's stop key or a wildcard: the next tick stops."""
-        assert self._control is not None
-        self._control.request_stop()
+        assert self._control is not None and self._intake is not None
+        self._intake.stop(self._control.request_stop)
 
     def _on_client_token(self, sample: zenoh.Sample) -> None:
         """A client's liveliness token came or went (filed like a request, never refused)."""
