@@ -59,6 +59,20 @@ class Daemon:
         return self.process.returncode, err
 
 
+#: Every daemon the tests started: any still running when the session ends is killed,
+#: so a test that failed before stopping its daemon leaves no process behind.
+_STARTED: list[subprocess.Popen[str]] = []
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_daemon_left_behind() -> Iterator[None]:
+    yield
+    for process in _STARTED:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
 def armd_command(*args: str) -> list[str]:
     """The ``armd`` command line, run with this interpreter."""
     return [sys.executable, "-m", "armd.cli", *args]
@@ -72,6 +86,7 @@ def start_daemon(*args: str, name: str = "desk6", port: int | None = None) -> Da
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     daemon = Daemon(process, endpoint, name)
+    _STARTED.append(process)
     deadline = time.monotonic() + 30
     while True:
         if process.poll() is not None:
