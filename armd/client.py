@@ -17,6 +17,7 @@ anything but ``succeeded`` raises :class:`GoalFailed` from ``wait``.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import threading
@@ -233,6 +234,7 @@ class Arm:
         self._event_listeners: list[Callable[[dict[str, Any]], None]] = []
         self._daemon_gone = False
         self.daemon_zid: str | None = None  # learned at connect: only its answers count
+        self._info: dict[str, Any] | None = None
         self.untrusted = 0  # samples and replies from other sessions, ignored
         config = _client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
@@ -248,6 +250,7 @@ class Arm:
                 # present while this client runs: its control lease ends when it goes
                 self.session.liveliness().declare_token(f"{self.keys.clients}/{self.client['id']}"),
             ]
+            self._endpoints = endpoints
             self._info = self._wait_for_daemon(endpoints)
         except BaseException:
             self.session.close()
@@ -270,6 +273,8 @@ class Arm:
             ArmdTimeout: no state arrived in time.
         """
         deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        if self.daemon_zid is None:  # after a restart: whose samples to believe
+            self._relearn()
         with self._lock:
             seen = self._state.seq if (fresh and self._state is not None) else -1
             while self._state is None or self._state.seq == seen:
@@ -573,8 +578,8 @@ class Arm:
         """
         payload = None if message is None else msgpack.packb(message, use_bin_type=True)
         timeout = self.timeout if timeout is None else timeout
-        answer = ask(self.session, key, payload, timeout, self.source_info(), self.daemon_zid,
-                     encoding=ENCODING)
+        answer = ask(self.session, key, payload, timeout, self.source_info(),
+                     self._daemon(), encoding=ENCODING)
         if answer.others:
             self._impostors(key, answer.others)
         if answer.reply is None:
@@ -587,6 +592,12 @@ class Arm:
         error = _decode_error(b"" if err is None else err.payload.to_bytes())
         raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
                            {k: v for k, v in error.items() if k not in ("error", "message")})
+
+    def _daemon(self) -> str | None:
+        """The daemon's zenoh id, learned again (from ``info``) after it went away."""
+        if self.daemon_zid is None:
+            self._wait_for_daemon(self._endpoints)
+        return self.daemon_zid
 
     def _impostors(self, key: str, others: list[str]) -> None:
         """Other sessions answered for the arm: ignore them, and stop a command they saw."""
@@ -647,7 +658,16 @@ class Arm:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         with self._lock:
             self._daemon_gone = sample.kind == zenoh.SampleKind.DELETE
+            if self._daemon_gone:  # a restarted daemon is another session: learn it anew
+                self.daemon_zid = None
+            elif self.daemon_zid is None and self._info is not None:
+                threading.Thread(target=self._relearn, daemon=True).start()  # not in a callback
             self._lock.notify_all()
+
+    def _relearn(self) -> None:
+        """Learn the daemon's id again, quietly (a caller that needs it gets the error)."""
+        with contextlib.suppress(NotConnected, ArmdTimeout, zenoh.ZError):
+            self._daemon()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         if not from_daemon(sample, self.daemon_zid):

@@ -138,6 +138,7 @@ def test_a_stop_after_the_watchdog_ends_the_session_for_good(arm: Arm) -> None:
     base = {"session": "watched", "type": "joint", "timeout": 0.1}
     arm.session.put(arm.keys.stream, msgpack.packb({**base, "seq": 1, "q": target}))
     ended = wait_for_state(arm, lambda s: s.raw["stream"] is not None
+                           and s.raw["stream"]["session"] == "watched"
                            and "watchdog" in s.raw["stream"]["reason"] and s.mode == "idle")
     arm.stop()
     time.sleep(0.2)
