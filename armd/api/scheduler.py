@@ -156,8 +156,7 @@ class KinematicsScheduler:
                     if client is None:
                         continue
                     queue = client.goals or client.queries
-                    if queue:
-                        self._turns.append(client_id)  # next turn after everyone else's
+                    if queue:  # its next turn is queued when this slice ends
                         return client, queue.popleft()
                     del self._clients[client_id]
                 self._lock.wait()
@@ -167,6 +166,8 @@ class KinematicsScheduler:
         """After a slice: an unfinished job goes back to the front of its client's queue."""
         with self._lock:
             forgotten = self._clients.get(job.client) is not client
+            if not forgotten:  # behind everyone who came meanwhile, so a newcomer waits
+                self._turns.append(job.client)  # one slice at most
             if not finished and not forgotten:
                 (client.goals if job.is_goal else client.queries).appendleft(job)
                 return
