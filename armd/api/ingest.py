@@ -233,8 +233,8 @@ class Intake:
     @property
     def dropped_at_door(self) -> int:
         """Items that were pushed off the doorstep by newer ones before being taken in."""
-        return sum(self._knocks.values()) - sum(self._taken.values()) - sum(
-            len(d) for d in self._doorstep.values())
+        waiting = sum(len(d) for d in self._doorstep.values())
+        return max(0, sum(self._knocks.values()) - sum(self._taken.values()) - waiting)
 
     # -- the ingestion thread ----------------------------------------------------
 

@@ -223,11 +223,9 @@ class ApiServer:
         intake, scheduler, control = self._intake, self._scheduler, self._control
         if intake is None or scheduler is None or control is None:
             return None
-        counters = intake.counters
-        return {"dropped": intake.dropped_at_door, "streams_replaced": counters.streams_replaced,
-                "streams_dropped": control.stream_dropped, "oversized": counters.oversized,
-                "refused": counters.refused, "unanswered": counters.unanswered,
-                "stream_rejected": self.stream_rejected, "wildcards": self.wildcards,
+        return {"dropped": intake.dropped_at_door, **intake.counters.to_wire(),
+                "streams_dropped": control.stream_dropped, "stream_rejected": self.stream_rejected,
+                "wildcards": self.wildcards,
                 "kinematics": describe(scheduler.counters)}
 
     # -- serving ---------------------------------------------------------------
