@@ -22,7 +22,7 @@ import zenoh
 from armd.bus.emulator import VirtualBus
 from armd.client import Arm
 from armd.robot import load_robot
-from tests.conftest import Daemon, start_daemon, wait_for_state
+from tests.conftest import Daemon, Recorder, start_daemon, wait_for_state
 
 DESK6 = load_robot("desk6")
 FAR = [0.8, 1.2, -1.0, 1.0, 1.0, 0.5]
@@ -95,6 +95,7 @@ def stop_latency(arm: Arm) -> float:
 ], ids=["small-valid", "big"])
 def test_a_stream_flood_neither_starves_the_loop_nor_delays_a_stop(
         daemon: Daemon, arm: Arm, payload: bytes) -> None:
+    recorder = Recorder(arm)
     sender = flood(daemon, arm.keys.stream, payload, 4.0)
     time.sleep(1.0)  # the flood is on
     started = time.monotonic()
@@ -111,6 +112,10 @@ def test_a_stream_flood_neither_starves_the_loop_nor_delays_a_stop(
     assert sorted(latencies)[1] < 0.5, latencies  # the median stop, very wide margin
     intake = after.raw["intake"]
     assert intake["streams_replaced"] + intake["oversized"] + intake["stream_rejected"] > 0
+    _, events = recorder.snapshot()
+    recorder.close()
+    reports = [e for e in events if e["kind"] in ("intake", "stream") and "intake" in e]
+    assert 1 <= len(reports) <= 8  # reported, at most about one per second
 
 
 def test_a_wildcard_goal_is_refused_and_moves_nothing(daemon: Daemon, arm: Arm) -> None:

@@ -183,6 +183,7 @@ class ApiServer:
         self.stream_rejected = 0  # stream messages that were not valid
         self.wildcards = 0  # commands refused or dropped for naming no arm
         self._last_report = -1e9  # monotonic time of the last input event [s]
+        self._reported_losses: tuple[int, ...] = ()  # the drop counts the last event showed
         self.publish_errors = 0  # state or event samples zenoh refused
 
     # -- the loop's sink (the loop's thread; events also from the ingestion thread) --
@@ -250,7 +251,7 @@ class ApiServer:
             "token": self._handle_token, "status": self._handle_status,
         }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
             "info": _sender, "fk": _sender, "ik": _sender, "status": _sender}, self._refuse,
-            self._watch_lease)
+            self._keep_house)
         keys, session, intake = self.keys, self.session, self._intake
 
         def knock(kind: str) -> Any:
@@ -433,13 +434,19 @@ class ApiServer:
             return
         self._control.stream(dataclasses.replace(command, sender=sender), arrival.epoch)
 
-    def _report(self, event: dict[str, Any]) -> None:
-        """An event about bad or dropped input, at most one per :data:`EVENT_INTERVAL`."""
+    def _report(self, event: dict[str, Any]) -> bool:
+        """An event about bad or dropped input, at most one per :data:`EVENT_INTERVAL`.
+
+        Returns:
+            True when it was sent.
+        """
         now = time.monotonic()
-        if now - self._last_report >= EVENT_INTERVAL:
-            self._last_report = now
-            intake = self._intake_wire()
-            self.event({**event, **({} if intake is None else {"intake": intake})})
+        if now - self._last_report < EVENT_INTERVAL:
+            return False
+        self._last_report = now
+        intake = self._intake_wire()
+        self.event({**event, **({} if intake is None else {"intake": intake})})
+        return True
 
     def _handle_control(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         """``{"take": CLIENT, "name"?}``, ``{"release": CLIENT}`` or ``{}``: the lease after it."""
@@ -477,6 +484,23 @@ class ApiServer:
             raise RequestError("invalid", "take and release need the client: "
                                "{\"id\": str, \"priority\"?: int}")
         return client
+
+    def _keep_house(self) -> None:
+        """The ingestion thread's periodic chores: the lease's link, dropped input."""
+        self._watch_lease()
+        self._report_drops()
+
+    def _report_drops(self) -> None:
+        """An event when input was dropped or refused since the last one (rate-limited)."""
+        intake = self._intake_wire()
+        if intake is None:
+            return
+        losses = tuple(intake[key] for key in ("dropped", "streams_replaced", "streams_dropped",
+                                                "oversized", "refused", "unanswered",
+                                                "wildcards"))
+        if losses != self._reported_losses and any(losses) \
+                and self._report({"kind": "intake", "status": "dropped"}):
+            self._reported_losses = losses
 
     def _watch_lease(self) -> None:
         """End the lease once its session's link to this daemon is gone.
