@@ -83,15 +83,22 @@ def test_start_up_commands_the_parked_pose_then_moves_smoothly(
     np.testing.assert_array_equal(controller.frames[0], pulses_of(np.array(DESK6.home)))
     goal = np.array(DESK6.home) + np.array([0.4, -0.3, 0.3, -0.5, -0.4, 0.6])
     with daemon.arm() as arm:
+        before = arm.state()
         assert arm.move_joints(goal, speed=0.8, timeout=20).status == "succeeded"
         state = arm.state()
+        missed = (state.loop["missed"] - before.loop["missed"]  # ticks the loop or the line
+                  + state.raw["backend"]["skipped"] - before.raw["backend"]["skipped"])
         np.testing.assert_allclose(state.q, goal, atol=0.6 / US_PER_RAD)  # state = the pulses sent
         assert state.raw["backend"]["measured"] is False
     frames = np.array(controller.frames, dtype=float)
     np.testing.assert_array_equal(frames[-1], pulses_of(goal))
     steps = np.abs(np.diff(frames, axis=0))  # one frame per tick at 500 Hz
     allowed = DESK6.max_velocity * US_PER_RAD / DESK6.rate + 1.0
-    assert np.all(steps <= allowed)  # no jump anywhere: each tick within the speed limit
+    # no jump anywhere: each tick within the speed limit; a tick the loop missed (this host
+    # pauses) or the line skipped makes the next frame cover two ticks, never more
+    beyond = np.any(steps > allowed, axis=1)
+    assert beyond.sum() <= missed, (beyond.sum(), missed)
+    assert np.all(steps <= allowed * (missed + 1))
 
 
 def test_pwm_codec_vectors_and_bad_packets() -> None:

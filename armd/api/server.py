@@ -65,6 +65,8 @@ log = logging.getLogger(__name__)
 EVENT_INTERVAL = 1.0
 #: Goal outcomes the ``status`` queryable remembers [-].
 OUTCOMES = 1024
+#: How often state's ``intake`` counters are brought up to date [s].
+INTAKE_REFRESH = 0.1
 
 
 def state_to_wire(sample: StateSample) -> dict[str, Any]:
@@ -184,6 +186,8 @@ class ApiServer:
         self.wildcards = 0  # commands refused or dropped for naming no arm
         self._last_report = -1e9  # monotonic time of the last input event [s]
         self._reported_losses: tuple[int, ...] = ()  # the drop counts the last event showed
+        self._intake_cache: dict[str, Any] | None = None  # state's intake map, and its time [s]
+        self._intake_at = -1e9
         self.publish_errors = 0  # state or event samples zenoh refused
 
     # -- the loop's sink (the loop's thread; events also from the ingestion thread) --
@@ -191,7 +195,9 @@ class ApiServer:
     def state(self, sample: StateSample) -> None:  # noqa: D102
         wire = state_to_wire(sample)
         wire["control"] = self._lease_wire
-        wire["intake"] = self._intake_wire()
+        if sample.t - self._intake_at >= INTAKE_REFRESH:  # counters: fresh enough at 10 Hz
+            self._intake_at, self._intake_cache = sample.t, self._intake_wire()
+        wire["intake"] = self._intake_cache
         self._put(self._state_pub, encode(wire))
 
     def event(self, event: dict[str, Any]) -> None:  # noqa: D102
