@@ -63,8 +63,9 @@ PEEK_BYTES = 256
 DOORSTEP = 32
 #: Shortest time between two takings-in [s]: bounds their cost under a flood.
 PASS_PERIOD = 0.001
-#: Longest wait between two takings-in while idle [s] (the stream ring is polled).
-IDLE_PERIOD = 0.002
+#: Wait between two takings-in while input keeps coming [s] (the stream ring is polled),
+#: and once nothing came for :data:`QUIET` [s]: a quiet daemon wakes less often.
+BUSY_PERIOD, IDLE_PERIOD, QUIET = 0.002, 0.005, 0.1
 #: Period of the ingestion thread's housekeeping [s].
 HOUSEKEEPING = 0.2
 #: Client liveliness changes waiting, beyond which new tokens are ignored (their
@@ -302,7 +303,7 @@ class Intake:
 
     def _serve(self) -> None:
         budget = _Budget(BUSY_SHARE, BURST)
-        kept = time.monotonic()
+        kept = last_work = time.monotonic()
         while self._running:
             started = time.perf_counter()
             if time.monotonic() - kept >= HOUSEKEEPING:
@@ -312,9 +313,12 @@ class Intake:
             self._take_in()
             work = self._round()
             if not work:  # streams come by polling: wait a pass at most
-                self._wake.wait(IDLE_PERIOD if self._streams is not None else 0.1)
+                quiet = time.monotonic() - last_work > QUIET
+                self._wake.wait(0.1 if self._streams is None
+                                else IDLE_PERIOD if quiet else BUSY_PERIOD)
                 self._wake.clear()
                 continue
+            last_work = time.monotonic()
             for run in work:
                 self.counters.throttled += budget.wait()
                 began = time.perf_counter()
