@@ -65,7 +65,7 @@ DOORSTEP = 32
 PASS_PERIOD = 0.001
 #: Wait between two takings-in while input keeps coming [s] (the stream ring is polled),
 #: and once nothing came for :data:`QUIET` [s]: a quiet daemon wakes less often.
-BUSY_PERIOD, IDLE_PERIOD, QUIET = 0.002, 0.005, 0.1
+BUSY_PERIOD, IDLE_PERIOD, QUIET = 0.001, 0.005, 0.1
 #: Period of the ingestion thread's housekeeping [s].
 HOUSEKEEPING = 0.2
 #: Client liveliness changes waiting, beyond which new tokens are ignored (their
