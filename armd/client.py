@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -561,6 +562,23 @@ class Arm:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def clock_offset(self, samples: int = 8) -> float:
+        """The daemon's clock minus this process's ``time.monotonic()`` [s].
+
+        Asks the daemon's ``time`` a few times and keeps the answer with the
+        shortest round trip, taking the daemon's time as read at its middle:
+        ``daemon_time ≈ time.monotonic() + offset``, good to about half that
+        round trip (a millisecond on one machine or a LAN).  Stamp streamed
+        targets with it when sender and daemon are different machines.
+        """
+        best = (math.inf, 0.0)
+        for _ in range(samples):
+            sent = time.monotonic()
+            daemon = float(self._query(self.keys.time, None)["t"])
+            received = time.monotonic()
+            best = min(best, (received - sent, daemon - (sent + received) / 2))
+        return best[1]
 
     def source_info(self) -> zenoh.SourceInfo:
         """The source info naming this client's zenoh session as a request's sender."""

@@ -376,3 +376,11 @@ def test_listening_beyond_loopback_from_a_config_file_is_logged(tmp_path: Path) 
     finally:
         process.send_signal(signal.SIGTERM)
         process.communicate(timeout=20)
+
+
+def test_the_clock_offset_to_the_daemon_is_measured(arm: Arm) -> None:
+    offset = arm.clock_offset()
+    assert abs(offset) < 0.05  # one machine, one monotonic clock: about zero (wide margin)
+    state = arm.state()
+    received = time.monotonic()
+    assert -0.05 < received + offset - state.t < 0.5  # state's t is on the daemon's clock

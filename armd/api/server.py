@@ -255,8 +255,10 @@ class ApiServer:
             "fk": functools.partial(self._handle_kinematics, "fk"),
             "ik": functools.partial(self._handle_kinematics, "ik"),
             "token": self._handle_token, "status": self._handle_status,
+            "time": self._handle_time,
         }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
-            "info": _sender, "fk": _sender, "ik": _sender, "status": _sender}, self._refuse,
+            "info": _sender, "fk": _sender, "ik": _sender, "status": _sender,
+            "time": _sender}, self._refuse,
             self._keep_house)
         keys, session, intake = self.keys, self.session, self._intake
 
@@ -274,6 +276,7 @@ class ApiServer:
             streams,
             session.declare_queryable(keys.control, knock("control")),
             session.declare_queryable(keys.status, knock("status")),
+            session.declare_queryable(keys.time, knock("time")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", direct(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
@@ -339,6 +342,10 @@ class ApiServer:
 
     def _handle_info(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         reply(query, self.keys.info, self._info)
+
+    def _handle_time(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
+        """The daemon's clock now: ``{"t": loop time [s]}`` (the clock of state's ``t``)."""
+        reply(query, self.keys.time, pack({"t": time.monotonic()}))
 
     def _handle_status(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         """``{"id": GOAL}`` -> that goal's latest ``{"id", "type", "status", "reason"?}``."""
