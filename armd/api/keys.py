@@ -1,4 +1,4 @@
-"""Key expressions of one arm: ``armd/<arm>/...`` (the contract in DESIGN.md)."""
+"""Key expressions of one arm: ``armd/<arm>/...`` (the contract in docs/api.md)."""
 
 from __future__ import annotations
 

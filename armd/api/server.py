@@ -70,7 +70,7 @@ INTAKE_REFRESH = 0.1
 
 
 def state_to_wire(sample: StateSample) -> dict[str, Any]:
-    """The state map of DESIGN.md (lists of floats, SI units, µs for timing)."""
+    """The state map of docs/api.md (lists of floats, SI units, µs for timing)."""
     loop = sample.loop
     return {
         "t": sample.t,
@@ -107,7 +107,7 @@ def info_to_wire(
     keys: Keys, robot: Robot, kinematics: Kinematics, backend: str, rate: float,
     state_rate: float,
 ) -> dict[str, Any]:
-    """The info map of DESIGN.md."""
+    """The info map of docs/api.md."""
     return {
         "protocol": PROTOCOL,
         "version": __version__,
