@@ -1,4 +1,4 @@
-"""``armd bench stream`` runs end to end (a smoke run: timing is not judged here)."""
+"""``armd bench stream``: its metrics on synthetic signals, and one end-to-end smoke run."""
 
 from __future__ import annotations
 
@@ -7,9 +7,103 @@ import subprocess
 
 import numpy as np
 
-from armd.bench.stream import Limits, SineMotion
+from armd.bench import tracking_metrics as tm
+from armd.bench.stream import (
+    Limits,
+    RunResult,
+    Sent,
+    SineMotion,
+    States,
+    StreamBenchOptions,
+    _analyse,
+    format_report,
+)
 from armd.robot import load_robot
 from tests.conftest import REPO, armd_command
+
+DT = 0.002  # the 500 Hz control grid [s]
+
+
+def _sine(t: np.ndarray, frequency: float = 0.5) -> np.ndarray:
+    """Two joints: 0.3 rad sines at ``frequency`` and 1.15 times it."""
+    return 0.3 * np.sin(2 * np.pi * frequency * np.outer(t, [1.0, 1.15]))
+
+
+def test_a_signal_delayed_by_37_ms_lags_37_ms() -> None:
+    t = np.arange(0.0, 4.0, DT)
+    lag = tm.lag_by_xcorr(_sine(t - 0.037), _sine(t), DT, max_lag=0.5)
+    assert abs(lag - 0.037) <= 1e-3
+    assert abs(tm.lag_by_xcorr(_sine(t + 0.011), _sine(t), DT, 0.5) + 0.011) <= 1e-3  # a lead
+    assert math.isnan(tm.lag_by_xcorr(_sine(t[:100]), _sine(t[:100]), DT, 0.5))  # too short
+
+
+def test_passing_a_10_hz_stream_through_lags_half_its_period() -> None:
+    sent = np.arange(0.0, 4.0, 0.1)
+    grid = np.arange(0.0, 4.0, DT)
+    held = tm.hold(sent, _sine(sent), grid)
+    assert abs(tm.lag_by_xcorr(held, _sine(grid), DT, 0.5) - 0.05) <= 2e-3
+    second = (grid >= 0.1 + 1e-9) & (grid < 0.2 - 1e-9)
+    np.testing.assert_array_equal(held[second], np.tile(_sine(sent)[1], (second.sum(), 1)))
+    errors = tm.tracking_error(held, _sine(grid))
+    assert errors.max() <= 0.3 * 2 * np.pi * 0.575 * 0.1 + 1e-9  # at most one step of the sine
+
+
+def test_errors_and_peaks_on_known_signals() -> None:
+    stats = tm.error_stats(np.array([0.001, 0.002, 0.003]), np.array([0.1, 0.2, 0.3]))
+    assert stats.p50 == 0.002 and stats.raw_p50 == 0.2 and stats.p99 <= 0.003
+    t = np.arange(0.0, 1.0, DT)
+    q = np.column_stack([t**3, -(t**3)])  # jerk 6, acceleration 6 t, velocity 3 t²
+    limits = (np.array([3.0, 6.0]), np.array([6.0, 6.0]), np.array([6.0, 3.0]))
+    peaks = tm.position_peaks(q, DT, limits)
+    assert abs(peaks.jerk - 2.0) < 1e-6  # the second joint's 6 / 3
+    assert abs(peaks.acceleration - 1.0) < 1e-2 and abs(peaks.velocity - 1.0) < 1e-2
+    assert peaks.worst == peaks.jerk
+
+
+def test_lerobot_aggregation_of_two_identical_overlapping_chunks_equals_the_chunk() -> None:
+    actions = _sine(np.arange(60) / 30.0)
+    first = tm.Chunk(start=0, arrival=9, actions=actions[:50])
+    second = tm.Chunk(start=10, arrival=19, actions=actions[10:60])
+    queue = tm.aggregate({}, first, latest=8, new_weight=tm.LEROBOT_NEW_WEIGHT)
+    assert sorted(queue) == list(range(9, 50))  # steps already executed are dropped
+    queue = {s: a for s, a in queue.items() if s > 18}
+    merged = tm.aggregate(queue, second, latest=18, new_weight=tm.LEROBOT_NEW_WEIGHT)
+    assert sorted(merged) == list(range(19, 60))
+    np.testing.assert_allclose(np.array([merged[s] for s in range(19, 60)]), actions[19:60])
+    played = tm.play_chunks([first, second], 60, tm.LEROBOT_NEW_WEIGHT, actions[0])
+    np.testing.assert_allclose(played.actions[9:], actions[9:])
+    np.testing.assert_allclose(played.actions[:9], np.tile(actions[0], (9, 1)))  # held
+    assert played.first == 9 and played.switches.tolist() == [19]
+
+
+def test_the_weighted_average_softens_a_switch_the_naive_one_takes_whole() -> None:
+    old = tm.Chunk(0, 0, np.zeros((20, 1)))
+    new = tm.Chunk(5, 5, np.ones((20, 1)))
+    naive = tm.play_chunks([old, new], 20, tm.NAIVE_NEW_WEIGHT, np.zeros(1))
+    lerobot = tm.play_chunks([old, new], 20, tm.LEROBOT_NEW_WEIGHT, np.zeros(1))
+    assert naive.actions[5, 0] == 1.0 and abs(lerobot.actions[5, 0] - 0.7) < 1e-12
+    assert lerobot.actions[19, 0] == 0.7  # the old chunk's last step: still averaged
+    grid = np.arange(0.0, 20 / 30, DT)
+    held = [tm.hold(np.arange(20) / 30, p.actions, grid) for p in (naive, lerobot)]
+    jerk = [tm.peak_jerk_near(q, grid, np.array([5 / 30]), np.array([1.0]), 2 * DT) for q in held]
+    assert abs(jerk[1] / jerk[0] - 0.7) < 1e-9
+
+
+def test_a_refused_mode_is_reported_as_not_supported() -> None:
+    robot = load_robot("desk6")
+    limits = Limits(robot.lower, robot.upper, robot.max_velocity, robot.max_acceleration,
+                    robot.max_jerk)
+    motion = SineMotion(robot.home, limits, 0.3, 0.5)
+    q = np.tile(robot.home, (3, 1))
+    sent = Sent(0.0, np.array([0.0, 0.1, 0.2]), np.zeros(3), np.arange(1, 4), q, rejected=3)
+    states = States(np.zeros(2), np.array([0.0, 0.002]), np.array([-1, -1]), q[:2], 0 * q[:2],
+                    0 * q[:2], -1)
+    result = _analyse("track", 30.0, sent, states, motion, limits, 500.0)
+    assert not result.supported
+    report = format_report([result, RunResult("passthru", 30.0, daemon=False)],
+                           StreamBenchOptions())
+    assert "track          30  not supported by this daemon (3 of 3 messages refused)" in report
+    assert "n/a   30 Hz track: not supported by this daemon" in report
 
 
 def _table(stdout: str, column: str) -> list[list[str]]:
@@ -33,7 +127,7 @@ def test_bench_stream_prints_its_tables() -> None:
     out = result.stdout
     assert "python " in out and " cpus, load " in out  # the machine line
     latency = _table(out, "planned p50")
-    assert [(r[0], r[1], len(r)) for r in latency] == [("stream", "30", 12), ("goals", "30", 12)]
+    assert [(r[0], r[1], len(r)) for r in latency] == [("rest", "30", 14), ("goals", "30", 14)]
     for row in latency:
         sent, matched = int(row[2]), int(row[3])
         # every target is seen followed in state (a VM pause may batch the last goal with the stop)
@@ -41,15 +135,29 @@ def test_bench_stream_prints_its_tables() -> None:
         planned = [float(x) for x in row[4:8]]  # p50 p90 p99 max [ms]
         assert all(math.isfinite(x) for x in planned) and planned == sorted(planned)
     motion = _table(out, "jerk/lim")
-    assert [(r[0], r[1], len(r)) for r in motion] == [("stream", "30", 12), ("goals", "30", 12)]
+    names = ["rest", "goals", "passthru", "chunk-sw", "chunk-avg"]
+    assert [(r[0], r[1], len(r)) for r in motion] == [(n, "30", 12) for n in names]
     for row in motion:
-        jerk, acceleration, velocity = float(row[3]), float(row[5]), float(row[6])
-        assert 0 < jerk <= 1.0 + 1e-3  # the loop keeps every limit: behaviour, not timing
-        assert 0 < acceleration <= 1.0 + 1e-6 and 0 < velocity <= 1.0 + 1e-6
+        lag, p50, raw_p50 = float(row[3]), float(row[4]), float(row[6])
+        velocity, acceleration, jerk = (float(x) for x in row[8:11])
+        assert -20 < lag < 400 and 0 <= p50 <= raw_p50 + 1e-6  # removing the lag helps
+        if row[0] in ("rest", "goals"):  # the loop keeps every limit: behaviour, not timing
+            assert 0 < jerk <= 1.0 + 1e-3
+            assert 0 < acceleration <= 1.0 + 1e-6 and 0 < velocity <= 1.0 + 1e-6
+            assert row[11] == "-"
+        else:  # held raw goals step: far beyond the limits
+            assert jerk > 10
+        if row[0].startswith("chunk"):
+            assert float(row[11]) > 10
+    passthru = next(r for r in motion if r[0] == "passthru")
+    assert 10 < float(passthru[3]) < 30  # half a 30 Hz period, and the send jitter
     assert "the sine itself needs at most: jerk/limit" in out
-    assert "goals/stream at 30 Hz, medians: planned latency" in out
-    assert "30 Hz stream: planned latency p50" in out  # its PASS or MISS line
-    assert "30 Hz stream: peak jerk/limit" in out
+    assert "goals/rest at 30 Hz, medians: planned latency" in out
+    assert "30 Hz rest: planned latency p50" in out  # its PASS or FAIL line
+    for name in names:
+        assert f"30 Hz {name}: lag " in out  # the goals line of every row
+    assert "30 Hz chunk-avg: lag" in out and "jerk / limit at chunk switches" in out
+    assert "n/a   30 Hz chunk-armd:" in out
 
 
 def test_the_sine_starts_at_home_and_stays_within_the_limits() -> None:
@@ -62,3 +170,6 @@ def test_the_sine_starts_at_home_and_stays_within_the_limits() -> None:
     q = np.array([motion(t) for t in np.linspace(0, 4, 401)])
     assert np.all(q >= robot.lower) and np.all(q <= robot.upper)
     assert np.ptp(q, axis=0).min() > 0.5  # every joint moves
+    np.testing.assert_allclose(motion.at(np.array([-1.0, 0.7])), [motion(0.0), motion(0.7)])
+    np.testing.assert_allclose(motion.predict(0.4, np.array([0.4, 0.9]), 0.0),
+                               motion.at(np.array([0.4, 0.9])))

@@ -10,37 +10,59 @@ when the input period is a multiple of the control period), for
 ``--duration`` seconds, and records every state sample the daemon publishes
 (one per tick).
 
-Measured per run:
+Rows, at each input rate:
 
-- *planned latency*: from the client's ``time.monotonic()`` just before a
-  target is sent to the ``t`` of the first state that follows it (stream
-  ``seq`` >= the message's, or goal ``id`` >= the goal's): the grid time of the
-  tick at which the target was first planned (same clock on one machine).
-  A message that arrives while a tick wakes late is planned by that tick, so a
-  value can be slightly negative;
-- *seen latency*: the same, up to when the client received that state;
-- *send*: how long the client's call took (a put for a stream, a query
-  round trip for a goal);
-- smoothness of the commanded motion over the run: peak |jerk| from finite
-  differences of ``ddq_cmd`` over consecutive ticks, peak |acceleration| and
-  |velocity|, each as a ratio to the joint's limit (the loop guarantees <= 1);
-- tracking: max over joints of |q_cmd - the latest target followed|, and the
-  lag: the delay that best aligns the commanded motion with the targets.
+- one per daemon follow mode (``--modes``; see :data:`FOLLOW_MODES`): the
+  targets streamed, measured from state (``q_cmd``, ``dq_cmd``, ``ddq_cmd`` at
+  the loop rate).  A mode whose messages the daemon refuses (state's
+  ``intake.stream_rejected`` rises, or no state ever follows the stream) is
+  printed as *not supported by this daemon*;
+- ``goals``: the naive way without streaming, one ordinary joint goal (a
+  ``goal`` query, ``move_joints(wait=False)``) per target, each preempting the
+  previous one, measured from state;
+- ``passthru``, computed offline on the targets the first mode sent: the latest
+  target at each control tick (what writing raw goals to servos does).
 
-The baseline, run right after each stream run on the same targets and grid,
-is the naive way without streaming: one ordinary joint goal (a ``goal`` query,
-``move_joints(wait=False)``) per target, each preempting the previous one.
-Goals and stream messages reach the loop through the same request queue, so
-the planned latencies should be close; the difference a client sees is the
-blocking query per target and the goal life cycle (events, preemptions).
+And at ``--chunk-rate`` (30 Hz), computed offline: a policy produces chunks of
+``--chunk-size`` actions of the sine every ``--chunk-every`` steps, each
+computed from an observation at its first step and usable ``--inference``
+seconds later (so the first actions of every chunk are already past when it
+arrives, and are dropped, as LeRobot's async client does).  The policy
+extrapolates the sine with a relative frequency error ``--chunk-drift``, so
+overlapping chunks disagree a little, as real ones do.  The actions are played
+at the chunk rate, each held until the next (raw goals), through
 
-Timing on these 2-core shared VMs is noisy: the table is a distribution, the
+- ``chunk-sw``: a naive switch, the new chunk taken as soon as it arrives;
+- ``chunk-avg``: LeRobot's ``weighted_average``, ``0.3 old + 0.7 new`` on the
+  overlap.
+
+Measured per row (pure functions in :mod:`armd.bench.tracking_metrics`):
+
+- *planned latency* (daemon rows): from the client's ``time.monotonic()`` just
+  before a target is sent to the ``t`` of the first state that follows it
+  (stream ``seq`` >= the message's, or goal ``id`` >= the goal's), on the same
+  clock; *seen latency*: up to when the client received that state; *send*:
+  how long the client's call took (a put for a stream, a query round trip for a
+  goal);
+- *lag*: the delay of the commanded positions behind the reference (the
+  continuous sine the targets were sampled from, at the commanded times), from
+  their cross-correlation, to a fraction of a tick;
+- *tracking error*: p50/p99 over the ticks (from :data:`MAX_LAG` after the
+  start) of the max over joints of |commanded - reference|, with the lag
+  removed (the reference delayed by it) and without;
+- peak |velocity|, |acceleration|, |jerk| / limit: for daemon rows from
+  ``dq_cmd``, ``ddq_cmd`` and the finite differences of ``ddq_cmd``; for
+  offline rows from finite differences of the positions on the control grid;
+  for chunk rows also the peak jerk / limit at chunk switches.
+
+Timing on these 2-core shared VMs is noisy: the tables are distributions, the
 goals are informational, and the command exits 0 whatever the numbers say.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import platform
@@ -48,19 +70,34 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, TextIO
 
 import numpy as np
 import numpy.typing as npt
 
 from armd.bench.process import daemon_process, positive_float
-from armd.client import Arm, ArmState
+from armd.bench.tracking_metrics import (
+    LEROBOT_NEW_WEIGHT,
+    NAIVE_NEW_WEIGHT,
+    Chunk,
+    Errors,
+    Peaks,
+    error_stats,
+    hold,
+    lag_by_xcorr,
+    peak_jerk_near,
+    peak_ratios,
+    play_chunks,
+    position_peaks,
+    tracking_error,
+)
+from armd.client import Arm, ArmState, Streamer
 from armd.errors import RequestError
 
 __all__ = [
-    "RunResult", "SineMotion", "StreamBenchOptions", "add_stream_arguments", "format_report",
-    "run_stream_bench",
+    "CHUNK_BASELINES", "FOLLOW_MODES", "RunResult", "SineMotion", "StreamBenchOptions",
+    "add_stream_arguments", "format_report", "run_stream_bench",
 ]
 
 #: Margin kept from the position limits by the sine [rad].
@@ -69,22 +106,46 @@ LIMIT_MARGIN = 0.05
 FREQUENCY_STEP = 0.15
 #: Wait after the last send before the stop, so the last target is planned first [s].
 SETTLE = 0.05
-#: Time left for the last state samples to arrive after a run [s].
+#: Time left for the last state samples (and state's intake counters) to arrive after a run [s].
 DRAIN = 0.3
-#: Longest wait for the daemon to answer after its start [s].
-#: Largest lag of the commanded motion behind the targets searched for, and its step [s].
-MAX_LAG, LAG_STEP = 0.5, 0.002
-#: Jerk above this fraction of its limit counts as saturated [-].
-SATURATED = 0.99
+#: Largest |lag| of the commanded motion behind the reference searched for [s].
+MAX_LAG = 0.5
 #: Seed of the send-time jitter (the same in every run) [-].
 JITTER_SEED = 7
 #: The daemon's arm name (key prefix ``armd/<name>/``).
 ARM_NAME = "bench"
 #: The goal: planned-latency median below one control period plus this [s].
 GOAL_MARGIN = 1e-3
+#: The lag goal at 30 Hz: at most the configured delay plus this [s].
+LAG_MARGIN_30 = 0.010
+#: The lag goal at 100 Hz [s].
+LAG_GOAL_100 = 0.030
+#: The tracking goal: error p50 with the lag removed at most this [rad].
+ERROR_GOAL = 0.005
+#: Jerk values this close to a chunk switch count as the switch's, in control ticks [-].
+SWITCH_TICKS = 2.0
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+
+#: The daemon's follow modes: name -> the fields its stream messages add, given the
+#: target's stamp (when it is for, on the loop's clock: ``time.monotonic()`` on this
+#: machine) [s] and the configured delay [s].  ``rest``: each target planned to rest;
+#: ``track``: the tracking mode (``armd bench stream --modes rest track``).  A daemon
+#: that does not know the ``follow`` field (it refuses unknown fields; see
+#: :func:`_knows_follow`) follows every target planned to rest: ``rest`` then sends
+#: nothing extra, and ``track``'s messages are refused (reported as not supported).
+FOLLOW_MODES: dict[str, Callable[[float, float], dict[str, Any]]] = {
+    "rest": lambda stamp, delay: {"follow": "rest"},
+    "track": lambda stamp, delay: {"follow": "track", "stamp": stamp, "delay": delay},
+}
+
+#: Offline chunk players: row name -> the new chunk's weight on the overlap [-].
+#: armd's own chunk blending, once a daemon mode, is measured from state like the
+#: follow modes: stream each :class:`Chunk` of :func:`_policy_chunks` at its arrival
+#: and add its row next to these (see :func:`_chunk_rows`).
+CHUNK_BASELINES: dict[str, float] = {"chunk-sw": NAIVE_NEW_WEIGHT,
+                                     "chunk-avg": LEROBOT_NEW_WEIGHT}
 
 
 @dataclass(frozen=True)
@@ -99,6 +160,13 @@ class StreamBenchOptions:
         frequency: frequency of the first joint's sine [Hz].
         robot: robot name under ``robots/`` or a ``robot.toml`` path.
         baseline: also run the goal-per-target baseline.
+        modes: the daemon follow modes streamed (keys of :data:`FOLLOW_MODES`).
+        delay: the delay the ``track`` mode is configured with (and the 30 Hz lag goal's) [s].
+        chunk_rate: the chunk baselines' control rate [Hz].
+        chunk_size: actions per chunk [-].
+        chunk_every: steps between two chunks' observations [-].
+        inference: from a chunk's observation to its arrival [s].
+        chunk_drift: the policy's relative frequency error extrapolating the sine [-].
     """
 
     duration: float = 5.0
@@ -108,13 +176,37 @@ class StreamBenchOptions:
     frequency: float = 0.5
     robot: str = "desk6"
     baseline: bool = True
+    modes: tuple[str, ...] = ("rest",)
+    delay: float = 0.05
+    chunk_rate: float = 30.0
+    chunk_size: int = 50
+    chunk_every: int = 10
+    inference: float = 0.3
+    chunk_drift: float = 0.05
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> StreamBenchOptions:
         """Options from the parsed ``armd bench stream`` command line."""
         return cls(duration=ns.duration, rates=tuple(ns.rates), loop_rate=ns.loop_rate,
                    amplitude=ns.amplitude, frequency=ns.frequency, robot=ns.robot,
-                   baseline=not ns.no_baseline)
+                   baseline=not ns.no_baseline, modes=tuple(dict.fromkeys(ns.modes)),
+                   delay=ns.delay, chunk_rate=ns.chunk_rate, chunk_size=ns.chunk_size,
+                   chunk_every=ns.chunk_every, inference=ns.inference,
+                   chunk_drift=ns.chunk_drift)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive integer")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a number >= 0")
+    return value
 
 
 def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
@@ -134,6 +226,24 @@ def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot name under robots/ or a robot.toml path (default desk6)")
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the goal-per-target baseline runs")
+    parser.add_argument("--modes", nargs="+", choices=sorted(FOLLOW_MODES), default=["rest"],
+                        help="the daemon's follow modes to stream (default rest); a mode the "
+                        "daemon refuses is reported as not supported")
+    parser.add_argument("--delay", type=_non_negative, default=0.05, metavar="S",
+                        help="the delay the track mode is asked to keep (default 0.05); the "
+                        "30 Hz lag goal is this + 10 ms")
+    parser.add_argument("--chunk-rate", type=positive_float, default=30.0, metavar="HZ",
+                        help="control rate of the offline chunk baselines (default 30)")
+    parser.add_argument("--chunk-size", type=_positive_int, default=50, metavar="N",
+                        help="actions per chunk (default 50)")
+    parser.add_argument("--chunk-every", type=_positive_int, default=10, metavar="N",
+                        help="steps between chunks (default 10: chunks overlap by 40)")
+    parser.add_argument("--inference", type=_non_negative, default=0.3, metavar="S",
+                        help="a chunk's inference time, from observation to arrival "
+                        "(default 0.3)")
+    parser.add_argument("--chunk-drift", type=float, default=0.05, metavar="X",
+                        help="the policy's relative frequency error (default 0.05; 0: every "
+                        "chunk is the sine itself)")
 
 
 # -- the motion and the limits ------------------------------------------------------
@@ -165,6 +275,11 @@ class Limits(NamedTuple):
         return cls(positions[:, 0], positions[:, 1], column("velocity"),
                    column("acceleration"), column("jerk"))
 
+    @property
+    def motion(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The velocity [rad/s], acceleration [rad/s²] and jerk [rad/s³] limits."""
+        return self.velocity, self.acceleration, self.jerk
+
 
 class SineMotion:
     """Joint targets on a sine around ``center``, clipped within the limits.
@@ -189,7 +304,24 @@ class SineMotion:
 
     def __call__(self, t: float) -> FloatArray:
         """The targets at time ``t`` [s] from the start [rad]."""
-        q = self.center + self.amplitude * np.sin(2 * np.pi * self.frequencies * t)
+        q: FloatArray = self.at(np.array([t]))[0]
+        return q
+
+    def at(self, times: FloatArray) -> FloatArray:
+        """The targets ``(len(times), joints)`` [rad] at ``times`` [s]; home before 0."""
+        return self.predict(np.zeros(len(times)), np.maximum(times, 0.0), 0.0)
+
+    def predict(self, observed: FloatArray | float, times: FloatArray,
+                drift: float) -> FloatArray:
+        """What a policy that saw the sine at ``observed`` [s] predicts for ``times`` [s].
+
+        It extrapolates the phase with the frequencies off by the relative ``drift`` [-]
+        (0: the sine itself) [rad].
+        """
+        observed = np.broadcast_to(np.asarray(observed, dtype=float), np.shape(times))
+        phase = self.frequencies[None, :] * (
+            observed[:, None] + (1.0 + drift) * (np.asarray(times) - observed)[:, None])
+        q = self.center + self.amplitude * np.sin(2 * np.pi * phase)
         clipped: FloatArray = np.clip(q, self.lower, self.upper)
         return clipped
 
@@ -272,6 +404,7 @@ class Sent(NamedTuple):
     """What the client sent in one run, one entry per target.
 
     Attributes:
+        origin: ``time.monotonic()`` of the motion's time 0 (the grid's start) [s].
         at: ``time.monotonic()`` just before the send [s].
         cost: how long the send call took [s].
         key: the message's seq or the goal's id.
@@ -279,6 +412,7 @@ class Sent(NamedTuple):
         rejected: goals the daemon refused.
     """
 
+    origin: float
     at: FloatArray
     cost: FloatArray
     key: IntArray
@@ -286,14 +420,15 @@ class Sent(NamedTuple):
     rejected: int
 
 
-def _grid(rate: float, duration: float, jitter: float) -> Iterator[float]:
-    """Yield grid times ``k / rate`` [s] in real time for ``duration`` [s] (late ones skipped).
+def _grid(rate: float, duration: float, jitter: float, start: float) -> Iterator[float]:
+    """Yield grid times ``k / rate`` [s] after ``start`` in real time (late ones skipped).
 
-    Each is yielded up to ``jitter`` [s] late, by a seeded uniform draw (the same in every
-    run): with ``jitter`` one control period, sends sample every phase of the loop's tick
-    grid even when the input period is a multiple of the control period.
+    Runs for ``duration`` [s].  Each is yielded up to ``jitter`` [s] late, by a seeded
+    uniform draw (the same in every run): with ``jitter`` one control period, sends
+    sample every phase of the loop's tick grid even when the input period is a multiple
+    of the control period.
     """
-    period, start = 1.0 / rate, time.monotonic()
+    period = 1.0 / rate
     offsets = np.random.default_rng(JITTER_SEED).uniform(0.0, jitter, int(duration * rate) + 2)
     k = 0
     while k * period < duration:
@@ -304,17 +439,19 @@ def _grid(rate: float, duration: float, jitter: float) -> Iterator[float]:
         k = max(k + 1, int(now / period) + 1)
 
 
-def _send_all(send: Callable[[FloatArray], int | None], motion: SineMotion, rate: float,
+def _send_all(send: Callable[[FloatArray, float], int | None], motion: SineMotion, rate: float,
               duration: float, jitter: float) -> Sent:
-    """Call ``send(q)`` on the (jittered, see :func:`_grid`) grid.
+    """Call ``send(q, stamp)`` on the (jittered, see :func:`_grid`) grid.
 
-    ``send`` returns the message's seq or the goal's id, or None if the daemon refused it.
+    ``stamp`` is the ``time.monotonic()`` [s] the target ``q`` is for; ``send`` returns
+    the message's seq or the goal's id, or None if the daemon refused it.
     """
     at, cost, keys, targets, rejected = [], [], [], [], 0
-    for t in _grid(rate, duration, jitter):
+    origin = time.monotonic()
+    for t in _grid(rate, duration, jitter, origin):
         q = motion(t)
         start = time.monotonic()
-        key = send(q)
+        key = send(q, origin + t)
         done = time.monotonic()
         if key is None:
             rejected += 1
@@ -323,48 +460,54 @@ def _send_all(send: Callable[[FloatArray], int | None], motion: SineMotion, rate
         cost.append(done - start)
         keys.append(key)
         targets.append(q)
-    return Sent(np.array(at), np.array(cost), np.array(keys, dtype=np.int64),
+    return Sent(origin, np.array(at), np.array(cost), np.array(keys, dtype=np.int64),
                 np.array(targets), rejected)
 
 
-# -- one run ---------------------------------------------------------------------
+# -- results ---------------------------------------------------------------------
 
 
-class RunResult(NamedTuple):
-    """One run (a stream or its goal baseline) at one input rate.
+def _empty() -> FloatArray:
+    return np.zeros(0)
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """One row: a daemon run (a follow mode or the goal baseline) or an offline baseline.
 
     Attributes:
-        name: ``stream`` or ``goals``.
+        name: the follow mode, ``goals``, ``passthru`` or a :data:`CHUNK_BASELINES` name.
         rate: input rate [Hz].
-        sent: targets sent (and accepted).
-        rejected: goals refused by the daemon.
+        daemon: measured from a daemon's state (else computed offline).
+        supported: False when the daemon refused the mode's messages.
+        sent: targets sent (and accepted by the client call).
+        rejected: goals refused by the daemon, or stream messages it rejected.
         planned: planned latency of each matched target [s].
         seen: seen latency of each matched target [s].
         send: the client's send call time of each target [s].
-        jerk, acceleration, velocity: peak |value| / limit over the run [-].
-        saturated: fraction of ticks with some joint's |jerk| above
-            :data:`SATURATED` of its limit [-].
-        tracking: max over joints of |q_cmd - latest target|, per tick [rad].
-        lag: the delay that best aligns q_cmd with the targets sent (least squares) [s].
-        ticks: state samples in the run's window.
-        ignored: stream messages the daemon ignored (coalesced within a tick); -1 for goals.
+        peaks: peak velocity, acceleration and jerk / limits [-].
+        lag: delay of the commanded motion behind the reference [s].
+        errors: tracking error percentiles [rad].
+        switch_jerk: peak jerk / limit at chunk switches (NaN: not a chunk row) [-].
+        ticks: control ticks in the row's window.
+        ignored: stream messages the daemon ignored (coalesced within a tick); -1: n/a.
     """
 
     name: str
     rate: float
-    sent: int
-    rejected: int
-    planned: FloatArray
-    seen: FloatArray
-    send: FloatArray
-    jerk: float
-    acceleration: float
-    velocity: float
-    saturated: float
-    tracking: FloatArray
-    lag: float
-    ticks: int
-    ignored: int
+    daemon: bool = True
+    supported: bool = True
+    sent: int = 0
+    rejected: int = 0
+    planned: FloatArray = field(default_factory=_empty)
+    seen: FloatArray = field(default_factory=_empty)
+    send: FloatArray = field(default_factory=_empty)
+    peaks: Peaks = field(default_factory=Peaks)
+    lag: float = math.nan
+    errors: Errors = field(default_factory=Errors)
+    switch_jerk: float = math.nan
+    ticks: int = 0
+    ignored: int = -1
 
     @property
     def unmatched(self) -> int:
@@ -372,41 +515,87 @@ class RunResult(NamedTuple):
         return self.sent - len(self.planned)
 
 
-def _run(name: str, arm: Arm, rate: float, options: StreamBenchOptions,
-         motion: SineMotion, limits: Limits) -> RunResult:
-    """Home the arm, then stream (``name`` stream) or send goals (``goals``) for a run."""
+# -- one daemon run -----------------------------------------------------------------
+
+
+class _ModeStreamer(Streamer):
+    """A streamer whose joint messages carry a follow mode's extra fields."""
+
+    def joints_with(self, q: FloatArray, fields: dict[str, Any]) -> None:
+        """Stream joint position targets ``q`` [rad] with ``fields`` added to the message."""
+        self._send({"type": "joint", "q": [float(x) for x in q], **fields})
+
+
+def _knows_follow(arm: Arm) -> bool:
+    """Whether the daemon accepts a joint stream message's ``follow`` field.
+
+    A probe: one ``follow: rest`` target at the commanded position, from home.
+    """
     arm.home(timeout=30)
+    before = _stream_rejected(arm)
+    streamer = _ModeStreamer(arm, 0.2, 1.0, stop_on_exit=False)
+    with streamer:
+        streamer.joints_with(np.asarray(arm.state().q_cmd), FOLLOW_MODES["rest"](0.0, 0.0))
+    time.sleep(DRAIN)
+    arm.stop()
+    return _stream_rejected(arm) == before
+
+
+def _run(name: str, arm: Arm, rate: float, options: StreamBenchOptions,
+         motion: SineMotion, limits: Limits, knows_follow: bool = True
+         ) -> tuple[RunResult, Sent]:
+    """Home the arm, then stream in follow mode ``name`` or send goals (``goals``) for a run.
+
+    ``knows_follow``: the daemon accepts the ``follow`` field (else ``rest`` omits it).
+    """
+    arm.home(timeout=30)
+    refused = _stream_rejected(arm)
     log = _StateLog()
     unsubscribe = arm.subscribe(log)
     try:
         jitter = 1.0 / options.loop_rate
-        if name == "stream":
-            sent, key = _stream_run(arm, motion, rate, options.duration, jitter)
+        key: Callable[[ArmState], int] = _goal_key
+        if name == "goals":
+            sent = _goal_run(arm, motion, rate, options.duration, jitter)
         else:
-            sent, key = _goal_run(arm, motion, rate, options.duration, jitter), _goal_key
+            legacy = name == "rest" and not knows_follow
+            sent, key = _stream_run(arm, name, motion, rate, options, jitter, legacy)
         time.sleep(SETTLE)  # a stop in the same tick would cancel the last goal unplanned
         arm.stop()
         time.sleep(DRAIN)
     finally:
         unsubscribe()
-    return _analyse(name, rate, sent, _states(log.snapshot(), key), limits)
+    if name != "goals":
+        sent = sent._replace(rejected=_stream_rejected(arm) - refused)
+    states = _states(log.snapshot(), key)
+    return _analyse(name, rate, sent, states, motion, limits, options.loop_rate), sent
 
 
-def _stream_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
-                jitter: float) -> tuple[Sent, Callable[[ArmState], int]]:
+def _stream_rejected(arm: Arm) -> int:
+    """State's count of stream messages the daemon refused (0 if it has none)."""
+    intake = arm.state().raw.get("intake") or {}
+    return int(intake.get("stream_rejected", 0))
+
+
+def _stream_run(arm: Arm, mode: str, motion: SineMotion, rate: float,
+                options: StreamBenchOptions, jitter: float,
+                legacy: bool = False) -> tuple[Sent, Callable[[ArmState], int]]:
+    """Stream the sine in follow mode ``mode``; ``legacy``: without any mode field."""
     timeout = min(2.0, max(0.2, 4.0 / rate))  # a 60 ms pause of the VM must not trip it
-    with arm.stream(timeout=timeout, speed=1.0, stop_on_exit=False) as streamer:
-        def send(q: FloatArray) -> int:
-            streamer.joints(q)
+    fields = (lambda stamp, delay: {}) if legacy else FOLLOW_MODES[mode]
+    streamer = _ModeStreamer(arm, timeout, 1.0, stop_on_exit=False)
+    with streamer:
+        def send(q: FloatArray, stamp: float) -> int:
+            streamer.joints_with(q, fields(stamp, options.delay))
             return streamer.seq
 
-        sent = _send_all(send, motion, rate, duration, jitter)
+        sent = _send_all(send, motion, rate, options.duration, jitter)
     return sent, _stream_key(streamer.session)
 
 
 def _goal_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
               jitter: float) -> Sent:
-    def send(q: FloatArray) -> int | None:
+    def send(q: FloatArray, stamp: float) -> int | None:
         try:
             return arm.move_joints(q, speed=1.0, wait=False).id
         except RequestError:
@@ -415,17 +604,20 @@ def _goal_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
     return _send_all(send, motion, rate, duration, jitter)
 
 
-def _analyse(name: str, rate: float, sent: Sent, states: States, limits: Limits) -> RunResult:
+def _analyse(name: str, rate: float, sent: Sent, states: States, motion: SineMotion,
+             limits: Limits, loop_rate: float) -> RunResult:
     planned, seen = _latencies(sent, states)
     window = _window(sent, states)
-    jerk, acceleration, velocity, saturated = _peaks(states, window, limits)
-    return RunResult(
-        name=name, rate=rate, sent=len(sent.key), rejected=sent.rejected, planned=planned,
-        seen=seen, send=sent.cost, jerk=jerk, acceleration=acceleration, velocity=velocity,
-        saturated=saturated,
-        tracking=_tracking(sent, states, window), lag=_lag(sent, states, window),
-        ticks=int(window.sum()),
-        ignored=states.ignored if name == "stream" else -1)
+    ticks = int(window.sum())
+    ignored = states.ignored if name != "goals" else -1
+    base = RunResult(name=name, rate=rate, sent=len(sent.key), rejected=sent.rejected,
+                     planned=planned, seen=seen, send=sent.cost, ticks=ticks, ignored=ignored)
+    if ticks < 2 or (name != "goals" and sent.rejected > 0):
+        return dataclasses.replace(base, supported=False)
+    t, q = _uniform(states.t[window], states.q_cmd[window], 1.0 / loop_rate)
+    lag, errors = _tracking(t, q, motion, sent.origin)
+    return dataclasses.replace(base, peaks=_peaks(states, window, limits), lag=lag,
+                               errors=errors)
 
 
 def _latencies(sent: Sent, states: States) -> tuple[FloatArray, FloatArray]:
@@ -441,89 +633,151 @@ def _latencies(sent: Sent, states: States) -> tuple[FloatArray, FloatArray]:
 
 def _window(sent: Sent, states: States) -> npt.NDArray[np.bool_]:
     """Ticks of the run: from the first target followed to the last send (the stop excluded)."""
-    if len(sent.key) == 0:
+    if len(sent.key) == 0 or len(states.t) == 0:
         return np.zeros(len(states.t), dtype=bool)
     window: npt.NDArray[np.bool_] = (states.key >= sent.key[0]) & (states.t <= sent.at[-1])
     return window
 
 
-def _peaks(states: States, window: npt.NDArray[np.bool_],
-           limits: Limits) -> tuple[float, float, float, float]:
-    """Peak |jerk|, |acceleration|, |velocity| over ``window``, each / its limit [-].
-
-    Returns:
-        The three peaks and the fraction of jerk samples above :data:`SATURATED`.
-    """
-    if window.sum() < 2:
-        return math.nan, math.nan, math.nan, math.nan
+def _peaks(states: States, window: npt.NDArray[np.bool_], limits: Limits) -> Peaks:
+    """Peak |jerk| (differences of ``ddq_cmd``), |acceleration|, |velocity| / limits [-]."""
     t, ddq = states.t[window], states.ddq_cmd[window]
     dt = np.diff(t)
     steps = dt > 0
-    jerk = (np.abs(np.diff(ddq, axis=0)[steps]) / dt[steps, None] / limits.jerk).max(axis=1)
-    return (float(jerk.max()), float((np.abs(ddq) / limits.acceleration).max()),
-            float((np.abs(states.dq_cmd[window]) / limits.velocity).max()),
-            float(np.mean(jerk > SATURATED)))
+    jerk = np.diff(ddq, axis=0)[steps] / dt[steps, None]
+    return peak_ratios(states.dq_cmd[window], ddq, jerk, limits.motion)
 
 
-def _tracking(sent: Sent, states: States, window: npt.NDArray[np.bool_]) -> FloatArray:
-    """Max over joints of |q_cmd - the target followed| at each tick of ``window`` [rad]."""
-    keys = states.key[window]
-    index = np.searchsorted(sent.key, keys)
-    known = (index < len(sent.key)) & (sent.key[np.minimum(index, len(sent.key) - 1)] == keys)
-    error = np.abs(states.q_cmd[window][known] - sent.q[index[known]])
-    tracking: FloatArray = error.max(axis=1) if len(error) else np.array([])
-    return tracking
+def _uniform(t: FloatArray, q: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """``q`` ``(n, joints)`` at ``t`` [s] resampled on a grid of spacing ``dt`` [s]."""
+    grid = t[0] + dt * np.arange(round((t[-1] - t[0]) / dt) + 1)
+    return grid, np.column_stack([np.interp(grid, t, q[:, j]) for j in range(q.shape[1])])
 
 
-def _lag(sent: Sent, states: States, window: npt.NDArray[np.bool_]) -> float:
-    """The delay ``d`` [s] in [0, :data:`MAX_LAG`] minimising |q_cmd(t) - target(t - d)|².
+def _tracking(t: FloatArray, q: FloatArray, motion: SineMotion,
+              origin: float) -> tuple[float, Errors]:
+    """Lag [s] and errors [rad] of ``q`` on the uniform grid ``t`` behind the sine.
 
-    ``target`` interpolates the targets linearly between their send times; only
-    ticks at least :data:`MAX_LAG` after the first send count (NaN if none).
+    The sine started at ``origin`` [s]; errors count from :data:`MAX_LAG` after it.
     """
+    dt = float(t[1] - t[0])
+    reference = motion.at(t - origin)
+    lag = lag_by_xcorr(q, reference, dt, MAX_LAG)
+    steady = t - origin >= MAX_LAG
+    raw = tracking_error(q[steady], reference[steady])
+    if math.isnan(lag):
+        return lag, error_stats(np.zeros(0), raw)
+    aligned = tracking_error(q[steady], motion.at(t[steady] - origin - lag))
+    return lag, error_stats(aligned, raw)
+
+
+# -- offline baselines -----------------------------------------------------------
+
+
+def _passthru_row(sent: Sent, rate: float, motion: SineMotion, limits: Limits,
+                  loop_rate: float) -> RunResult:
+    """The naive pass-through of ``sent``: the latest target at each control tick."""
+    dt = 1.0 / loop_rate
     if len(sent.at) < 2:
-        return math.nan
-    use = window & (states.t - MAX_LAG >= sent.at[0])
-    if not use.any():
-        return math.nan
-    t, q_cmd = states.t[use], states.q_cmd[use]
-    lags = np.arange(0.0, MAX_LAG + LAG_STEP / 2, LAG_STEP)
-    shifted = t[None, :] - lags[:, None]
-    cost = np.zeros(len(lags))
-    for j in range(q_cmd.shape[1]):
-        target = np.interp(shifted, sent.at, sent.q[:, j])
-        cost += ((q_cmd[None, :, j] - target) ** 2).sum(axis=1)
-    return float(lags[int(np.argmin(cost))])
+        return RunResult(name="passthru", rate=rate, daemon=False, supported=False)
+    grid = sent.at[0] + dt * np.arange(int((sent.at[-1] - sent.at[0]) / dt) + 1)
+    q = hold(sent.at, sent.q, grid)
+    lag, errors = _tracking(grid, q, motion, sent.origin)
+    return RunResult(name="passthru", rate=rate, daemon=False, sent=len(sent.at),
+                     peaks=position_peaks(q, dt, limits.motion), lag=lag, errors=errors,
+                     ticks=len(grid))
+
+
+def _policy_chunks(motion: SineMotion, options: StreamBenchOptions) -> list[Chunk]:
+    """The policy's chunks over ``options.duration``, one every ``chunk_every`` steps.
+
+    Chunk k is computed from the observation at step ``s = k * chunk_every`` (time
+    ``s / chunk_rate``), holds the actions for steps ``s .. s + chunk_size - 1`` and
+    arrives ``inference`` seconds later (rounded up to a step).
+    """
+    dt = 1.0 / options.chunk_rate
+    latency = math.ceil(options.inference * options.chunk_rate - 1e-9)
+    steps = int(options.duration * options.chunk_rate)
+    chunks = []
+    for start in range(0, steps, options.chunk_every):
+        times = (start + np.arange(options.chunk_size, dtype=float)) * dt
+        actions = motion.predict(start * dt, times, options.chunk_drift)
+        chunks.append(Chunk(start, start + latency, actions))
+    return chunks
+
+
+def _chunk_rows(motion: SineMotion, limits: Limits, options: StreamBenchOptions
+                ) -> list[RunResult]:
+    """The :data:`CHUNK_BASELINES`: the policy's chunks played at the chunk rate, held.
+
+    The hook for armd's chunk blending: once it is a daemon mode, send the same
+    :func:`_policy_chunks` to the daemon at their arrival times, measure q_cmd from
+    state (as :func:`_run` does) and append that row here.
+    """
+    chunks = _policy_chunks(motion, options)
+    steps, dt = int(options.duration * options.chunk_rate), 1.0 / options.loop_rate
+    rows = []
+    for name, weight in CHUNK_BASELINES.items():
+        played = play_chunks(chunks, steps, weight, motion(0.0))
+        if played.first < 0:
+            rows.append(RunResult(name=name, rate=options.chunk_rate, daemon=False,
+                                  supported=False))
+            continue
+        step_times = np.arange(steps) / options.chunk_rate
+        start = step_times[played.first]
+        grid = start + dt * np.arange(int((step_times[-1] - start) / dt) + 1)
+        q = hold(step_times, played.actions, grid)
+        lag, errors = _tracking(grid, q, motion, 0.0)
+        switch = peak_jerk_near(q, grid, step_times[played.switches], limits.jerk,
+                                SWITCH_TICKS * dt)
+        rows.append(RunResult(name=name, rate=options.chunk_rate, daemon=False,
+                              sent=len(chunks), peaks=position_peaks(q, dt, limits.motion),
+                              lag=lag, errors=errors, switch_jerk=switch, ticks=len(grid)))
+    return rows
 
 
 # -- the daemon ------------------------------------------------------------------
 
 
 def run_stream_bench(options: StreamBenchOptions, out: TextIO | None = None) -> list[RunResult]:
-    """Start a daemon, run each rate (stream, then the goal baseline) and print the report.
+    """Start a daemon, run each rate (modes, goal baseline, offline rows); print the report.
 
     Args:
         options: what to run.
         out: where the report goes (default stdout); progress goes to stderr.
 
     Returns:
-        The runs, per rate: the stream, then its baseline.
+        The rows, per rate: the follow modes, the goal baseline, the pass-through, and
+        the chunk baselines after the chunk rate's (or at the end).
     """
     stream = sys.stdout if out is None else out
     print(_environment(options), file=stream, flush=True)
-    results = []
+    results: list[RunResult] = []
     args = ["--backend", "sim", "--robot", options.robot, "--rate", f"{options.loop_rate:g}"]
     with daemon_process(ARM_NAME, args) as daemon, daemon.connect() as arm:
         info = arm.info()
         limits = Limits.from_info(info)
         motion = SineMotion(info["home"], limits, options.amplitude, options.frequency)
-        names = ("stream", "goals") if options.baseline else ("stream",)
+        names = (*options.modes, "goals") if options.baseline else options.modes
+        knows_follow = _knows_follow(arm)
+        if not knows_follow:
+            _progress("  this daemon does not know the 'follow' field: rest is its default")
+        chunks_done = False
         for rate in options.rates:
+            sents = []
             for name in names:
                 _progress(f"  {name:<6} {rate:6g} Hz for {options.duration:g} s ...")
-                results.append(_run(name, arm, rate, options, motion, limits))
-    print(format_report(results, options.loop_rate, motion.needs(limits)), file=stream,
-          flush=True)
+                result, sent = _run(name, arm, rate, options, motion, limits, knows_follow)
+                results.append(result)
+                sents.append(sent)
+            if sents:
+                results.append(_passthru_row(sents[0], rate, motion, limits, options.loop_rate))
+            if rate == options.chunk_rate and not chunks_done:
+                results += _chunk_rows(motion, limits, options)
+                chunks_done = True
+        if not chunks_done:
+            results += _chunk_rows(motion, limits, options)
+    print(format_report(results, options, motion.needs(limits)), file=stream, flush=True)
     return results
 
 
@@ -536,17 +790,24 @@ def _environment(options: StreamBenchOptions) -> str:
     return (f"armd bench stream: robot {options.robot}, sim daemon at {options.loop_rate:g} Hz "
             f"(subprocess), client over zenoh tcp/127.0.0.1; joint targets on a sine of "
             f"{options.amplitude:g} rad at {options.frequency:g} Hz (+{FREQUENCY_STEP:.0%} per "
-            f"joint) for {options.duration:g} s per run; baseline: one joint goal per target\n"
+            f"joint) for {options.duration:g} s per run; follow modes: "
+            f"{', '.join(options.modes)} (delay {options.delay * 1e3:g} ms); baselines: one "
+            f"joint goal per target, pass-through, chunks of {options.chunk_size} at "
+            f"{options.chunk_rate:g} Hz every {options.chunk_every} steps, "
+            f"{options.inference * 1e3:g} ms inference, drift {options.chunk_drift:g}\n"
             f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}")
 
 
-def format_report(results: Sequence[RunResult], loop_rate: float,
+# -- the report ------------------------------------------------------------------
+
+
+def format_report(results: Sequence[RunResult], options: StreamBenchOptions,
                   needs: tuple[float, float, float] | None = None) -> str:
-    """Format the latency table, the motion table, the ratios and the goals' PASS/MISS lines.
+    """Format the latency table, the tracking table, the ratios and the goals' PASS/FAIL lines.
 
     Args:
-        results: the runs.
-        loop_rate: the daemon's loop rate [Hz] (the latency goal depends on it).
+        results: the rows.
+        options: what ran (the goals depend on the loop rate and the delay).
         needs: what the targets' own motion needs (:meth:`SineMotion.needs`), if known.
     """
     lines = ["", *_latency_table(results), "", *_motion_table(results)]
@@ -555,40 +816,59 @@ def format_report(results: Sequence[RunResult], loop_rate: float,
                      "vel/limit {:.3f} (fastest joint)".format(*needs))
     lines.append("")
     lines += _comparisons(results)
-    lines += ["", *_verdicts(results, loop_rate)]
+    lines += ["", *_latency_verdicts(results, options.loop_rate), *_goal_verdicts(results, options),
+              "(informational: timing on shared VMs is noisy; the exit code is 0 regardless)"]
     return "\n".join(lines)
 
 
+#: Width of the row-name column [characters].
+NAME = 11
+UNSUPPORTED = "not supported by this daemon"
+
+
+def _unsupported(r: RunResult) -> str:
+    refused = f" ({r.rejected} of {r.sent} messages refused)" if r.rejected else ""
+    return f"{r.name:<{NAME}}{r.rate:>6g}  {UNSUPPORTED}{refused}"
+
+
 def _latency_table(results: Sequence[RunResult]) -> list[str]:
-    header = (f"{'run':<8}{'rate':>6}{'sent':>6}{'n':>6}{'planned p50':>13}{'p90':>7}{'p99':>7}"
-              f"{'max':>7}{'seen p50':>10}{'p99':>7}{'send p50':>10}{'p99':>7}")
-    units = f"{'':<8}{'[Hz]':>6}{'':>12}{'[ms]':>13}{'':>21}{'[ms]':>10}{'':>7}{'[ms]':>10}"
+    header = (f"{'run':<{NAME}}{'rate':>6}{'sent':>6}{'n':>6}{'planned p50':>13}{'p90':>7}"
+              f"{'p99':>7}{'max':>7}{'seen p50':>10}{'p99':>7}{'send p50':>10}{'p99':>7}"
+              f"{'ignored':>9}{'rejected':>10}")
+    units = (f"{'':<{NAME}}{'[Hz]':>6}{'':>12}{'[ms]':>13}{'':>21}{'[ms]':>10}{'':>7}"
+             f"{'[ms]':>10}")
     lines = [header, units, "-" * len(header)]
-    for r in results:
+    for r in (r for r in results if r.daemon):
+        if not r.supported:
+            lines.append(_unsupported(r))
+            continue
         planned, seen, send = (_ms(r.planned, [50, 90, 99, 100]), _ms(r.seen, [50, 99]),
                                _ms(r.send, [50, 99]))
-        lines.append(f"{r.name:<8}{r.rate:>6g}{r.sent:>6}{len(r.planned):>6}"
+        ignored = "-" if r.ignored < 0 else str(r.ignored)
+        lines.append(f"{r.name:<{NAME}}{r.rate:>6g}{r.sent:>6}{len(r.planned):>6}"
                      f"{planned[0]:>13.2f}{planned[1]:>7.2f}{planned[2]:>7.2f}{planned[3]:>7.2f}"
-                     f"{seen[0]:>10.2f}{seen[1]:>7.2f}{send[0]:>10.3f}{send[1]:>7.3f}")
+                     f"{seen[0]:>10.2f}{seen[1]:>7.2f}{send[0]:>10.3f}{send[1]:>7.3f}"
+                     f"{ignored:>9}{r.rejected:>10}")
     return lines
 
 
 def _motion_table(results: Sequence[RunResult]) -> list[str]:
-    header = (f"{'run':<8}{'rate':>6}{'ticks':>7}{'jerk/lim':>10}{'at lim':>8}{'acc/lim':>9}"
-              f"{'vel/lim':>9}"
-              f"{'track p50':>11}{'p99':>7}{'lag':>6}{'ignored':>9}{'rejected':>10}")
-    units = (f"{'':<8}{'[Hz]':>6}{'':>7}{'peak':>10}{'[%]':>8}{'peak':>9}{'peak':>9}"
-             f"{'[mrad]':>11}"
-             f"{'':>7}{'[ms]':>6}")
+    header = (f"{'run':<{NAME}}{'rate':>6}{'ticks':>7}{'lag':>8}{'err p50':>9}{'p99':>7}"
+              f"{'raw p50':>9}{'p99':>7}{'vel/lim':>10}{'acc/lim':>10}{'jerk/lim':>10}"
+              f"{'at switch':>11}")
+    units = (f"{'':<{NAME}}{'[Hz]':>6}{'':>7}{'[ms]':>8}{'[mrad]':>9}{'':>7}{'[mrad]':>9}"
+             f"{'':>7}{'peak':>10}{'peak':>10}{'peak':>10}{'jerk/lim':>11}")
     lines = [header, units, "-" * len(header)]
     for r in results:
-        track = _ms(r.tracking, [50, 99])  # rad * 1e3: mrad
-        ignored = "-" if r.ignored < 0 else str(r.ignored)
-        lines.append(f"{r.name:<8}{r.rate:>6g}{r.ticks:>7}{r.jerk:>10.3f}"
-                     f"{r.saturated * 100:>8.1f}{r.acceleration:>9.3f}"
-                     f"{r.velocity:>9.3f}{track[0]:>11.1f}{track[1]:>7.1f}{r.lag * 1e3:>6.0f}"
-                     f"{ignored:>9}"
-                     f"{r.rejected:>10}")
+        if not r.supported:
+            lines.append(_unsupported(r))
+            continue
+        e, p = r.errors, r.peaks
+        switch = "-" if math.isnan(r.switch_jerk) else f"{r.switch_jerk:.3g}"
+        lines.append(f"{r.name:<{NAME}}{r.rate:>6g}{r.ticks:>7}{r.lag * 1e3:>8.1f}"
+                     f"{e.p50 * 1e3:>9.1f}{e.p99 * 1e3:>7.1f}{e.raw_p50 * 1e3:>9.1f}"
+                     f"{e.raw_p99 * 1e3:>7.1f}{p.velocity:>10.3g}{p.acceleration:>10.3g}"
+                     f"{p.jerk:>10.3g}{switch:>11}")
     return lines
 
 
@@ -600,8 +880,11 @@ def _ms(values: FloatArray, percentiles: list[float]) -> list[float]:
 
 
 def _comparisons(results: Sequence[RunResult]) -> list[str]:
-    """Each goal baseline against the stream at the same rate."""
-    streams = {r.rate: r for r in results if r.name == "stream"}
+    """Each goal baseline against the first follow mode streamed at the same rate."""
+    streams: dict[float, RunResult] = {}
+    for r in results:
+        if r.daemon and r.supported and r.name != "goals":
+            streams.setdefault(r.rate, r)
     lines = []
     for base in (r for r in results if r.name == "goals"):
         ref = streams.get(base.rate)
@@ -609,8 +892,8 @@ def _comparisons(results: Sequence[RunResult]) -> list[str]:
             continue
         planned = _ratio(base.planned, ref.planned)
         seen, send = _ratio(base.seen, ref.seen), _ratio(base.send, ref.send)
-        lines.append(f"goals/stream at {base.rate:g} Hz, medians: planned latency {planned}; "
-                     f"seen latency {seen}; client send {send}")
+        lines.append(f"goals/{ref.name} at {base.rate:g} Hz, medians: planned latency "
+                     f"{planned}; seen latency {seen}; client send {send}")
     return lines or ["goals/stream: n/a (no baseline run)"]
 
 
@@ -619,15 +902,52 @@ def _ratio(base: FloatArray, ref: FloatArray) -> str:
     return f"{b:.3f} / {r:.3f} ms = {b / max(r, 1e-3):.2f}x"  # floor the divisor at 1 µs
 
 
-def _verdicts(results: Sequence[RunResult], loop_rate: float) -> list[str]:
+def _verdict(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def _latency_verdicts(results: Sequence[RunResult], loop_rate: float) -> list[str]:
     goal_ms = (1.0 / loop_rate + GOAL_MARGIN) * 1e3
     lines = []
-    for r in (r for r in results if r.name == "stream"):
+    for r in results:
+        if not (r.daemon and r.supported and r.name != "goals"):
+            continue
         p50 = _ms(r.planned, [50])[0]
-        lines.append(f"{'PASS' if p50 < goal_ms else 'MISS'}  {r.rate:g} Hz stream: planned "
-                     f"latency p50 {p50:.2f} ms < {goal_ms:.2f} ms (one {loop_rate:g} Hz period "
+        lines.append(f"{_verdict(p50 < goal_ms)}  {r.rate:g} Hz {r.name}: planned latency p50 "
+                     f"{p50:.2f} ms < {goal_ms:.2f} ms (one {loop_rate:g} Hz period "
                      f"+ {GOAL_MARGIN * 1e3:g} ms; the wait for the next tick alone is "
                      f"{0.5e3 / loop_rate:.2f} ms on average)")
-        lines.append(f"{'PASS' if r.jerk <= 1.0 + 1e-3 else 'MISS'}  {r.rate:g} Hz stream: peak "
-                     f"jerk/limit {r.jerk:.3f} <= 1")
-    return [*lines, "(informational: timing on shared VMs is noisy; the exit code is 0 regardless)"]
+    return lines
+
+
+def _goals(r: RunResult, options: StreamBenchOptions) -> list[tuple[bool, str]]:
+    """The tracking goals of row ``r``: (met, description) each."""
+    goals = []
+    lag_goal = {30.0: options.delay + LAG_MARGIN_30, 100.0: LAG_GOAL_100}.get(r.rate)
+    if lag_goal is not None:
+        goals.append((r.lag <= lag_goal, f"lag {r.lag * 1e3:.1f} <= {lag_goal * 1e3:g} ms"))
+    goals.append((r.errors.p50 <= ERROR_GOAL, f"error p50 (lag removed) {r.errors.p50 * 1e3:.1f} "
+                  f"<= {ERROR_GOAL * 1e3:g} mrad"))
+    goals.append((r.peaks.worst <= 1.0 + 1e-3, f"peak vel/acc/jerk / limit "
+                  f"{r.peaks.worst:.3g} <= 1"))
+    if not math.isnan(r.switch_jerk):
+        goals.append((r.switch_jerk <= 1.0 + 1e-3, f"jerk / limit at chunk switches "
+                      f"{r.switch_jerk:.3g} <= 1"))
+    return goals
+
+
+def _goal_verdicts(results: Sequence[RunResult], options: StreamBenchOptions) -> list[str]:
+    """One line per row: PASS when every goal of the row is met."""
+    lines = []
+    for r in results:
+        if not r.supported:
+            lines.append(f"n/a   {r.rate:g} Hz {r.name}: {UNSUPPORTED}")
+            continue
+        goals = _goals(r, options)
+        detail = "; ".join(f"{text} {_verdict(ok)}" for ok, text in goals)
+        lines.append(f"{_verdict(all(ok for ok, _ in goals))}  {r.rate:g} Hz {r.name}: {detail}")
+        if r.name == list(CHUNK_BASELINES)[-1]:
+            lines.append(f"n/a   {r.rate:g} Hz chunk-armd: armd's chunk blending is not a "
+                         f"daemon mode yet (goal: no jerk over the limit at the switches where "
+                         f"{' and '.join(CHUNK_BASELINES)} exceed it)")
+    return lines
