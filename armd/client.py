@@ -138,22 +138,67 @@ class Streamer:
     and brings the arm to rest if the messages stop.  A stop or a goal ends the
     session for good: open a new one to stream again.  Leaving the block stops
     the arm (unless ``stop_on_exit`` is False).
+
+    Joint targets are planned to rest one by one (``follow="rest"``, the
+    default for now: one braking distance behind a moving stream), or followed
+    as a reference trajectory (``follow="track"``, experimental; chunks always
+    are): placed on a timeline at their stamp (this process's clock mapped to
+    the daemon's, when ``stamped``) or their arrival, played back ``delay``
+    behind, interpolated and tracked within the limits.
     """
 
-    def __init__(self, arm: Arm, timeout: float, speed: float, stop_on_exit: bool) -> None:
+    def __init__(self, arm: Arm, timeout: float, speed: float, stop_on_exit: bool,
+                 follow: str = "rest", delay: float | None = None,
+                 max_step: float | None = None, stamped: bool = False) -> None:
         self.arm = arm
         self.timeout = timeout
         self.speed = speed
         self.stop_on_exit = stop_on_exit
+        self.follow, self.delay, self.max_step = follow, delay, max_step
+        self.offset = arm.clock_offset() if stamped else None  # daemon clock - ours [s]
         self.session = f"{threading.get_ident():x}-{time.time_ns():x}"
         self.seq = 0
         self._publisher = arm.session.declare_publisher(
             arm.keys.stream, encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP,
             express=True)
 
-    def joints(self, q: Sequence[float] | FloatArray) -> None:
-        """Stream joint position targets [rad] (followed jerk-limited)."""
-        self._send({"type": "joint", "q": [float(x) for x in q]})
+    def joints(self, q: Sequence[float] | FloatArray, at: float | None = None) -> None:
+        """Stream a joint position target [rad] (followed jerk-limited).
+
+        Args:
+            q: the target [rad].
+            at: when it is meant for [s, this process's ``time.monotonic()``];
+                default now (sent stamped when the streamer is ``stamped``).
+        """
+        message: dict[str, Any] = {"type": "joint", "q": [float(x) for x in q],
+                                   "follow": self.follow, **self._tracking()}
+        if self.offset is not None:
+            message["stamp"] = (time.monotonic() if at is None else at) + self.offset
+        self._send(message)
+
+    def chunk(self, q: Sequence[Sequence[float]] | FloatArray, dt: float,
+              t0: float | None = None) -> None:
+        """Stream an action chunk: rows of joint targets [rad], ``dt`` [s] apart.
+
+        Args:
+            q: the rows (at most 200).
+            dt: their spacing [s].
+            t0: when the first row is meant to be reached [s, this process's
+                ``time.monotonic()``], or None: on arrival plus the delay.  A
+                ``t0`` needs the clock offset: make the streamer ``stamped``.
+        """
+        message: dict[str, Any] = {"type": "chunk", "q": [[float(x) for x in row] for row in q],
+                                   "dt": float(dt), **self._tracking()}
+        if t0 is not None:
+            if self.offset is None:
+                raise ValueError("a chunk's t0 needs the daemon's clock: "
+                                 "open the streamer with stamped=True")
+            message["t0"] = t0 + self.offset
+        self._send(message)
+
+    def _tracking(self) -> dict[str, Any]:
+        return {key: value for key, value in (("delay", self.delay), ("max_step", self.max_step))
+                if value is not None}
 
     def velocities(self, dq: Sequence[float] | FloatArray) -> None:
         """Stream joint velocities [rad/s]."""
@@ -517,8 +562,9 @@ class Arm:
         lease: dict[str, Any] | None = self._query(self.keys.control, {})["lease"]
         return lease
 
-    def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True
-               ) -> Streamer:
+    def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True,
+               follow: str = "rest", delay: float | None = None,
+               max_step: float | None = None, stamped: bool = False) -> Streamer:
         """A streaming session: send targets at your own rate (see :class:`Streamer`).
 
         Args:
@@ -526,8 +572,15 @@ class Arm:
                 arrives for this long [s] (at most 2).
             speed: fraction of the joint limits used to follow, in (0, 1].
             stop_on_exit: stop the arm when the ``with`` block ends.
+            follow: ``rest`` (each target planned to rest) or ``track`` (a
+                reference trajectory; experimental) for joint targets.
+            delay: the daemon's jitter buffer [s]; default two input periods.
+            max_step: joint targets further than this from the reference are
+                dropped [rad]; default: followed at the limits.
+            stamped: stamp each target with this process's clock mapped to the
+                daemon's (measured once, now): for senders on other machines.
         """
-        return Streamer(self, timeout, speed, stop_on_exit)
+        return Streamer(self, timeout, speed, stop_on_exit, follow, delay, max_step, stamped)
 
     def send_goal(
         self, goal: dict[str, Any], wait: bool = True, timeout: float | None = 30.0

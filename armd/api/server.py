@@ -445,7 +445,8 @@ class ApiServer:
             self._report({"kind": "stream", "status": "rejected", "error": exc.code,
                           "message": exc.message, "rejected": self.stream_rejected})
             return
-        self._control.stream(dataclasses.replace(command, sender=sender), arrival.epoch)
+        self._control.stream(dataclasses.replace(command, sender=sender,
+                                                 received=arrival.received), arrival.epoch)
 
     def _report(self, event: dict[str, Any]) -> bool:
         """An event about bad or dropped input, at most one per :data:`EVENT_INTERVAL`.

@@ -18,7 +18,13 @@ from armd.errors import RequestError
 from armd.kinematics.ik import MODES
 from armd.kinematics.service import IkQuery
 from armd.loop.commands import Goal, GripperGoal, HoldGoal, JointGoal, StopGoal
-from armd.loop.stream import DEFAULT_TIMEOUT, MAX_TIMEOUT, StreamCommand
+from armd.loop.stream import (
+    DEFAULT_TIMEOUT,
+    FOLLOW_MODES,
+    MAX_TIMEOUT,
+    StreamCommand,
+    TrackOptions,
+)
 from armd.robot import Robot
 
 #: How long a pose or linear goal may take to plan and start, unless it says [s];
@@ -406,7 +412,11 @@ def _batch_size(items: list[Any], field: str) -> None:
 
 
 #: Stream message kinds.
-STREAM_TYPES = ("joint", "velocity", "twist")
+STREAM_TYPES = ("joint", "chunk", "velocity", "twist")
+#: Longest jitter buffer a stream may ask for [s].
+MAX_DELAY = 0.5
+#: Most rows of an action chunk, and its row spacing range [s].
+MAX_CHUNK, MIN_CHUNK_DT, MAX_CHUNK_DT = 200, 0.001, 1.0
 #: Longest session id [characters].
 MAX_SESSION = 64
 
@@ -414,8 +424,9 @@ MAX_SESSION = 64
 def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
     """Validate a stream message.
 
-    ``{"session", "seq", "timeout"?, "type": "joint", "q", "speed"?}``,
-    ``{..., "type": "velocity", "dq", "speed"?}`` or
+    ``{"session", "seq", "timeout"?, "type": "joint", "q", "speed"?, "follow"?, "stamp"?,
+    "delay"?, "max_step"?}``, ``{..., "type": "chunk", "q": [[...], ...], "dt", "t0"?,
+    "delay"?, "max_step"?}``, ``{..., "type": "velocity", "dq", "speed"?}`` or
     ``{..., "type": "twist", "v", "w", "frame"?: "base"|"tool", "speed"?}``.
 
     Raises:
@@ -425,7 +436,8 @@ def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
     if kind not in STREAM_TYPES:
         raise RequestError("unknown_type", f"stream type {show(kind)} is not one of "
                            f"{', '.join(STREAM_TYPES)}")
-    fields = {"joint": {"q"}, "velocity": {"dq"}, "twist": {"v", "w", "frame"}}[kind]
+    fields = {"joint": {"q", *TRACK_FIELDS}, "chunk": {"q", "dt", "t0", "delay", "max_step"},
+              "velocity": {"dq"}, "twist": {"v", "w", "frame"}}[kind]
     _only_fields(message, kind, {"type", "session", "seq", "timeout", "speed", *fields},
                  what="stream message")
     session = message.get("session")
@@ -442,10 +454,58 @@ def parse_stream(message: dict[str, Any], robot: Robot) -> StreamCommand:
             raise RequestError("out_of_range", f"timeout = {timeout:g} s is outside "
                                f"(0, {MAX_TIMEOUT:g}] s")
     values, frame = _stream_values(message, kind, robot)
-    return StreamCommand(session, seq, timeout, kind, values, frame, _speed(message))
+    track = _track_options(message, kind) if kind in ("joint", "chunk") else TrackOptions()
+    return StreamCommand(session, seq, timeout, kind, values, frame, _speed(message),
+                         track=track)
+
+
+#: Fields of a joint stream message that say how it is followed.
+TRACK_FIELDS = ("follow", "stamp", "delay", "max_step")
+
+
+def _track_options(message: dict[str, Any], kind: str) -> TrackOptions:
+    """``follow``, ``stamp``, ``delay``, ``max_step`` (and a chunk's ``dt``, ``t0``)."""
+    follow = message.get("follow", "rest") if kind == "joint" else "track"
+    if follow not in FOLLOW_MODES:
+        raise RequestError("invalid", f"follow {show(follow)} is not one of "
+                           f"{', '.join(FOLLOW_MODES)}")
+    delay = _optional(message, "delay", 0.0, MAX_DELAY, "s")
+    max_step = _optional(message, "max_step", 0.0, math.inf, "rad")
+    if max_step == 0.0:
+        raise RequestError("out_of_range", "max_step must be > 0 rad (omit it to clamp)")
+    if kind == "joint":
+        stamp = None if "stamp" not in message else finite_number(message["stamp"], "stamp")
+        return TrackOptions(follow, stamp, delay, max_step)
+    if "dt" not in message:
+        raise RequestError("invalid", "a chunk needs 'dt': the spacing of its rows [s]")
+    dt = finite_number(message["dt"], "dt")
+    if not MIN_CHUNK_DT <= dt <= MAX_CHUNK_DT:
+        raise RequestError("out_of_range", f"dt = {dt:g} s is outside [{MIN_CHUNK_DT:g}, "
+                           f"{MAX_CHUNK_DT:g}] s")
+    t0 = None if "t0" not in message else finite_number(message["t0"], "t0")
+    return TrackOptions("track", None, delay, max_step, dt, t0)
+
+
+def _optional(message: dict[str, Any], name: str, low: float, high: float,
+              unit: str) -> float | None:
+    """An optional number field within [low, high], or None when absent."""
+    if name not in message:
+        return None
+    value = finite_number(message[name], name)
+    if not low <= value <= high:
+        raise RequestError("out_of_range", f"{name} = {value:g} {unit} is outside "
+                           f"[{low:g}, {high:g}] {unit}")
+    return value
 
 
 def _stream_values(message: dict[str, Any], kind: str, robot: Robot) -> tuple[Any, str]:
+    if kind == "chunk":
+        rows = message.get("q")
+        if not isinstance(rows, list) or not 1 <= len(rows) <= MAX_CHUNK:
+            raise RequestError("invalid", f"a chunk's 'q' must be a list of 1..{MAX_CHUNK} "
+                               f"rows of {robot.dof} positions [rad]")
+        return np.array([joint_vector(row, f"q[{i}]", robot) for i, row in enumerate(rows)]), \
+            "base"
     if kind == "joint":
         if "q" not in message:
             raise RequestError("invalid", f"a joint stream message needs 'q': {robot.dof} "

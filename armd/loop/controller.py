@@ -52,6 +52,7 @@ from armd.loop.commands import (
     PathGoal,
     StopGoal,
 )
+from armd.loop.follow import TrackingMotion
 from armd.loop.gripper import GripperChannel
 from armd.loop.inbox import Inbox
 from armd.loop.stats import LoopReport, LoopStats
@@ -222,7 +223,7 @@ class ControlLoop:
         self._reanchor = False  # an abort: rest where the arm is, not where it was told
         self._ids = itertools.count(_first_goal_id())  # next() is atomic: any thread
         self._goal: _GoalRecord | None = None  # the arm's
-        self._motion: Motion | PathMotion | VelocityTracker | None = None
+        self._motion: Motion | PathMotion | VelocityTracker | TrackingMotion | None = None
         self._gripper = None if robot.gripper is None else GripperChannel(robot)
         self._gripper_goal: _GoalRecord | None = None
         self._stream: StreamSession | None = None
@@ -831,6 +832,9 @@ class ControlLoop:
         self._set_mode(t, Mode.STREAMING)
 
     def _follow(self, t: float, command: StreamCommand) -> None:
+        if command.type in ("joint", "chunk") and command.track.follow == "track":
+            self._track(t, command)
+            return
         current = self._current(t)
         limits = self.planner.limits.scaled(command.speed)
         if command.type == "joint":
@@ -852,6 +856,26 @@ class ControlLoop:
             tracker.wanted, tracker.limits = wanted, limits
         else:
             self._motion = VelocityTracker(limits, current, t, wanted, self.planner.limits)
+
+    def _track(self, t: float, command: StreamCommand) -> None:
+        """Put a joint or chunk message on its stream's timeline (a new tracker if need be)."""
+        motion = self._motion
+        if not (isinstance(motion, TrackingMotion) and motion.key == command.key):
+            motion = TrackingMotion(command.key, self.planner.limits.scaled(command.speed),
+                                    1.0 / self.config.rate, self._current(t), t,
+                                    command.track.delay, command.track.max_step)
+            self._motion = motion
+        refused = motion.add(command, t)
+        stream = self._stream
+        if refused and stream is not None:
+            stream.dropped_targets += refused
+            if t - stream.reported_at >= 1.0:  # one event a second at most
+                stream.reported_at = t
+                self.sink.event({"kind": "stream", "t": t, "status": "target_dropped",
+                                 "session": stream.session,
+                                 "dropped_targets": stream.dropped_targets,
+                                 "reason": "beyond max_step from the reference, late or "
+                                           "repeated"})
 
     def _watch_stream(self, t: float) -> None:
         """The watchdog: no message within the sender's timeout brings the arm to rest."""

@@ -45,6 +45,36 @@ MAX_DAMPING = 0.04
 SAFETY, LIMIT_MARGIN = 0.9, 1e-3
 
 
+#: ``follow`` modes of a joint stream.
+FOLLOW_MODES = ("track", "rest")
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """How a joint or chunk stream message is followed (its own fields).
+
+    Attributes:
+        follow: ``rest`` (the default for now): each target is planned to rest,
+            one braking distance behind a moving stream; ``track`` (experimental,
+            and always for chunks): the targets are a reference trajectory, placed
+            on a timeline, buffered, interpolated and tracked within the limits.
+        stamp: when the target is meant for [s, the daemon's loop clock], or
+            None: its arrival.
+        delay: the jitter buffer [s], or None: two input periods (at most 0.1 s).
+        max_step: a target further than this from the reference is dropped [rad],
+            or None: it is followed at the limits (clamped).
+        dt: spacing of a chunk's rows [s] (0 for a single target).
+        t0: when a chunk's first row is meant for [s, daemon clock], or None.
+    """
+
+    follow: str = "rest"
+    stamp: float | None = None
+    delay: float | None = None
+    max_step: float | None = None
+    dt: float = 0.0
+    t0: float | None = None
+
+
 @dataclass(frozen=True)
 class StreamCommand:
     """One validated stream message.
@@ -61,6 +91,9 @@ class StreamCommand:
         sender: who sent it (its zenoh session's id, or "" when it did not say):
             a session belongs to its sender, so another sender's messages,
             whatever their ``seq``, never lock it out.
+        track: how joint targets and chunks are followed.
+        received: when it arrived [s, loop clock], or None (then: the tick
+            that applies it).
     """
 
     session: str
@@ -71,6 +104,8 @@ class StreamCommand:
     frame: str = "base"
     speed: float = 1.0
     sender: str = ""
+    track: TrackOptions = TrackOptions()
+    received: float | None = None
 
     @property
     def key(self) -> tuple[str, str]:
@@ -273,8 +308,8 @@ class StreamSession:
         reason: why it ended, once it has.
     """
 
-    __slots__ = ("active", "ignored", "key", "last_at", "reason", "received", "seq", "session",
-                 "timeout", "type")
+    __slots__ = ("active", "dropped_targets", "ignored", "key", "last_at", "reason", "received",
+                 "reported_at", "seq", "session", "timeout", "type")
 
     def __init__(self, command: StreamCommand, t: float) -> None:
         self.session = command.session
@@ -287,12 +322,15 @@ class StreamSession:
         self.ignored = 0
         self.active = True
         self.reason = ""
+        self.dropped_targets = 0  # joint targets the step governor (or lateness) refused
+        self.reported_at = -math.inf  # loop time of the last target_dropped event [s]
 
     def to_wire(self, t: float, dropped: FloatArray | None) -> dict[str, object]:
         """The ``stream`` map of state at loop time ``t`` [s]."""
         wire: dict[str, object] = {
             "session": self.session, "type": self.type, "active": self.active,
             "seq": self.seq, "received": self.received, "ignored": self.ignored,
+            "dropped_targets": self.dropped_targets,
             "age": round(t - self.last_at, 6), "timeout": self.timeout, "reason": self.reason}
         if dropped is not None and self.type == "twist":
             wire["dropped"] = [round(float(x), 6) for x in dropped]

@@ -163,6 +163,20 @@ class Timeline:
             self._delay = min(2.0 * self.period, self.max_delay)  # path was still: no jump
         return True
 
+    @property
+    def last_stamp(self) -> float | None:
+        """Stamp of the newest target [s], or None when there is none."""
+        return self._stamps[-1] if self._stamps else None
+
+    def position_at(self, x: float) -> FloatArray:
+        """The (unsmoothed) path through the targets at time ``x`` [s]; needs a target."""
+        return self._path(x)
+
+    def discard_from(self, stamp: float) -> None:
+        """Forget the targets at or after ``stamp`` [s] (a newer chunk replaces them)."""
+        k = bisect.bisect_left(self._stamps, stamp)
+        del self._stamps[k:], self._targets[k:]
+
     def clear(self) -> None:
         """Forget every target (a new stream starts afresh)."""
         self.__init__(self.fixed_delay, self.fixed_smoothing, self.max_step,  # type: ignore[misc]
