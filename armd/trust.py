@@ -34,12 +34,10 @@ class Answer:
     Attributes:
         reply: the trusted reply (or, before the daemon is known, the first), or None.
         others: zenoh ids of the other sessions that answered too.
-        timed_out: nobody trusted answered in time.
     """
 
     reply: zenoh.Reply | None = None
     others: list[str] = field(default_factory=list)
-    timed_out: bool = False
 
 
 def replier(reply: zenoh.Reply) -> str | None:
@@ -81,7 +79,6 @@ def ask(session: zenoh.Session, key: str, payload: bytes | None, timeout: float,
             deadline = min(deadline, time.monotonic() + LINGER)
         elif zid != replier(answer.reply):
             answer.others.append(zid)
-    answer.timed_out = answer.reply is None
     return answer
 
 

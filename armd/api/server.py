@@ -366,15 +366,15 @@ class ApiServer:
 
     def _handle_goal(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         assert self._control is not None and self._robot is not None
-        if arrival.epoch < self._control.stop_epoch and peek_stop(
-                b"" if query.payload is None else query.payload.to_bytes()):
-            arrival = dataclasses.replace(arrival, epoch=self._control.stop_epoch)
         try:
             self._exact(query, self.keys.goal, "goal")
             message = self._decode(query, "goal")
             client = parse_client(message.pop("client", None))
             goal = parse_goal(message, self._robot, self._control.commanded_q, self._frames)
-            if not isinstance(goal, StopGoal | HoldGoal):  # stopping is never arbitrated
+            if isinstance(goal, StopGoal | HoldGoal):  # stopping is never arbitrated; its
+                # screen raised the stop after the arrival was stamped: it follows that stop
+                arrival = dataclasses.replace(arrival, epoch=self._control.stop_epoch)
+            else:
                 self.arbiter.check(client, f"a {goal.type} goal", sender)
             if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the job replies
                 self._plan(sender, goal, query, arrival)

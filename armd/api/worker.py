@@ -1,17 +1,15 @@
 """fk and ik queries, answered whole inside the kinematics worker process.
 
-The loop's thread only moves bytes: the request's payload goes to the worker,
-which decodes, validates, solves and encodes, and the reply's bytes come back.
-A batch of ten thousand targets therefore costs the control loop nothing but
-two memory copies.
+The daemon only moves bytes (on its kinematics thread, never the loop's): the
+request's payload goes to the worker, which decodes, validates, solves and
+encodes, and the reply's bytes come back.
 
 Work is done in slices of :data:`SLICE` seconds.  A query that needs more
-returns a job number, and the daemon asks for the next slice; a pose goal that
-arrived meanwhile is queued before that slice, so goals never wait behind a
-long batch for more than one slice.
+returns a job number, and the daemon's scheduler (:mod:`armd.api.scheduler`)
+asks for the next slice when that client's turn comes again.
 
 Every function here runs in the worker (see
-:meth:`armd.kinematics.service.KinematicsService.call`).
+:meth:`armd.kinematics.service.KinematicsService.run`).
 """
 
 from __future__ import annotations

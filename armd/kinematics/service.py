@@ -23,7 +23,6 @@ The functions below the service's class run in the worker.
 
 from __future__ import annotations
 
-import asyncio
 import ctypes
 import logging
 import multiprocessing
@@ -100,32 +99,15 @@ class KinematicsService:
         """The worker's first answer: await it so the first query does not pay for imports."""
         return self._started
 
-    async def call(self, function: Callable[..., T], *args: Any) -> T:
-        """Run ``function(*args)`` in the worker and await its result.
+    def run(self, function: Callable[..., T], *args: Any) -> T:
+        """Run ``function(*args)`` in the worker and wait for its result (blocking).
 
         ``function`` must be a module-level function (it is pickled by name).
+        Called from the daemon's kinematics thread.
 
         Raises:
             RequestError: ``unavailable`` when the worker died on the way; a new
                 worker is started, so the request may simply be sent again.
-        """
-        pool = self._pool
-        try:
-            future = pool.submit(function, *args)
-        except BrokenProcessPool:
-            pool = self._restart(pool)
-            future = pool.submit(function, *args)
-        try:
-            return await asyncio.wrap_future(future)
-        except BrokenProcessPool as exc:
-            self._restart(pool)
-            raise RequestError("unavailable", "the kinematics worker died while answering; "
-                               "a new one has been started: send the request again") from exc
-
-    def run(self, function: Callable[..., T], *args: Any) -> T:
-        """Run ``function(*args)`` in the worker and wait for its result (blocking).
-
-        For the daemon's kinematics thread; see :meth:`call` for the errors.
         """
         pool = self._pool
         try:
