@@ -71,7 +71,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from armd.bench.process import daemon_process, positive_float
+from armd.bench.process import Limits, daemon_process, positive_float
 
 __all__ = [
     "FLOODS", "AbuseOptions", "FloodResult", "add_abuse_arguments", "format_report",
@@ -279,11 +279,9 @@ class ArmModel:
     @classmethod
     def from_info(cls, info: dict[str, Any]) -> ArmModel:
         """The model from an ``info`` reply."""
-        joints = info["joints"]
-        positions = np.array([j["position"] for j in joints], dtype=float)
-        return cls(np.array(info["home"], dtype=float), positions[:, 0], positions[:, 1],
-                   np.array([j["velocity"] for j in joints], dtype=float),
-                   np.array([j["acceleration"] for j in joints], dtype=float),
+        limits = Limits.from_info(info)
+        return cls(np.array(info["home"], dtype=float), limits.lower, limits.upper,
+                   limits.velocity, limits.acceleration,
                    float(info.get("state_rate", info["rate"])), float(info["rate"]))
 
     def far_poses(self) -> tuple[list[float], list[float]]:

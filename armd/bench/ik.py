@@ -46,6 +46,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from armd.bench.process import positive_int
 from armd.errors import ArmdError
 from armd.kinematics import MODES, IkSolver, IkTarget, Kinematics
 from armd.kinematics.ik import Mode
@@ -119,7 +120,7 @@ def add_ik_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench ik`` flags to ``parser``."""
     parser.add_argument("--robots", nargs="+", default=["desk6"], metavar="ROBOT",
                         help="robot names under robots/ or robot.toml paths (default desk6)")
-    parser.add_argument("--samples", type=_positive_int, default=10_000, metavar="N",
+    parser.add_argument("--samples", type=positive_int, default=10_000, metavar="N",
                         help="random targets per robot, each solved from home and from a "
                         "random seed (default 10000)")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES),
@@ -130,16 +131,9 @@ def add_ik_arguments(parser: argparse.ArgumentParser) -> None:
                         default=list(BASELINES),
                         help="baselines solving the same targets in pose mode; 'none' runs "
                         "neither (default: ikpy scipy)")
-    parser.add_argument("--baseline-samples", type=_positive_int, default=1000, metavar="N",
+    parser.add_argument("--baseline-samples", type=positive_int, default=1000, metavar="N",
                         help="targets the (slow) baselines solve, the first N of the set "
                         "(default 1000)")
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}")
-    return value
 
 
 # -- problems and the success check ----------------------------------------------

@@ -1,4 +1,4 @@
-"""What the benchmarks share: a daemon in a subprocess, free ports, option types."""
+"""What the benchmarks share: a daemon in a subprocess, free ports, option types, limits."""
 
 from __future__ import annotations
 
@@ -14,10 +14,13 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import IO
+from typing import IO, Any, NamedTuple
+
+import numpy as np
 
 from armd.client import Arm
 from armd.errors import NotConnected
+from armd.robot import FloatArray
 
 #: Longest wait for a started daemon to answer [s].
 START_TIMEOUT = 30.0
@@ -37,6 +40,54 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer > 0."""
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """An argparse type: a number >= 0."""
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+class Limits(NamedTuple):
+    """The arm's joint limits, as the daemon's ``info`` gives them.
+
+    Attributes:
+        lower, upper: position limits [rad].
+        velocity: [rad/s]; acceleration: [rad/s²]; jerk: [rad/s³].
+    """
+
+    lower: FloatArray
+    upper: FloatArray
+    velocity: FloatArray
+    acceleration: FloatArray
+    jerk: FloatArray
+
+    @classmethod
+    def from_info(cls, info: dict[str, Any]) -> Limits:
+        """Limits from an ``info`` reply's ``joints``."""
+        joints = info["joints"]
+
+        def column(name: str) -> FloatArray:
+            return np.array([float(j[name]) for j in joints])
+
+        positions = np.array([j["position"] for j in joints], dtype=float)
+        return cls(positions[:, 0], positions[:, 1], column("velocity"),
+                   column("acceleration"), column("jerk"))
+
+    @property
+    def motion(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The velocity [rad/s], acceleration [rad/s²] and jerk [rad/s³] limits."""
+        return self.velocity, self.acceleration, self.jerk
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,13 @@ from typing import Any, NamedTuple, TextIO
 import numpy as np
 import numpy.typing as npt
 
-from armd.bench.process import daemon_process, positive_float
+from armd.bench.process import (
+    Limits,
+    daemon_process,
+    non_negative_float,
+    positive_float,
+    positive_int,
+)
 from armd.bench.tracking_metrics import (
     LEROBOT_NEW_WEIGHT,
     NAIVE_NEW_WEIGHT,
@@ -195,20 +201,6 @@ class StreamBenchOptions:
                    chunk_drift=ns.chunk_drift)
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a positive integer")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a number >= 0")
-    return value
-
-
 def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench stream`` flags to ``parser``."""
     parser.add_argument("--duration", type=positive_float, default=5.0, metavar="S",
@@ -229,16 +221,16 @@ def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--modes", nargs="+", choices=sorted(FOLLOW_MODES), default=["rest"],
                         help="the daemon's follow modes to stream (default rest); a mode the "
                         "daemon refuses is reported as not supported")
-    parser.add_argument("--delay", type=_non_negative, default=0.05, metavar="S",
+    parser.add_argument("--delay", type=non_negative_float, default=0.05, metavar="S",
                         help="the delay the track mode is asked to keep (default 0.05); the "
                         "30 Hz lag goal is this + 10 ms")
     parser.add_argument("--chunk-rate", type=positive_float, default=30.0, metavar="HZ",
                         help="control rate of the offline chunk baselines (default 30)")
-    parser.add_argument("--chunk-size", type=_positive_int, default=50, metavar="N",
+    parser.add_argument("--chunk-size", type=positive_int, default=50, metavar="N",
                         help="actions per chunk (default 50)")
-    parser.add_argument("--chunk-every", type=_positive_int, default=10, metavar="N",
+    parser.add_argument("--chunk-every", type=positive_int, default=10, metavar="N",
                         help="steps between chunks (default 10: chunks overlap by 40)")
-    parser.add_argument("--inference", type=_non_negative, default=0.3, metavar="S",
+    parser.add_argument("--inference", type=non_negative_float, default=0.3, metavar="S",
                         help="a chunk's inference time, from observation to arrival "
                         "(default 0.3)")
     parser.add_argument("--chunk-drift", type=float, default=0.05, metavar="X",
@@ -247,38 +239,6 @@ def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # -- the motion and the limits ------------------------------------------------------
-
-
-class Limits(NamedTuple):
-    """The arm's joint limits, as the daemon's ``info`` gives them.
-
-    Attributes:
-        lower, upper: position limits [rad].
-        velocity: [rad/s]; acceleration: [rad/s²]; jerk: [rad/s³].
-    """
-
-    lower: FloatArray
-    upper: FloatArray
-    velocity: FloatArray
-    acceleration: FloatArray
-    jerk: FloatArray
-
-    @classmethod
-    def from_info(cls, info: dict[str, Any]) -> Limits:
-        """Limits from an ``info`` reply's ``joints``."""
-        joints = info["joints"]
-
-        def column(name: str) -> FloatArray:
-            return np.array([float(j[name]) for j in joints])
-
-        positions = np.array([j["position"] for j in joints], dtype=float)
-        return cls(positions[:, 0], positions[:, 1], column("velocity"),
-                   column("acceleration"), column("jerk"))
-
-    @property
-    def motion(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The velocity [rad/s], acceleration [rad/s²] and jerk [rad/s³] limits."""
-        return self.velocity, self.acceleration, self.jerk
 
 
 class SineMotion:
