@@ -7,6 +7,7 @@ sessions never find each other.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -19,10 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+import zenoh
 
 from armd.client import Arm, ArmState
 from armd.errors import NotConnected
+from armd.robot import Robot
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -148,6 +152,31 @@ class Recorder:
         """The statuses goal ``goal_id`` went through, in order."""
         with self._lock:
             return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]
+
+
+def plain_session(endpoint: str, mode: str = "peer") -> zenoh.Session:
+    """A bare zenoh session (no armd code) connected to ``endpoint``, scouting off.
+
+    ``mode="client"`` makes the daemon route for it, so what it declares reaches
+    the daemon's other clients (an attacker's or impostor's session).
+    """
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(config)
+
+
+def assert_within_limits(states: list[ArmState], robot: Robot) -> None:
+    """Commanded velocity, acceleration and jerk within the joint limits at every tick."""
+    t = np.array([s.t for s in states])
+    dq = np.array([s.dq_cmd for s in states])
+    ddq = np.array([s.raw["ddq_cmd"] for s in states])
+    assert np.all(np.abs(dq) <= robot.max_velocity * (1 + 1e-6))
+    assert np.all(np.abs(ddq) <= robot.max_acceleration * (1 + 1e-6))
+    jerk = np.abs(np.diff(ddq, axis=0)) / np.diff(t)[:, None]
+    assert np.all(jerk <= robot.max_jerk * (1 + 1e-3) + 1e-6)
 
 
 def wait_for_state(arm: Arm, check: Callable[[ArmState], bool], timeout: float = 10.0

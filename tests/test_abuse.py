@@ -7,7 +7,6 @@ has 2 shared cores; ``armd bench abuse`` measures the distributions.
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import time
@@ -17,12 +16,11 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from armd.bus.emulator import VirtualBus
 from armd.client import Arm
 from armd.robot import load_robot
-from tests.conftest import Daemon, Recorder, start_daemon, wait_for_state
+from tests.conftest import Daemon, Recorder, plain_session, start_daemon, wait_for_state
 
 DESK6 = load_robot("desk6")
 FAR = [0.8, 1.2, -1.0, 1.0, 1.0, 0.5]
@@ -48,15 +46,6 @@ print(n)
 p.undeclare()
 s.close()
 """
-
-
-def plain_session(endpoint: str) -> zenoh.Session:
-    config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("scouting/gossip/enabled", "false")
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(config)
 
 
 def flood(daemon: Daemon, key: str, payload: bytes, seconds: float) -> subprocess.Popen[str]:

@@ -13,10 +13,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from armd.client import Arm, ArmState
+from armd.client import Arm
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon
+from tests.conftest import REPO, Daemon, assert_within_limits
 from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
@@ -45,18 +45,6 @@ def recorder(arm: Arm) -> Iterator[Recorder]:
     rec.close()
 
 
-def assert_within_limits(states: list[ArmState]) -> None:
-    """Commanded velocity, acceleration and jerk within the joint limits at every tick."""
-    t = np.array([s.t for s in states])
-    dq = np.array([s.dq_cmd for s in states])
-    ddq = np.array([s.raw["ddq_cmd"] for s in states])
-    assert np.all(np.abs(dq) <= ROBOT.max_velocity * (1 + 1e-6))
-    assert np.all(np.abs(ddq) <= ROBOT.max_acceleration * (1 + 1e-6))
-    steps = np.diff(t)
-    jerk = np.abs(np.diff(ddq, axis=0)) / steps[:, None]
-    assert np.all(jerk <= ROBOT.max_jerk * (1 + 1e-3) + 1e-6)
-
-
 def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
         arm: Arm, recorder: Recorder) -> None:
     targets = []
@@ -73,7 +61,7 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
         np.testing.assert_allclose(state.q_cmd, targets[-1], atol=1e-6)
     streamed = [s for s in recorder.states if s.mode == "streaming"]
     assert len(streamed) > 500  # ~1.5 s at 500 Hz
-    assert_within_limits(recorder.states)
+    assert_within_limits(recorder.states, ROBOT)
     assert recorder.stream_events()[0][0] == "started"
     recorder.wait_stream_event("ended", "stop requested")  # the block's exit stopped it
     assert streamed[-1].raw["stream"]["received"] == 45
@@ -106,7 +94,7 @@ def test_the_watchdog_brings_the_arm_to_rest_when_the_client_dies(
     ended = [r for s, r in recorder.stream_events() if s == "ended"]
     assert ended and ended[-1].startswith("watchdog: no stream message for")
     assert at_rest.raw["stream"]["reason"].startswith("watchdog")
-    assert_within_limits(recorder.states)  # a jerk-limited stop, not a freeze
+    assert_within_limits(recorder.states, ROBOT)  # a jerk-limited stop, not a freeze
     arm.home(timeout=20)
 
 
@@ -162,7 +150,7 @@ def test_goals_and_streams_preempt_each_other_smoothly(arm: Arm, recorder: Recor
     assert goal_events[-1]["status"] == "preempted"
     assert goal_events[-1]["reason"].startswith("preempted by stream")
     recorder.wait_stream_event("ended", f"preempted by goal {home.id}")
-    assert_within_limits(recorder.states)
+    assert_within_limits(recorder.states, ROBOT)
 
 
 @pytest.mark.parametrize(("message", "words"), [

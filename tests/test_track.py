@@ -16,24 +16,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from armd.client import Arm, ArmState
+from armd.client import Arm
 from armd.robot import load_robot
-from tests.conftest import Recorder, wait_for_state
+from tests.conftest import Recorder, assert_within_limits, wait_for_state
 
 ROBOT = load_robot("desk6")
 HOME = np.array(ROBOT.home)
 SIGNS = np.array([1, -1, 1, 1, 1, 1])
-
-
-def assert_within_limits(states: list[ArmState]) -> None:
-    """Commanded velocity, acceleration and jerk within the joint limits at every tick."""
-    t = np.array([s.t for s in states])
-    dq = np.array([s.dq_cmd for s in states])
-    ddq = np.array([s.raw["ddq_cmd"] for s in states])
-    assert np.all(np.abs(dq) <= ROBOT.max_velocity * (1 + 1e-6))
-    assert np.all(np.abs(ddq) <= ROBOT.max_acceleration * (1 + 1e-6))
-    jerk = np.abs(np.diff(ddq, axis=0)) / np.diff(t)[:, None]
-    assert np.all(jerk <= ROBOT.max_jerk * (1 + 1e-3) + 1e-6)
 
 
 @pytest.fixture
@@ -63,7 +52,7 @@ def test_a_tracked_joint_stream_holds_the_limits_and_reaches_its_target(
         assert state.mode == "streaming"
     states, _ = recorder.snapshot()
     assert len([s for s in states if s.mode == "streaming"]) > 1000
-    assert_within_limits(states)
+    assert_within_limits(states, ROBOT)
 
 
 def test_overlapping_chunks_are_blended_within_the_limits(arm: Arm, recorder: Recorder) -> None:
@@ -81,7 +70,7 @@ def test_overlapping_chunks_are_blended_within_the_limits(arm: Arm, recorder: Re
                                timeout=5)
         assert state.raw["stream"]["type"] == "chunk"
     states, _ = recorder.snapshot()
-    assert_within_limits(states)
+    assert_within_limits(states, ROBOT)
 
 
 @pytest.mark.parametrize(("fields", "text"), [

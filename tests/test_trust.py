@@ -24,19 +24,17 @@ import zenoh
 from armd.client import Arm
 from armd.errors import NotConnected, RequestError
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon, free_port, start_daemon, wait_for_state
+from tests.conftest import (
+    REPO,
+    Daemon,
+    free_port,
+    plain_session,
+    start_daemon,
+    wait_for_state,
+)
 
 DESK6 = load_robot("desk6")
 FAR = [0.8, 1.2, -1.0, 1.0, 1.0, 0.5]
-
-
-def attacker(endpoint: str, mode: str = "client") -> zenoh.Session:
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("scouting/gossip/enabled", "false")
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(config)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +53,7 @@ def arm(daemon: Daemon) -> Iterator[Arm]:
 
 
 def test_spoofed_state_and_events_do_not_end_a_goal(daemon: Daemon, arm: Arm) -> None:
-    spoofer = attacker(daemon.endpoint)
+    spoofer = plain_session(daemon.endpoint, "client")
     stop = threading.Event()
     state = arm.state().raw
 
@@ -84,7 +82,7 @@ def test_spoofed_state_and_events_do_not_end_a_goal(daemon: Daemon, arm: Arm) ->
 
 
 def test_an_impostor_answering_goals_is_never_believed(daemon: Daemon, arm: Arm) -> None:
-    impostor = attacker(daemon.endpoint)
+    impostor = plain_session(daemon.endpoint, "client")
     fake_id = 4242
 
     def answer(query: zenoh.Query) -> None:
@@ -108,7 +106,7 @@ def test_an_impostor_answering_goals_is_never_believed(daemon: Daemon, arm: Arm)
 
 
 def test_two_sessions_answering_info_are_refused_at_connect(daemon: Daemon) -> None:
-    impostor = attacker(daemon.endpoint)
+    impostor = plain_session(daemon.endpoint, "client")
     queryable = impostor.declare_queryable(
         "armd/desk6/info", lambda q: q.reply("armd/desk6/info", msgpack.packb({"arm": "desk6"})))
     try:
@@ -123,7 +121,7 @@ def test_two_sessions_answering_info_are_refused_at_connect(daemon: Daemon) -> N
 def test_a_goal_naming_the_lease_owner_from_another_session_is_refused(
         daemon: Daemon, arm: Arm) -> None:
     arm.take_control(name="owner")
-    other = attacker(daemon.endpoint, mode="peer")
+    other = plain_session(daemon.endpoint)
     try:
         goal = msgpack.packb({"type": "joint", "q": FAR, "client": {"id": arm.client["id"]}})
         [reply] = list(other.get(arm.keys.goal, payload=goal, timeout=5.0))
@@ -146,7 +144,7 @@ time.sleep(60)
 """], cwd=REPO, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert owner.stdout is not None
     owner_id = owner.stdout.readline().strip()
-    squatter = attacker(daemon.endpoint)
+    squatter = plain_session(daemon.endpoint, "client")
     token = squatter.liveliness().declare_token(f"armd/desk6/clients/{owner_id}")
     try:
         with daemon.arm() as watcher:
