@@ -160,14 +160,13 @@ class LoopSink(Protocol):
 class _GoalRecord:
     """A goal being tracked through its life cycle."""
 
-    __slots__ = ("epoch", "goal", "id", "reached_at", "status", "target")
+    __slots__ = ("goal", "id", "reached_at", "status", "target")
 
     goal: Goal
 
-    def __init__(self, goal_id: int, goal: Goal, epoch: int = 0) -> None:
+    def __init__(self, goal_id: int, goal: Goal) -> None:
         self.id = goal_id
         self.goal = goal
-        self.epoch = epoch  # the stop epoch it arrived in
         self.status = GoalStatus.ACCEPTED
         self.target: FloatArray | None = None  # where a motion goal ends [rad]
         self.reached_at: float | None = None  # loop time the motion ended [s]
@@ -275,8 +274,8 @@ class ControlLoop:
             raise RequestError("unavailable", "the daemon is shutting down")
         if self.mode is Mode.FAULT and not isinstance(goal, StopGoal | HoldGoal):
             raise RequestError("unavailable", f"the arm is in fault: {'; '.join(self.faults)}")
-        record = _GoalRecord(next(self._ids), goal, self.stop_epoch if epoch is None else epoch)
-        if not self._inbox.add(record, record.epoch):
+        record = _GoalRecord(next(self._ids), goal)
+        if not self._inbox.add(record, epoch):
             raise RequestError("unavailable", f"{MAX_PENDING_GOALS} requests are already "
                                "waiting for the next tick")
         return record.id
@@ -318,8 +317,7 @@ class ControlLoop:
 
     def _push(self, record: _GoalRecord) -> None:
         """Queue a goal of the loop's own (a park), after any stop already requested."""
-        record.epoch = self.stop_epoch
-        self._inbox.add(record, record.epoch)
+        self._inbox.add(record)
 
     def request_shutdown(self) -> None:
         """Stop (or park, as the robot's ``on_shutdown`` says), then end :meth:`run`.
