@@ -6,8 +6,18 @@ it) through the bus client, turns its ticks into joint angles with the
 leader's own calibration, maps them by joint name onto the follower's joints,
 clamps them into the follower's joint limits and streams them to the follower
 daemon as joint targets (:meth:`armd.client.Streamer.joints`) at ``--rate``
-(100 Hz).  The follower's calibration is the daemon's business: it is
+(150 Hz).  The follower's calibration is the daemon's business: it is
 commanded in radians.
+
+The stream is tracked (``follow: track``, ``--follow rest`` for the old
+plan-to-rest behaviour) and stamped: each target carries the time its leader
+positions were read (the middle of the SYNC_READ, this process's
+``time.monotonic()`` mapped to the daemon's clock by the offset the streamer
+measures once), so the follower places it on its timeline by when it was
+measured, not by when it arrived, and plays the timeline back ``--delay``
+behind (its jitter buffer; default the daemon's automatic one).  A target
+further than ``--max-step`` from the follower's reference (a leader read
+glitch) is dropped by the daemon and counted in the status line.
 
 Start-up: every leader servo is pinged (missing ones are named), its torque is
 switched off, and it is read; if the follower is far from the leader's pose it
@@ -37,12 +47,14 @@ from typing import Any
 import numpy as np
 
 from armd.api.transport import DEFAULT_ENDPOINT
+from armd.api.validate import MAX_DELAY
 from armd.bus import calibration as calibration_files
 from armd.bus.calibration import Calibration, TickMap
 from armd.bus.client import BusClient
 from armd.bus.feetech import PROTOCOLS, ServoError
 from armd.client import Arm, ArmState, GoalHandle, Streamer
 from armd.errors import ArmdError, ArmdTimeout, BusError, ConfigError, GoalFailed
+from armd.loop.stream import FOLLOW_MODES
 from armd.robot import Bus, FloatArray, Robot, load_robot
 
 log = logging.getLogger(__name__)
@@ -73,6 +85,13 @@ class LeaderOptions:
         rate: stream rate [Hz].
         timeout: the daemon's watchdog for this stream [s].
         speed: fraction of the follower's joint limits used to follow, in (0, 1].
+        follow: ``track`` (stamped targets followed as a reference trajectory)
+            or ``rest`` (each target planned to rest: one braking distance behind).
+        delay: the follower's jitter buffer [s], in [0, 0.5], or None: the
+            daemon's automatic one (from the targets' period, lateness and noise).
+        max_step: leader targets further than this from the follower's
+            reference are dropped by the daemon [rad], or None: followed at the
+            limits.
         gripper_scale: factor applied to the leader's gripper angle [-], or None.
         approach_speed: speed of the goal that brings the follower to the leader, (0, 1].
         approach_threshold: largest joint gap streamed without that goal [rad].
@@ -86,9 +105,12 @@ class LeaderOptions:
     leader_robot: str = "so101"
     leader_name: str | None = None
     leader_calibration: str | None = None
-    rate: float = 100.0
+    rate: float = 150.0
     timeout: float = 0.2
     speed: float = 1.0
+    follow: str = "track"
+    delay: float | None = None
+    max_step: float | None = None
     gripper_scale: float | None = None
     approach_speed: float = 0.3
     approach_threshold: float = 0.1
@@ -102,6 +124,12 @@ class LeaderOptions:
         for name, value, low, high in checks:
             if not low < value <= high:
                 raise ConfigError(f"{name} = {value:g} is outside ({low:g}, {high:g}]")
+        if self.follow not in FOLLOW_MODES:
+            raise ConfigError(f"follow {self.follow!r} is not one of {', '.join(FOLLOW_MODES)}")
+        if self.delay is not None and not 0.0 <= self.delay <= MAX_DELAY:
+            raise ConfigError(f"delay = {self.delay:g} s is outside [0, {MAX_DELAY:g}] s")
+        if self.max_step is not None and not self.max_step > 0.0:
+            raise ConfigError(f"max_step = {self.max_step:g} rad must be > 0")
 
     @property
     def leader(self) -> str:
@@ -221,8 +249,23 @@ class LeaderArm:
         Raises:
             BusError: servos still missing (named), or the port failed.
         """
+        q, _ = await self.read_timed()
+        return q
+
+    async def read_timed(self) -> tuple[FloatArray, float]:
+        """Joint positions [rad] and when they were read [s, ``time.monotonic()``].
+
+        The time is the middle of the (first) SYNC_READ: request sent to
+        replies in, when the servos report their positions; a servo asked
+        again is read a reply later.
+
+        Raises:
+            BusError: servos still missing (named), or the port failed.
+        """
         ids = self.map.ids
+        sent = time.monotonic()
         answers = await self.client.sync_read("present_position", POSITION_BYTES, ids)
+        read_at = 0.5 * (sent + time.monotonic())
         missing = [i for i in ids if i not in answers]
         if missing:
             self.retried += len(missing)
@@ -234,7 +277,7 @@ class LeaderArm:
         for servo_id, (_, status) in answers.items():
             self._note_alarm(servo_id, status.error)
         ticks = np.array([answers[i][0]["present_position"] for i in ids], dtype=float)
-        return self.map.to_radians(ticks)
+        return self.map.to_radians(ticks), read_at
 
     def _note_alarm(self, servo_id: int, error: ServoError) -> None:
         """Log error bits when they change (a leader's position is still good to follow)."""
@@ -441,12 +484,20 @@ class LeaderFollower:
 
     async def _stream(self, arm: Arm, leader: LeaderArm, joints: JointMap,
                       stop: asyncio.Event) -> None:
-        """Stream until ``stop``; leaving stops the follower (whatever the reason)."""
+        """Stream until ``stop``; leaving stops the follower (whatever the reason).
+
+        The streamer is stamped: opening it measures the clock offset to the
+        daemon (a few ``time`` queries).
+        """
         options = self.options
-        with arm.stream(timeout=options.timeout, speed=options.speed,
-                        stop_on_exit=True) as streamer:
-            self.say(f"streaming the leader to arm {options.arm!r} at {options.rate:g} Hz; "
-                     f"Ctrl-C stops")
+        streamer = await asyncio.to_thread(
+            arm.stream, timeout=options.timeout, speed=options.speed, stop_on_exit=True,
+            follow=options.follow, delay=options.delay, max_step=options.max_step,
+            stamped=True)
+        with streamer:
+            delay = "the daemon's" if options.delay is None else f"{options.delay * 1e3:g} ms"
+            self.say(f"streaming the leader to arm {options.arm!r} at {options.rate:g} Hz "
+                     f"(follow {options.follow}, stamped, delay {delay}); Ctrl-C stops")
             await self._loop(streamer, leader, joints, stop)
         self.say("stopped: the follower was told to stop")
 
@@ -474,14 +525,14 @@ class LeaderFollower:
             status.summary(time.monotonic())
 
     async def _cycle(self, streamer: Streamer, leader: LeaderArm, joints: JointMap) -> bool:
-        """Read the leader and send its pose; False when the read failed (counted)."""
+        """Read the leader, send its pose stamped with its read time; False: the read failed."""
         try:
-            q = await leader.read()
+            q, read_at = await leader.read_timed()
         except BusError as exc:
             self.counters.read_errors += 1
             self.counters.last_error = str(exc)
             return False
-        streamer.joints(joints(q))
+        streamer.joints(joints(q), at=read_at)
         self.counters.sent += 1
         return True
 
@@ -509,7 +560,11 @@ class LeaderFollower:
 
 
 class _StatusLine:
-    """A status line every ``status_period``: rate achieved, read errors, follower mode."""
+    """A status line every ``status_period``: rate achieved, read errors, follower mode.
+
+    The follower's count of dropped targets (beyond ``max_step``, or stamped
+    too late for its jitter buffer) is shown when there are any.
+    """
 
     def __init__(self, tool: LeaderFollower, start: float) -> None:
         self.tool = tool
@@ -529,8 +584,9 @@ class _StatusLine:
 
     def _print(self, sent: int, elapsed: float, extra: str) -> None:
         rate = sent / elapsed if elapsed > 0 else 0.0
+        state = self.tool.follower_state
         self.tool.say(f"{rate:6.1f} Hz  leader read errors {self.tool.counters.read_errors}  "
-                      f"follower {_mode(self.tool.follower_state)}{extra}")
+                      f"follower {_mode(state)}{_dropped(state)}{extra}")
 
 
 def _mode(state: ArmState | None) -> str:
@@ -541,6 +597,13 @@ def _mode(state: ArmState | None) -> str:
     if state.mode != "streaming" and stream.get("reason"):
         return f"{state.mode} (stream ended: {stream['reason']})"
     return state.mode
+
+
+def _dropped(state: ArmState | None) -> str:
+    """``  dropped N`` when the follower refused targets of its stream, else empty."""
+    stream = {} if state is None else state.raw.get("stream") or {}
+    dropped = stream.get("dropped_targets") or 0
+    return f"  dropped {dropped}" if dropped else ""
 
 
 def _ids(ids: Sequence[int]) -> str:
@@ -571,11 +634,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"zenoh endpoint of the follower daemon (repeatable; default "
                    f"{DEFAULT_ENDPOINT})")
-    p.add_argument("--rate", type=float, default=100.0, help="stream rate [Hz]")
+    p.add_argument("--rate", type=float, default=150.0,
+                   help="stream rate [Hz] (default 150): one SYNC_READ and one target a cycle")
     p.add_argument("--timeout", type=float, default=0.2,
                    help="the daemon's watchdog: no message for this long stops the arm [s]")
     p.add_argument("--speed", type=float, default=1.0,
                    help="fraction of the follower's joint limits used to follow, (0, 1]")
+    p.add_argument("--follow", choices=FOLLOW_MODES, default="track",
+                   help="track: stamped targets followed as a reference trajectory (default); "
+                   "rest: each target planned to rest (one braking distance behind)")
+    p.add_argument("--delay", type=float, metavar="S",
+                   help=f"the follower's jitter buffer [s], 0..{MAX_DELAY:g}: targets are "
+                   "played this long after they were read; default the daemon's automatic "
+                   "buffer")
+    p.add_argument("--max-step", type=float, metavar="RAD",
+                   help="a leader target further than this from the follower's reference (a "
+                   "read glitch) is dropped by the daemon [rad]; default: followed at the "
+                   "limits")
     p.add_argument("--gripper-scale", type=float,
                    help="factor on the leader's gripper angle (a leader's trigger travels less)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -592,7 +667,8 @@ def options_from(ns: argparse.Namespace) -> LeaderOptions:
         port=ns.port, arm=ns.arm, connect=tuple(ns.connect or (DEFAULT_ENDPOINT,)),
         leader_robot=ns.leader_robot, leader_name=ns.leader_name,
         leader_calibration=ns.leader_calibration, rate=ns.rate, timeout=ns.timeout,
-        speed=ns.speed, gripper_scale=ns.gripper_scale)
+        speed=ns.speed, follow=ns.follow, delay=ns.delay, max_step=ns.max_step,
+        gripper_scale=ns.gripper_scale)
 
 
 async def _run(options: LeaderOptions) -> None:
