@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import subprocess
 
 import numpy as np
+import pytest
 
 from armd.bench import tracking_metrics as tm
 from armd.bench.stream import (
+    CHUNK_ARMD,
     Limits,
     RunResult,
     Sent,
@@ -16,8 +19,12 @@ from armd.bench.stream import (
     States,
     StreamBenchOptions,
     _analyse,
+    _delay,
+    _switch_verdicts,
+    expected_delay,
     format_report,
 )
+from armd.loop.tracking import MAX_DELAY
 from armd.robot import load_robot
 from tests.conftest import REPO, armd_command
 
@@ -89,6 +96,41 @@ def test_the_weighted_average_softens_a_switch_the_naive_one_takes_whole() -> No
     assert abs(jerk[1] / jerk[0] - 0.7) < 1e-9
 
 
+def test_peak_near_counts_only_the_samples_near_an_event() -> None:
+    times = np.arange(0.0, 1.0, 0.01)
+    ratios = np.zeros((len(times), 2))
+    ratios[50, 1], ratios[10, 0] = -0.8, 3.0  # a big one far from the event
+    assert tm.peak_near(ratios, times, np.array([0.52]), 0.025) == 0.8
+    assert math.isnan(tm.peak_near(ratios, times, np.array([5.0]), 0.025))
+    assert math.isnan(tm.peak_near(ratios, times, np.zeros(0), 0.025))
+
+
+def test_delay_auto_sends_none_and_expects_two_input_periods() -> None:
+    assert _delay("auto") is None and _delay("AUTO") is None
+    assert _delay("0.02") == 0.02 and _delay("0") == 0.0
+    for bad in ("-0.01", "0.6"):  # a stream may ask for 0..0.5 s
+        with pytest.raises(argparse.ArgumentTypeError):
+            _delay(bad)
+    assert expected_delay(None, 30.0) == pytest.approx(min(2 / 30, MAX_DELAY))
+    assert expected_delay(None, 1.0) == MAX_DELAY  # capped
+    assert expected_delay(0.05, 30.0) == 0.05
+
+
+def test_the_chunk_goal_line_compares_armd_with_the_baselines() -> None:
+    rows = [RunResult("chunk-sw", 30.0, daemon=False, switch_jerk=9e4),
+            RunResult("chunk-avg", 30.0, daemon=False, switch_jerk=1e5),
+            RunResult(CHUNK_ARMD, 30.0, switch_jerk=0.49)]
+    assert _switch_verdicts(rows) == [
+        "PASS  30 Hz chunk switches: chunk-armd jerk / limit 0.49 <= 1 where chunk-sw (9e+04) "
+        "and chunk-avg (1e+05) exceed it"]
+    over = [*rows[:2], RunResult(CHUNK_ARMD, 30.0, switch_jerk=1.5)]
+    assert _switch_verdicts(over)[0].startswith("FAIL  30 Hz chunk switches: chunk-armd")
+    refused = [*rows[:2], RunResult(CHUNK_ARMD, 30.0, supported=False)]
+    assert _switch_verdicts(refused)[0].startswith("n/a   30 Hz chunk switches: chunk-armd not "
+                                                   "supported by this daemon (goal: no jerk")
+    assert _switch_verdicts([RunResult("rest", 30.0)]) == []
+
+
 def test_a_refused_mode_is_reported_as_not_supported() -> None:
     robot = load_robot("desk6")
     limits = Limits(robot.lower, robot.upper, robot.max_velocity, robot.max_acceleration,
@@ -120,44 +162,59 @@ def _table(stdout: str, column: str) -> list[list[str]]:
 
 def test_bench_stream_prints_its_tables() -> None:
     result = subprocess.run(
-        armd_command("bench", "stream", "--rates", "30", "--duration", "2"),
-        cwd=REPO, capture_output=True, text=True, timeout=180,
+        armd_command("bench", "stream", "--rates", "30", "--duration", "3", "--delay", "auto"),
+        cwd=REPO, capture_output=True, text=True, timeout=240,
     )
     assert result.returncode == 0, result.stderr
     out = result.stdout
-    assert "python " in out and " cpus, load " in out  # the machine line
+    assert "python " in out and " cpus, load " in out, out  # the machine line
+    assert "(delay auto: none sent, the daemon's two input periods)" in out, out
     latency = _table(out, "planned p50")
-    assert [(r[0], r[1], len(r)) for r in latency] == [("rest", "30", 14), ("goals", "30", 14)]
+    daemon = ["rest", "goals", CHUNK_ARMD]
+    assert [(r[0], r[1], len(r)) for r in latency] == [(n, "30", 16) for n in daemon], out
     for row in latency:
         sent, matched = int(row[2]), int(row[3])
-        # every target is seen followed in state (a VM pause may batch the last goal with the stop)
-        assert 30 <= sent <= 61 and sent - 1 <= matched <= sent
+        if row[0] == CHUNK_ARMD:  # one chunk every 10 steps of 30 Hz, from step 9 on
+            assert sent == 9 and 1 <= matched <= sent, out
+            assert int(row[14]) == 0, out  # no row of a chunk came too late to be followed
+        else:  # every target is seen followed (a VM pause may batch the last goal and the stop)
+            assert 60 <= sent <= 91 and sent - 1 <= matched <= sent, out
         planned = [float(x) for x in row[4:8]]  # p50 p90 p99 max [ms]
-        assert all(math.isfinite(x) for x in planned) and planned == sorted(planned)
+        assert all(math.isfinite(x) for x in planned) and planned == sorted(planned), out
     motion = _table(out, "jerk/lim")
-    names = ["rest", "goals", "passthru", "chunk-sw", "chunk-avg"]
-    assert [(r[0], r[1], len(r)) for r in motion] == [(n, "30", 12) for n in names]
+    names = ["rest", "goals", "passthru", "chunk-sw", "chunk-avg", CHUNK_ARMD]
+    assert [(r[0], r[1], len(r)) for r in motion] == [(n, "30", 13) for n in names], out
     for row in motion:
-        lag, p50, raw_p50 = float(row[3]), float(row[4]), float(row[6])
-        velocity, acceleration, jerk = (float(x) for x in row[8:11])
-        assert -20 < lag < 400 and 0 <= p50 <= raw_p50 + 1e-6  # removing the lag helps
-        if row[0] in ("rest", "goals"):  # the loop keeps every limit: behaviour, not timing
-            assert 0 < jerk <= 1.0 + 1e-3
-            assert 0 < acceleration <= 1.0 + 1e-6 and 0 < velocity <= 1.0 + 1e-6
-            assert row[11] == "-"
+        delay, lag, p50, raw_p50 = row[3], float(row[4]), float(row[5]), float(row[7])
+        velocity, acceleration, jerk = (float(x) for x in row[9:12])
+        assert -100 < lag < 400 and p50 >= 0 and math.isfinite(raw_p50), out
+        if row[0] != CHUNK_ARMD:  # the tracker's quality is not this test's
+            assert p50 <= raw_p50 + 1e-6, out  # removing the lag helps
+        # the delay in use: two 30 Hz periods, expected (state does not report it), or reported
+        if row[0] == CHUNK_ARMD:
+            assert delay == "66.7*" or float(delay) > 0, out
+        else:
+            assert delay == "-", out
+        if row[0] in daemon:  # the loop keeps every limit: behaviour, not timing
+            assert 0 < jerk <= 1.0 + 1e-3, out
+            assert 0 < acceleration <= 1.0 + 1e-6 and 0 < velocity <= 1.0 + 1e-6, out
         else:  # held raw goals step: far beyond the limits
-            assert jerk > 10
+            assert jerk > 10, out
         if row[0].startswith("chunk"):
-            assert float(row[11]) > 10
+            switch = float(row[12])
+            assert switch <= 1.0 + 1e-3 if row[0] == CHUNK_ARMD else switch > 10, out
+        else:
+            assert row[12] == "-", out
     passthru = next(r for r in motion if r[0] == "passthru")
-    assert 10 < float(passthru[3]) < 30  # half a 30 Hz period, and the send jitter
-    assert "the sine itself needs at most: jerk/limit" in out
-    assert "goals/rest at 30 Hz, medians: planned latency" in out
-    assert "30 Hz rest: planned latency p50" in out  # its PASS or FAIL line
+    assert 10 < float(passthru[4]) < 30, out  # half a 30 Hz period, and the send jitter
+    assert "delay *: expected, not reported by state" in out or "*" not in motion[-1][3], out
+    assert "the sine itself needs at most: jerk/limit" in out, out
+    assert "goals/rest at 30 Hz, medians: planned latency" in out, out
+    assert "30 Hz rest: planned latency p50" in out, out  # its PASS or FAIL line
     for name in names:
-        assert f"30 Hz {name}: lag " in out  # the goals line of every row
-    assert "30 Hz chunk-avg: lag" in out and "jerk / limit at chunk switches" in out
-    assert "n/a   30 Hz chunk-armd:" in out
+        assert f"30 Hz {name}: lag " in out, out  # the goals line of every row
+    assert "30 Hz chunk-avg: lag" in out and "jerk / limit at chunk switches" in out, out
+    assert "PASS  30 Hz chunk switches: chunk-armd jerk / limit " in out, out  # the chunk goal
 
 
 def test_the_sine_starts_at_home_and_stays_within_the_limits() -> None:

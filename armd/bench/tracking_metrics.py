@@ -8,8 +8,9 @@ array of shape ``(n, joints)`` sampled on a uniform time grid of spacing ``dt``:
   parabola through the peak and its two neighbours;
 - :func:`tracking_error`, :func:`error_stats`: how far the command is from the
   reference, with and without the lag removed;
-- :func:`position_peaks`, :func:`peak_ratios`, :func:`peak_jerk_near`: peak
-  velocity, acceleration and jerk against the joint limits, from finite differences;
+- :func:`position_peaks`, :func:`peak_ratios`, :func:`peak_jerk_near`,
+  :func:`peak_near`: peak velocity, acceleration and jerk against the joint limits,
+  from finite differences, over a run or near given instants (chunk switches);
 - :func:`hold`: the naive pass-through (the latest target at each control tick:
   what writing raw goals to servos does);
 - :class:`Chunk`, :func:`aggregate`, :func:`play_chunks`: action chunks played the
@@ -28,8 +29,8 @@ import numpy.typing as npt
 
 __all__ = [
     "LEROBOT_NEW_WEIGHT", "NAIVE_NEW_WEIGHT", "Chunk", "Errors", "Peaks", "Played", "aggregate",
-    "error_stats", "hold", "lag_by_xcorr", "peak_jerk_near", "peak_ratios", "play_chunks",
-    "position_peaks", "tracking_error",
+    "error_stats", "hold", "lag_by_xcorr", "peak_jerk_near", "peak_near", "peak_ratios",
+    "play_chunks", "position_peaks", "tracking_error",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -201,10 +202,29 @@ def peak_jerk_near(q: FloatArray, t: FloatArray, events: FloatArray, jerk_limit:
     if len(t) < 4 or len(events) == 0:
         return math.nan
     dt = float(t[1] - t[0])
-    jerk = (np.abs(np.diff(q, 3, axis=0)) / dt**3 / jerk_limit).max(axis=1)
-    middle = t[:-3] + 1.5 * dt
-    near = (np.abs(middle[:, None] - np.asarray(events)[None, :]) <= half_width).any(axis=1)
-    return float(jerk[near].max()) if near.any() else math.nan
+    jerk = np.diff(q, 3, axis=0) / dt**3
+    return peak_near(jerk / jerk_limit, t[:-3] + 1.5 * dt, events, half_width)
+
+
+def peak_near(ratios: FloatArray, times: FloatArray, events: FloatArray,
+              half_width: float) -> float:
+    """Peak |value| (max over joints) of the samples within ``half_width`` of any event.
+
+    Args:
+        ratios: ``(n, joints)`` values, already divided by their limits [-].
+        times: when each sample is [s].
+        events: times of interest (chunk switches) [s].
+        half_width: how far from an event a sample counts [s].
+
+    Returns:
+        The peak [-]; NaN when no sample lies near an event.
+    """
+    values = np.abs(_columns(ratios))
+    if len(values) == 0 or len(events) == 0:
+        return math.nan
+    near = (np.abs(np.asarray(times)[:, None] - np.asarray(events)[None, :])
+            <= half_width).any(axis=1)
+    return float(values[near].max()) if near.any() else math.nan
 
 
 # -- naive pass-through -------------------------------------------------------------
