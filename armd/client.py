@@ -139,16 +139,16 @@ class Streamer:
     session for good: open a new one to stream again.  Leaving the block stops
     the arm (unless ``stop_on_exit`` is False).
 
-    Joint targets are planned to rest one by one (``follow="rest"``, the
-    default for now: one braking distance behind a moving stream), or followed
-    as a reference trajectory (``follow="track"``, experimental; chunks always
-    are): placed on a timeline at their stamp (this process's clock mapped to
-    the daemon's, when ``stamped``) or their arrival, played back ``delay``
-    behind, interpolated and tracked within the limits.
+    Joint targets (and chunks) are followed as a reference trajectory
+    (``follow="track"``, the default): placed on a timeline at their stamp
+    (this process's clock mapped to the daemon's, when ``stamped``) or their
+    arrival, played back ``delay`` behind, interpolated and tracked within the
+    limits.  ``follow="rest"`` plans each target to rest instead (one braking
+    distance behind a moving stream).
     """
 
     def __init__(self, arm: Arm, timeout: float, speed: float, stop_on_exit: bool,
-                 follow: str = "rest", delay: float | None = None,
+                 follow: str = "track", delay: float | None = None,
                  max_step: float | None = None, stamped: bool = False) -> None:
         self.arm = arm
         self.timeout = timeout
@@ -563,7 +563,7 @@ class Arm:
         return lease
 
     def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True,
-               follow: str = "rest", delay: float | None = None,
+               follow: str = "track", delay: float | None = None,
                max_step: float | None = None, stamped: bool = False) -> Streamer:
         """A streaming session: send targets at your own rate (see :class:`Streamer`).
 
@@ -572,9 +572,11 @@ class Arm:
                 arrives for this long [s] (at most 2).
             speed: fraction of the joint limits used to follow, in (0, 1].
             stop_on_exit: stop the arm when the ``with`` block ends.
-            follow: ``rest`` (each target planned to rest) or ``track`` (a
-                reference trajectory; experimental) for joint targets.
-            delay: the daemon's jitter buffer [s]; default two input periods.
+            follow: ``track`` (a reference trajectory, the default) or ``rest``
+                (each target planned to rest) for joint targets.
+            delay: the daemon's jitter buffer [s]; default automatic: two input
+                periods for prompt, clean targets, more for late or noisy ones
+                (at most 0.25 s).
             max_step: joint targets further than this from the reference are
                 dropped [rad]; default: followed at the limits.
             stamped: stamp each target with this process's clock mapped to the

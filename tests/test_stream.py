@@ -16,7 +16,7 @@ import pytest
 from armd.client import Arm
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon, assert_within_limits
+from tests.conftest import REPO, Daemon, assert_within_limits, wait_for_state
 from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
@@ -55,10 +55,11 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
             target = HOME + 0.4 * math.sin(2 * math.pi * k / 45) * np.array([1, -1, 1, 1, 1, 1])
             targets.append(target)
             stream.joints(target)
-        time.sleep(0.4)  # let it reach the last target
-        state = arm.state()
+        # tracked: the stream ends at 1.7 rad/s, so the arm brakes past the last target
+        # (about 0.27 rad at the limits) and comes back to rest on it
+        state = wait_for_state(arm, lambda s: float(np.max(np.abs(s.q_cmd - targets[-1])))
+                               < 1e-6 and float(np.max(np.abs(s.dq_cmd))) < 1e-6, timeout=3)
         assert state.mode == "streaming"
-        np.testing.assert_allclose(state.q_cmd, targets[-1], atol=1e-6)
     streamed = [s for s in recorder.states if s.mode == "streaming"]
     assert len(streamed) > 500  # ~1.5 s at 500 Hz
     assert_within_limits(recorder.states, ROBOT)

@@ -39,7 +39,7 @@ def simulate(robot: Robot, messages: list[tuple[float, FloatArray]], seconds: fl
              timeline: Timeline | None = None, arrivals: list[float] | None = None,
              start: FloatArray | None = None) -> Run:
     """Ticks at 500 Hz; messages (stamp, q) arrive at ``arrivals`` (default: their stamps)."""
-    timeline = Timeline() if timeline is None else timeline
+    timeline = Timeline(limits=KinematicLimits.of(robot)) if timeline is None else timeline
     tracker = Tracker(KinematicLimits.of(robot), DT)
     state = Setpoint.at_rest(centre(robot) if start is None else start)
     arrivals = [m[0] for m in messages] if arrivals is None else arrivals
@@ -51,7 +51,8 @@ def simulate(robot: Robot, messages: list[tuple[float, FloatArray]], seconds: fl
     for k in range(ticks):
         t = k * DT
         while i < len(order) and arrivals[order[i]] <= t + 1e-12:
-            accepted.append(timeline.add(*messages[order[i]]))
+            stamp, q = messages[order[i]]
+            accepted.append(timeline.add(stamp, q, arrivals[order[i]]))
             i += 1
         reference = timeline.sample(t)
         if reference is not None:
@@ -107,24 +108,23 @@ def report(name: str, robot: Robot, rate: float, noise: float, run: Run, timelin
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 @pytest.mark.parametrize("rate", [10.0, 30.0, 100.0])
 def test_a_sine_stream_is_followed_with_the_buffer_lag_only(robot: Robot, rate: float) -> None:
-    timeline = Timeline()
+    timeline = Timeline(limits=KinematicLimits.of(robot))
     run = simulate(robot, stream(robot, rate, 3.6), 3.6, timeline)
     assert_within_limits(robot, run)
     lag, error = lag_and_error(robot, run)
     report(robot.name, robot, rate, 0.0, run, timeline, lag, error)
-    assert timeline.delay == pytest.approx(min(2.0 / rate, 0.1))
+    assert timeline.delay == pytest.approx(2.0 / rate)  # prompt targets: two periods
     if rate == 30.0:
         assert lag <= timeline.delay + 0.010
     if rate == 100.0:
         assert lag <= 0.030
-    # at 10 Hz the 0.1 s cap leaves one period of buffer: the kernel extrapolates
-    assert np.percentile(error, 50) <= (0.015 if rate == 10.0 else 0.005)
+    assert np.percentile(error, 50) <= 0.005
 
 
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 @pytest.mark.parametrize("rate", [10.0, 30.0, 100.0])
 def test_noisy_targets_never_break_the_limits(robot: Robot, rate: float) -> None:
-    timeline = Timeline()
+    timeline = Timeline(limits=KinematicLimits.of(robot))
     run = simulate(robot, stream(robot, rate, 3.6, noise=0.002, seed=int(rate)), 3.6,
                    timeline)
     assert_within_limits(robot, run)
@@ -185,10 +185,10 @@ def test_garbage_references_never_break_a_limit(robot: Robot, seed: int) -> None
     span = robot.upper - robot.lower
     ticks = 2000
     out = np.zeros((3, ticks, robot.dof))
-    reference = Reference(state.q, state.dq, state.ddq, state.ddq)
+    reference = Reference(state.q, state.dq, state.ddq)
     for k in range(ticks):
         if rng.random() < 0.05:  # a new garbage reference, often far outside
-            scale = 10.0 ** rng.uniform(-2, 3, 4)
+            scale = 10.0 ** rng.uniform(-2, 3, 3)
             reference = Reference(robot.lower - span + 3 * span * rng.random(robot.dof),
                                   *(s * rng.normal(size=robot.dof) for s in scale[1:]))
         state = tracker.step(state, reference)

@@ -10,18 +10,18 @@ screen per item (the sender: the zenoh session id a request carries in its
 source info, or ``""`` for a sender that gives none; the exact key; the size)
 files it in that sender's :class:`Mailbox`:
 
-- a stream message replaces the sender's previous one if that one was not yet
-  read (only the newest counts; the one replaced is counted);
+- a stream message joins the sender's newest :data:`MAX_STREAMED` unread
+  ones (a tracked stream needs every target; the one pushed out is counted);
 - a request (goal, control, info, fk, ik, status) joins the sender's queue of
   at most :data:`MAX_QUEUED`; beyond it, or beyond :data:`MAX_SENDERS` senders,
   it is refused with ``unavailable`` (or dropped and counted when even the
   refusals overflow).
 
-It then serves the mailboxes round-robin, one item per sender per round,
-decoding and validating each (the handlers), within a CPU budget
-(:data:`BUSY_SHARE` of one core), letting go of the interpreter between items:
-a flood costs the control loop at most that share, and one sender never
-delays another by more than one item.
+It then serves the mailboxes round-robin, per sender and round its waiting
+stream messages and one request, decoding and validating each (the
+handlers), within a CPU budget (:data:`BUSY_SHARE` of one core), letting go of
+the interpreter between items: a flood costs the control loop at most that
+share, and one sender never delays another by more than one round.
 
 Stops do not wait for any of this: the daemon's stop subscriber raises the
 loop's stop flag in its callback, and a small valid stop or hold goal raises
@@ -49,6 +49,8 @@ log = logging.getLogger(__name__)
 
 #: Requests (goals, control, info) one sender may have waiting [-].
 MAX_QUEUED = 8
+#: Stream messages one sender may have waiting (the oldest give way) [-].
+MAX_STREAMED = 8
 #: Senders served at once; requests from more are refused until some are done [-].
 MAX_SENDERS = 64
 #: Refusals waiting to be sent, beyond which excess requests are dropped unanswered [-].
@@ -93,20 +95,21 @@ class Arrival:
 class Mailbox:
     """One sender's items waiting for the ingestion thread."""
 
-    stream: tuple[Any, Arrival] | None = None
+    streams: deque[tuple[Any, Arrival]] = field(
+        default_factory=lambda: deque(maxlen=MAX_STREAMED))
     requests: deque[tuple[str, Any, Arrival]] = field(default_factory=deque)
 
     @property
     def empty(self) -> bool:
         """True when nothing waits."""
-        return self.stream is None and not self.requests
+        return not self.streams and not self.requests
 
 
 @dataclass
 class IntakeCounters:
     """What ingestion dropped or refused, for state and the rate-limited event."""
 
-    streams_replaced: int = 0  # stream messages replaced by a newer one before being read
+    streams_replaced: int = 0  # stream messages pushed out by newer ones before being read
     oversized: int = 0  # payloads over their key's size limit, never decoded
     refused: int = 0  # requests refused: their sender's queue, or the senders, were full
     unanswered: int = 0  # requests dropped without an answer: even the refusals were full
@@ -256,13 +259,13 @@ class Intake:
                     self._file(kind, sender, item, arrival)
 
     def _file_stream(self, sender: str, sample: Any, arrival: Arrival) -> None:
-        """A stream sample replaces the sender's unread one."""
+        """A stream sample joins the sender's unread ones (the oldest beyond the bound go)."""
         with self._lock:
             box = self._mailbox(sender)
-            if box is None or box.stream is not None:
+            if box is None or len(box.streams) == MAX_STREAMED:
                 self.counters.streams_replaced += 1
             if box is not None:
-                box.stream = (sample, arrival)
+                box.streams.append((sample, arrival))
 
     def _file(self, kind: str, sender: str, item: Any, arrival: Arrival) -> None:
         """Queue a request of ``kind`` from ``sender``, or its refusal."""
@@ -334,7 +337,7 @@ class Intake:
             log.exception("ingestion housekeeping failed")
 
     def _round(self) -> list[Callable[[], None]]:
-        """Take the waiting refusals and one item per sender (its stream message first)."""
+        """Take the waiting refusals, and per sender its stream messages and one request."""
         work: list[Callable[[], None]] = []
         with self._lock:
             while self._refusals:
@@ -346,9 +349,8 @@ class Intake:
                          for client_id, present in tokens.items()]
             for sender in list(self._mailboxes):
                 box = self._mailboxes[sender]
-                if box.stream is not None:
-                    sample, arrival = box.stream
-                    box.stream = None
+                while box.streams:
+                    sample, arrival = box.streams.popleft()
                     work.append(self._bind("stream", sender, sample, arrival))
                 if box.requests:
                     kind, item, arrival = box.requests.popleft()

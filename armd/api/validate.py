@@ -465,7 +465,7 @@ TRACK_FIELDS = ("follow", "stamp", "delay", "max_step")
 
 def _track_options(message: dict[str, Any], kind: str) -> TrackOptions:
     """``follow``, ``stamp``, ``delay``, ``max_step`` (and a chunk's ``dt``, ``t0``)."""
-    follow = message.get("follow", "rest") if kind == "joint" else "track"
+    follow = message.get("follow", "track") if kind == "joint" else "track"
     if follow not in FOLLOW_MODES:
         raise RequestError("invalid", f"follow {show(follow)} is not one of "
                            f"{', '.join(FOLLOW_MODES)}")

@@ -294,14 +294,18 @@ class ControlLoop:
             raise BackendError("the control loop ended before it started")
 
     def stream(self, command: StreamCommand, epoch: int | None = None) -> None:
-        """Follow a stream message from the next tick (only the newest of a session counts).
+        """Follow a stream message from the next tick.
+
+        Of a session's messages waiting for the same tick only the newest
+        counts, except for tracked ones (every target goes on the timeline).
 
         Args:
             command: the validated message.
             epoch: the :attr:`stop_epoch` when it arrived (default: now).
         """
         def compare(last: _GoalRecord | StreamCommand) -> str:
-            if not isinstance(last, StreamCommand) or last.key != command.key:
+            if not isinstance(last, StreamCommand) or last.key != command.key \
+                    or command.tracked:  # a timeline needs every target
                 return "add"
             return "replace" if command.seq > last.seq else "drop"
 
@@ -803,8 +807,8 @@ class ControlLoop:
             self._count_ignored(command.key)
             return
         if stream is not None and stream.key == command.key:
-            if command.seq <= stream.seq:  # older, even after a watchdog stop: never followed
-                stream.ignored += 1
+            if command.seq <= stream.seq and not (stream.active and _placed_by_stamp(command)):
+                stream.ignored += 1  # older, even after a watchdog stop: never followed
                 return
             if not stream.active:
                 self._start_stream(t, command)
@@ -812,7 +816,8 @@ class ControlLoop:
             self._start_stream(t, command)
         stream = self._stream
         assert stream is not None
-        stream.seq, stream.last_at, stream.timeout = command.seq, t, command.timeout
+        stream.seq, stream.last_at = max(stream.seq, command.seq), t
+        stream.timeout = command.timeout
         stream.type = command.type
         stream.received += 1
         self._follow(t, command)
@@ -859,9 +864,9 @@ class ControlLoop:
         """Put a joint or chunk message on its stream's timeline (a new tracker if need be)."""
         motion = self._motion
         if not (isinstance(motion, TrackingMotion) and motion.key == command.key):
-            motion = TrackingMotion(command.key, self.planner.limits.scaled(command.speed),
-                                    1.0 / self.config.rate, self._current(t), t,
-                                    command.track.delay, command.track.max_step)
+            motion = TrackingMotion(command.key, self.planner.limits, 1.0 / self.config.rate,
+                                    self._current(t), t, command.track.delay,
+                                    command.track.max_step, command.speed)
             self._motion = motion
         refused = motion.add(command, t)
         stream = self._stream
@@ -1040,17 +1045,29 @@ def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:
     return None if record is None else GoalRef(record.id, record.status.value)
 
 
+def _placed_by_stamp(command: StreamCommand) -> bool:
+    """Whether a late message (an older ``seq``) still counts: a stamped tracked target.
+
+    Its stamp places it, and the timeline refuses it if that time is already
+    played.  Not a chunk: a late chunk would replace the rows of the newer one.
+    """
+    return command.tracked and command.type == "joint" and command.track.stamp is not None
+
+
 def _superseding(request: _GoalRecord | StreamCommand,
                  later: list[_GoalRecord | StreamCommand]) -> Any:
     """The first later request of the same tick that replaces ``request``, or None.
 
     Planning a motion only to replace it within the tick would waste the tick:
     an arm motion or a stream message gives way to any later arm goal (or, for
-    a stream message, a later one of any stream), a gripper goal to a later
-    gripper goal, a stop or hold goal, or a goal naming every joint.
+    a stream message, a later one of any stream but a tracked message's own),
+    a gripper goal to a later gripper goal, a stop or hold goal, or a goal
+    naming every joint.
     """
     if isinstance(request, StreamCommand):
         for other in later:
+            if isinstance(other, StreamCommand) and other.key == request.key and request.tracked:
+                continue  # a timeline needs every target of its stream
             if isinstance(other, StreamCommand) or not isinstance(other.goal, GripperGoal):
                 return other
         return None

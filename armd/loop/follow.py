@@ -9,12 +9,15 @@ arrives.
 
 Chunks (``{"type": "chunk", "q": rows, "dt", "t0"?}``): row k is meant to be
 reached at ``t0 + k dt`` (default ``t0``: its arrival plus the delay), so it is
-placed on the timeline at ``t0 + k dt - delay``.  Where a chunk overlaps targets
-already waiting, the two are cross-faded over the overlap, the old one's weight
-falling from 1 to 0 along a quintic smoothstep (zero slope and curvature at both
-ends), and the old targets are replaced: the reference then has continuous
-position, velocity and acceleration across the switch, and the tracker holds
-the limits in any case.
+placed on the timeline at ``t0 + k dt - delay``.  Rows for times the reference
+already reads (up to the played time plus the smoothing) are skipped: the path
+there stays as it was.  Where the rest overlap targets already waiting, the
+two are cross-faded from the first of them, the old one's weight falling from 1
+to 0 along a quintic smoothstep (zero slope and curvature at both ends) over
+the shortest fade that keeps its acceleration within half the limit (at least
+0.1 s, at most the overlap), and the old targets after it are replaced: the
+reference then has continuous position, velocity and acceleration across the
+switch, and the tracker holds the limits in any case.
 """
 
 from __future__ import annotations
@@ -24,9 +27,16 @@ import math
 import numpy as np
 
 from armd.loop.stream import StreamCommand
-from armd.loop.tracking import Timeline, Tracker
+from armd.loop.tracking import ArrivalClock, Timeline, Tracker
 from armd.robot import FloatArray
-from armd.trajectory import KinematicLimits, Setpoint
+from armd.trajectory import KinematicLimits, Motion, PlanningError, Setpoint, TrajectoryPlanner
+
+#: Peak second derivative of the quintic smoothstep on [0, 1] (10 / sqrt(3)) [-].
+SMOOTHSTEP_PEAK = 10.0 / math.sqrt(3.0)
+#: Share of the acceleration limit a chunk's cross-fade may ask for [-].
+FADE_SHARE = 0.5
+#: Shortest cross-fade between chunks [s].
+MIN_FADE = 0.1
 
 
 def smoothstep(x: FloatArray) -> FloatArray:
@@ -41,20 +51,28 @@ class TrackingMotion:
 
     Args:
         key: the stream it follows: (sender, session).
-        limits: the joint limits (scaled by the stream's speed).
+        limits: the joint limits: the stream is followed within them scaled by
+            ``speed``, and a state beyond those (from the motion before) is
+            brought back within the limits themselves.
         dt: the control period [s].
         start: the commanded state to start from.
         t: loop time of ``start`` [s].
         delay: the jitter buffer [s], or None: two input periods.
         max_step: targets further than this from the reference are dropped [rad].
+        speed: fraction of the limits used to follow, in (0, 1].
     """
 
     def __init__(self, key: tuple[str, str], limits: KinematicLimits, dt: float,
                  start: Setpoint, t: float, delay: float | None,
-                 max_step: float | None) -> None:
+                 max_step: float | None, speed: float = 1.0) -> None:
         self.key = key
-        self.timeline = Timeline(delay, max_step=max_step)
-        self.tracker = Tracker(limits, dt)
+        following = limits.scaled(speed)
+        self.timeline = Timeline(delay, max_step=max_step, limits=following)
+        self.clock = ArrivalClock()  # stamps for joint targets sent without one
+        self.tracker = Tracker(following, dt, hard=limits)
+        self.planner = TrajectoryPlanner(limits)
+        self.speed = speed
+        self._settle: tuple[float | None, Motion] | None = None  # (newest stamp, rest motion)
         self.dt = dt
         self.dropped = 0  # targets refused: beyond max_step, late, repeated
         self._state = start
@@ -80,8 +98,8 @@ class TrackingMotion:
         options = command.track
         arrival = arrival if command.received is None else command.received
         if command.type != "chunk":
-            stamp = arrival if options.stamp is None else options.stamp
-            refused = 0 if self.timeline.add(stamp, command.values) else 1
+            stamp = self.clock.stamp(arrival) if options.stamp is None else options.stamp
+            refused = 0 if self.timeline.add(stamp, command.values, arrival) else 1
         else:
             refused = self._add_chunk(command.values, options.dt, options.t0, arrival)
         self.dropped += refused
@@ -89,35 +107,78 @@ class TrackingMotion:
 
     def _add_chunk(self, rows: FloatArray, spacing: float, t0: float | None,
                    arrival: float) -> int:
-        delay = self.timeline.delay
+        timeline = self.timeline
+        delay = timeline.delay
         start = (arrival + delay if t0 is None else t0) - delay
         stamps: FloatArray = start + spacing * np.arange(len(rows), dtype=float)
+        # the reference now reads the path up to played + w: from there on it may change
+        keep = stamps > timeline.played + timeline.smoothing
+        stamps, rows = stamps[keep], rows[keep]
+        if not len(stamps):
+            return 0  # every row is for a time already played: nothing to change
         blended = self._cross_fade(stamps, rows)
-        self.timeline.discard_from(float(stamps[0]))
-        return sum(not self.timeline.add(float(s), q) for s, q in zip(stamps, blended,
-                                                                        strict=True))
+        timeline.discard_from(float(stamps[0]))
+        return sum(not timeline.add(float(s), q) for s, q in zip(stamps, blended, strict=True))
 
     def _cross_fade(self, stamps: FloatArray, rows: FloatArray) -> FloatArray:
-        """The chunk's rows blended with what waits on the timeline where they overlap."""
+        """The chunk's rows blended into the path waiting on the timeline where they overlap.
+
+        The fade lasts as long as the overlap, but no longer than it takes for
+        the smoothstep's peak acceleration (5.77 x the gap / its duration^2) to
+        stay within :data:`FADE_SHARE` of the limit, and at least
+        :data:`MIN_FADE`: the newer chunk takes over as soon as the limits allow.
+        """
         old_end = self.timeline.last_stamp
         if old_end is None or old_end <= stamps[0]:
             return rows
         old = np.array([self.timeline.position_at(float(s)) for s in stamps])
-        weight = smoothstep((stamps - stamps[0]) / (old_end - stamps[0]))
-        overlap = stamps <= old_end
-        blended = rows.copy()
-        blended[overlap] = ((1.0 - weight[overlap, None]) * old[overlap]
-                            + weight[overlap, None] * rows[overlap])
+        gap = float(np.max(np.abs(rows[0] - old[0]) / self.tracker.limits.acceleration))
+        fade = min(max(math.sqrt(SMOOTHSTEP_PEAK * gap / FADE_SHARE), MIN_FADE),
+                   old_end - stamps[0])
+        weight = smoothstep((stamps - stamps[0]) / fade)[:, None]
+        blended: FloatArray = (1.0 - weight) * old + weight * rows
         return blended
 
     def sample(self, t: float) -> Setpoint:
         """The commanded state at loop time ``t`` [s]: the tracker advanced tick by tick."""
         while self._t + 0.5 * self.dt < t:  # a missed tick is stepped through, not skipped
             self._t += self.dt
-            reference = self.timeline.sample(self._t)
-            self._state = self.tracker.step(
-                self._state, reference if reference is not None
-                else Setpoint.at_rest(self._state.q))
+            self._state = self._next(self._t)
         state = self._state
         self.target = state.q.copy()
         return Setpoint(state.q.copy(), state.dq.copy(), state.ddq.copy())
+
+    def _next(self, t: float) -> Setpoint:
+        """The commanded state at tick time ``t`` [s], one tick after the last.
+
+        The tracker follows the reference; once the reference has run out (no
+        target came for a period past the newest), a time-optimal jerk-limited
+        motion brings the arm to rest on the newest target, until a new one comes.
+        """
+        reference = self.timeline.sample(t)
+        if reference is None:
+            return self.tracker.step(self._state, Setpoint.at_rest(self._state.q))
+        last, target = self.timeline.last_stamp, self.timeline.last_target
+        if not self.timeline.ran_out or target is None:
+            self._settle = None
+            return self.tracker.step(self._state, reference)
+        if self._settle is None or self._settle[0] != last:
+            motion = self._rest_on(target, t - self.dt)
+            if motion is None:
+                return self.tracker.step(self._state, reference)
+            self._settle = (last, motion)
+        return self._settle[1].sample(t)
+
+    def _rest_on(self, target: FloatArray, t: float) -> Motion | None:
+        """A direct time-optimal motion from now to rest on ``target``, or None.
+
+        None (the tracker goes on, and this is tried again next tick) when the
+        commanded state is beyond the following limits or the direct plan would
+        leave the position limits: the planner would then brake first,
+        synchronised, which is not the shortest stop for every joint.
+        """
+        try:
+            motion = self.planner.to_position(self._state, target, t, self.speed)
+        except PlanningError:
+            return None
+        return motion if len(motion.segments) == 1 else None

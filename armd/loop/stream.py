@@ -54,20 +54,21 @@ class TrackOptions:
     """How a joint or chunk stream message is followed (its own fields).
 
     Attributes:
-        follow: ``rest`` (the default for now): each target is planned to rest,
-            one braking distance behind a moving stream; ``track`` (experimental,
-            and always for chunks): the targets are a reference trajectory, placed
-            on a timeline, buffered, interpolated and tracked within the limits.
+        follow: ``track`` (the default, and always for chunks): the targets are
+            a reference trajectory, placed on a timeline, buffered, interpolated
+            and tracked within the limits; ``rest``: each target is planned to
+            rest, one braking distance behind a moving stream.
         stamp: when the target is meant for [s, the daemon's loop clock], or
-            None: its arrival.
-        delay: the jitter buffer [s], or None: two input periods (at most 0.1 s).
+            None: its arrival (with the jitter smoothed out).
+        delay: the jitter buffer [s], or None: automatic (two input periods for
+            prompt, clean targets; more for late or noisy ones; at most 0.25 s).
         max_step: a target further than this from the reference is dropped [rad],
             or None: it is followed at the limits (clamped).
         dt: spacing of a chunk's rows [s] (0 for a single target).
         t0: when a chunk's first row is meant for [s, daemon clock], or None.
     """
 
-    follow: str = "rest"
+    follow: str = "track"
     stamp: float | None = None
     delay: float | None = None
     max_step: float | None = None
@@ -111,6 +112,11 @@ class StreamCommand:
     def key(self) -> tuple[str, str]:
         """The stream it belongs to: (sender, session)."""
         return (self.sender, self.session)
+
+    @property
+    def tracked(self) -> bool:
+        """Whether it goes on a timeline (a chunk, or joint targets tracked): every one counts."""
+        return self.type == "chunk" or (self.type == "joint" and self.track.follow == "track")
 
 
 class VelocityTracker:

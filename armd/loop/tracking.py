@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -42,24 +43,40 @@ from armd.robot import FloatArray
 from armd.trajectory import KinematicLimits, Setpoint
 
 #: Targets kept on the timeline.
-CAPACITY = 64
-#: Largest default playback delay [s].
-MAX_DELAY = 0.1
+CAPACITY = 256
+#: Largest automatic playback delay [s].
+MAX_DELAY = 0.25
 #: Input period assumed until two targets have come [s].
 DEFAULT_PERIOD = 0.02
-#: Targets whose spacing estimates the input period.
-PERIOD_WINDOW = 16
-#: Fastest rate at which the automatic delay follows the period estimate [s per s].
+#: Targets whose spacing estimates the input period (and whose roughness, the noise).
+PERIOD_WINDOW = 24
+#: Fastest rate at which the delay moves towards what it should be [s per s].
 DELAY_SLEW = 0.1
+#: Shortest smoothing half-width, as a share of the input period [-].
+MIN_SMOOTHING = 0.25
+#: Share of the acceleration limit that the target noise may take in the reference [-].
+NOISE_SHARE = 0.5
+#: Share of the way an arrival pulls the smoothed arrival clock [-].
+CLOCK_GAIN = 0.1
+#: Input periods an arrival may be off its predicted stamp before the clock follows it.
+CLOCK_RESYNC = 2.0
+FF_FADE = None
+#: Least share of the acceleration limit the position correction counts on [-].
+CORRECTION_FLOOR = 0.25
 #: Distance the guard keeps from the position limits [rad].
 POSITION_MARGIN = 1e-4
-#: Offset [s] at which slopes are read, so that points on a target (up to rounding) all
-#: read the segment after it.
-_NUDGE = 1e-7
 #: Share of the velocity limit the guard keeps clear (absorbs rounding) [-].
 VELOCITY_MARGIN = 1e-5
 #: Bisection steps of the position guard (resolution 2 J dt / 2**steps).
 _BISECTIONS = 24
+#: Targets between two noise estimates [-].
+NOISE_EVERY = 4
+#: How long a noise estimate holds the smoothing wide [s].
+NOISE_MEMORY = 2.0
+#: The third difference of white noise of standard deviation s has a 75th percentile
+#: of its absolute value of about this times s (1.15 sqrt(20); a step in the targets
+#: touches fewer than a quarter of them, and a still stretch is not remembered).
+_THIRD_DIFFERENCE_P75 = 1.15 * float(np.sqrt(20.0))
 
 
 class Reference(NamedTuple):
@@ -69,65 +86,123 @@ class Reference(NamedTuple):
         q: positions [rad].
         dq: velocities [rad/s].
         ddq: accelerations [rad/s^2].
-        jerk: jerks [rad/s^3] (feed-forward for the tracker).
     """
 
     q: FloatArray
     dq: FloatArray
     ddq: FloatArray
-    jerk: FloatArray
+
+
+class ArrivalClock:
+    """Stamps for targets sent without one: their arrival times, jitter smoothed out.
+
+    A periodic sender's messages arrive with jitter (scheduling, the network,
+    the ingestion's polling); placed at their raw arrival times, the path
+    through them would wiggle in time, and so in velocity.  Each arrival is
+    stamped instead on the sender's grid as predicted (the previous stamp plus
+    a whole number of median arrival spacings, more than one after a gap),
+    moved :data:`CLOCK_GAIN` of the way towards the arrival.  An arrival more
+    than :data:`CLOCK_RESYNC` periods off its stamp (a new rate, a long
+    stall) is stamped as it is.
+    """
+
+    def __init__(self) -> None:
+        self._last: float | None = None
+        self._arrivals: deque[float] = deque(maxlen=PERIOD_WINDOW)
+
+    def stamp(self, arrival: float) -> float:
+        """The stamp [s] of a target that arrived at loop time ``arrival`` [s]."""
+        self._arrivals.append(arrival)
+        last = self._last
+        gaps = np.diff(np.asarray(self._arrivals))
+        gaps = gaps[gaps > 0]
+        stamp = arrival
+        if last is not None and gaps.size:
+            period = float(np.median(gaps))
+            predicted = last + period * max(round((arrival - last) / period), 1)
+            if abs(arrival - predicted) <= CLOCK_RESYNC * period:
+                stamp = predicted + CLOCK_GAIN * (arrival - predicted)
+            stamp = max(stamp, last + 1e-6)
+        self._last = stamp
+        return stamp
 
 
 class Timeline:
     """Jitter buffer of streamed targets and the smooth reference through them.
 
+    The reference at loop time t is the path through the targets (straight
+    between them) at ``tau = t - delay``, smoothed by a centred triangular
+    kernel of half-width ``w``.  To be a function of targets that have
+    arrived, the kernel's reach ``tau + w`` must lie before the stamp of a
+    target that has come: with input period P and lateness L (how long after
+    its stamp a target arrives, the 90th percentile of the recent ones), that
+    takes ``delay >= P + w + L``.  The automatic delay is exactly that, with
+    ``w`` the larger of ``P - L`` (so about two periods in all on a prompt
+    link) and what the targets' noise needs to stay within
+    :data:`NOISE_SHARE` of the acceleration limit; a delay given by the sender
+    sets ``w`` to what fits in it.
+
     Args:
-        delay: playback delay [s]; None: two input periods (estimated from the
-            stamps), at most ``max_delay``.
-        smoothing: half-width of the smoothing kernel [s]; None: the delay less
-            one input period (one period with the default delay), at least half
-            the delay.
+        delay: playback delay [s]; None: automatic (see above), at most ``max_delay``.
         max_step: largest distance [rad] (any joint) a target may be from the
             current reference to be accepted; None: accept it (the tracker then
             follows it at the limits).
+        limits: the joint limits, whose acceleration limits the targets' noise
+            may take a share of; None: no noise allowance.
         capacity: targets kept.
         max_delay: cap of the automatic delay [s].
     """
 
-    def __init__(self, delay: float | None = None, smoothing: float | None = None,
-                 max_step: float | None = None, capacity: int = CAPACITY,
+    def __init__(self, delay: float | None = None, max_step: float | None = None,
+                 limits: KinematicLimits | None = None, capacity: int = CAPACITY,
                  max_delay: float = MAX_DELAY) -> None:
         self.fixed_delay = delay
-        self.fixed_smoothing = smoothing
         self.max_step = max_step
+        self.limits = limits
         self.capacity = capacity
         self.max_delay = max_delay
         self._stamps: list[float] = []
         self._targets: list[FloatArray] = []
-        self._recent: list[float] = []  # stamps of the latest accepted targets, in order
-        self._delay = delay if delay is not None else max_delay
+        self._line: Polyline | None = None  # the path, built when first needed
+        self._recent: deque[tuple[float, FloatArray]] = deque(maxlen=PERIOD_WINDOW)
+        self._lateness: deque[float] = deque(maxlen=PERIOD_WINDOW)
+        self._period = DEFAULT_PERIOD
+        self._noise_needs: deque[tuple[float, float]] = deque()  # (stamp, width needed [s])
+        self._noise_width = 0.0  # the widest of them [s]
+        self._noted = 0  # targets noted
+        self._wanted_delay = self._smoothing = 0.0
+        self._late = 0.0
+        self._delay = delay if delay is not None else 2.0 * DEFAULT_PERIOD
         self._played = -np.inf  # latest reference time played [s]
         self._clock = -np.inf  # loop time of the latest sample [s]
         self._last: FloatArray | None = None  # latest reference position [rad]
+        self._widths()
 
     @property
     def period(self) -> float:
         """Estimated input period [s]: the median spacing of recent stamps."""
-        gaps = np.diff(sorted(self._recent))
-        gaps = gaps[gaps > 0]
-        return float(np.median(gaps)) if gaps.size else DEFAULT_PERIOD
+        return self._period
 
     @property
     def delay(self) -> float:
         """Playback delay in use [s]."""
         return self._delay
 
+
+    @property
+    def lateness(self) -> float:
+        """How late after their stamps targets arrive [s] (90th percentile, at least 0)."""
+        return self._late
+
     @property
     def smoothing(self) -> float:
         """Half-width of the smoothing kernel in use [s]."""
-        if self.fixed_smoothing is not None:
-            return max(self.fixed_smoothing, 1e-4)
-        return max(self._delay - self.period, 0.5 * self._delay, 1e-4)
+        return self._smoothing
+
+    @property
+    def wanted_delay(self) -> float:
+        """The automatic delay the timeline moves towards [s] (see the class)."""
+        return self._wanted_delay
 
     @property
     def played(self) -> float:
@@ -137,8 +212,13 @@ class Timeline:
     def __len__(self) -> int:
         return len(self._stamps)
 
-    def add(self, stamp: float, q: FloatArray) -> bool:
+    def add(self, stamp: float, q: FloatArray, arrival: float | None = None) -> bool:
         """Place target ``q`` [rad] at loop time ``stamp`` [s].
+
+        Args:
+            stamp: when the target is for [s, loop time].
+            q: the target [rad].
+            arrival: when it arrived [s, loop time], for the lateness; None: not counted.
 
         Returns:
             Whether it was accepted: False when not finite, already played (or a
@@ -156,11 +236,10 @@ class Timeline:
             return False
         self._stamps.insert(i, stamp)
         self._targets.insert(i, target)
-        self._recent = [*self._recent[-(PERIOD_WINDOW - 1):], stamp]
+        self._line = None
         if len(self._stamps) > self.capacity:
             del self._stamps[0], self._targets[0]
-        if len(self._stamps) == 2 and self.fixed_delay is None:
-            self._delay = min(2.0 * self.period, self.max_delay)  # path was still: no jump
+        self._note(stamp, target, arrival)
         return True
 
     @property
@@ -168,25 +247,44 @@ class Timeline:
         """Stamp of the newest target [s], or None when there is none."""
         return self._stamps[-1] if self._stamps else None
 
+    @property
+    def last_target(self) -> FloatArray | None:
+        """The newest target [rad], or None when there is none."""
+        return self._targets[-1] if self._targets else None
+
+    @property
+    def ran_out(self) -> bool:
+        """Whether the reference has used up its one period of extrapolation.
+
+        True once the kernel's reach ``played + w`` passes the newest target by
+        one input period: no target came to continue the path, so the arm
+        should come to rest on the newest one.
+        """
+        if not self._stamps or not np.isfinite(self._played):
+            return False
+        return self._played + self.smoothing >= self._stamps[-1] + self._period
+
     def position_at(self, x: float) -> FloatArray:
         """The (unsmoothed) path through the targets at time ``x`` [s]; needs a target."""
-        return self._path(x)
+        q: FloatArray = self._path(np.array([x]))[0]
+        return q
 
     def discard_from(self, stamp: float) -> None:
         """Forget the targets at or after ``stamp`` [s] (a newer chunk replaces them)."""
         k = bisect.bisect_left(self._stamps, stamp)
         del self._stamps[k:], self._targets[k:]
+        self._line = None
 
     def clear(self) -> None:
         """Forget every target (a new stream starts afresh)."""
-        self.__init__(self.fixed_delay, self.fixed_smoothing, self.max_step,  # type: ignore[misc]
-                      self.capacity, self.max_delay)
+        self.__init__(self.fixed_delay, self.max_step,  # type: ignore[misc]
+                      self.limits, self.capacity, self.max_delay)
 
     def sample(self, t: float) -> Reference | None:
         """The reference at loop time ``t`` [s], played ``delay`` behind; None before any target.
 
-        Played time never goes back; the automatic delay follows the period
-        estimate at a rate of at most :data:`DELAY_SLEW`.
+        Played time never goes back; the automatic delay moves towards what it
+        needs at a rate of at most :data:`DELAY_SLEW`.
         """
         if not self._stamps:
             return None
@@ -195,11 +293,52 @@ class Timeline:
         self._played, self._clock = tau, t
         w = self.smoothing
         self._prune(tau - w)
-        reference = Reference(self._smoothed(tau, w), self._velocity(tau, w),
-                              self._second_difference(self._path, tau, w),
-                              self._second_difference(self._slope, tau + _NUDGE, w))
+        reference = self._smoothed(tau, w)
         self._last = reference.q
         return reference
+
+    def _note(self, stamp: float, target: FloatArray, arrival: float | None) -> None:
+        """Update the period, lateness and noise estimates with an accepted target."""
+        self._recent.append((stamp, target))
+        if arrival is not None:
+            self._lateness.append(arrival - stamp)
+            late = sorted(self._lateness)
+            self._late = max(late[int(0.9 * (len(late) - 1))], 0.0)
+        stamps = sorted(s for s, _ in self._recent)
+        gaps = sorted(b - a for a, b in itertools.pairwise(stamps) if b > a)
+        if gaps:
+            self._period = gaps[len(gaps) // 2]
+        self._noted += 1
+        if len(stamps) >= 8 and self.limits is not None and self._noted % NOISE_EVERY == 0:
+            recent = sorted(self._recent, key=lambda item: item[0])
+            self._note_noise(stamp, np.array([q for _, q in recent]), self.limits.acceleration)
+        self._widths()
+        if len(self._stamps) == 2 and self.fixed_delay is None:
+            self._delay = self._wanted_delay  # the path was still: no jump
+
+    def _note_noise(self, stamp: float, targets: FloatArray, acceleration: FloatArray) -> None:
+        """Remember the smoothing half-width the recent targets' noise needs [s]."""
+        third = np.diff(targets, n=3, axis=0)
+        noise = np.percentile(np.abs(third), 75, axis=0) / _THIRD_DIFFERENCE_P75
+        # the kernel's acceleration of noise s peaks near 3 sqrt(6) s / w^2
+        need = np.sqrt(3.0 * np.sqrt(6.0) * noise / (NOISE_SHARE * acceleration))
+        needs = self._noise_needs
+        needs.append((stamp, float(np.max(need))))
+        while needs and needs[0][0] < stamp - NOISE_MEMORY:
+            needs.popleft()
+        self._noise_width = max(need for _, need in needs)
+
+    def _widths(self) -> None:
+        """The automatic delay and the smoothing from the estimates (see the class)."""
+        period, late, noise = self._period, self._late, self._noise_width
+        least = MIN_SMOOTHING * period
+        self._wanted_delay = min(period + max(period - late, least, noise) + late,
+                                 self.max_delay)
+        if self.fixed_delay is None:
+            fits = max(self._wanted_delay - period - late, noise)
+        else:
+            fits = self.fixed_delay - period - late
+        self._smoothing = max(fits, least, 1e-4)
 
     def _too_far(self, target: FloatArray) -> bool:
         reference = self._last if self._last is not None else (
@@ -209,154 +348,150 @@ class Timeline:
     def _update_delay(self, t: float) -> None:
         if self.fixed_delay is not None or len(self._stamps) < 2:
             return
-        wanted = min(2.0 * self.period, self.max_delay)
         step = DELAY_SLEW * max(t - self._clock, 0.0) if np.isfinite(self._clock) else 0.0
-        self._delay += float(np.clip(wanted - self._delay, -step, step))
+        self._delay += float(np.clip(self.wanted_delay - self._delay, -step, step))
 
     def _prune(self, earliest: float) -> None:
         """Drop targets no longer needed before ``earliest`` [s], keeping one before it."""
         k = bisect.bisect_right(self._stamps, earliest) - 1
         if k > 0:
             del self._stamps[:k], self._targets[:k]
+            self._line = None
 
-    def _last_slope(self) -> FloatArray:
-        if len(self._stamps) < 2:
-            return np.zeros_like(self._targets[-1])
-        span = self._stamps[-1] - self._stamps[-2]
-        slope: FloatArray = (self._targets[-1] - self._targets[-2]) / span
-        return slope
+    def _polyline(self) -> Polyline:
+        """The path through the targets (rebuilt when they change), extrapolation included.
 
-    def _path(self, x: float) -> FloatArray:
-        """The piecewise-linear path through the targets at time ``x`` [s].
-
-        Held before the first target; past the last, extrapolated for one
-        period, then back to the last target in another and held there.
+        Held before the first target; past the last, out along the last slope
+        for one period, back to the last target in another, then held there.
         """
-        stamps, targets = self._stamps, self._targets
-        if x <= stamps[0]:
-            return targets[0]
-        if x >= stamps[-1]:
-            period = self.period
-            d = x - stamps[-1]
-            reach = d if d <= period else max(2.0 * period - d, 0.0)
-            q: FloatArray = targets[-1] + self._last_slope() * reach
-            return q
-        k = bisect.bisect_right(stamps, x) - 1
-        f = (x - stamps[k]) / (stamps[k + 1] - stamps[k])
-        q = targets[k] + f * (targets[k + 1] - targets[k])
+        if self._line is None:
+            stamps, targets = np.array(self._stamps), np.array(self._targets)
+            if len(stamps) >= 2:
+                slope = (targets[-1] - targets[-2]) / (stamps[-1] - stamps[-2])
+                period = self._period
+                stamps = np.append(stamps, stamps[-1] + period * np.array([1.0, 2.0]))
+                targets = np.vstack([targets, targets[-1] + slope * period, targets[-1]])
+            self._line = Polyline(stamps, targets)
+        return self._line
+
+    def _path(self, x: FloatArray) -> FloatArray:
+        """The path through the targets at times ``x`` [s], (len(x), dof)."""
+        q, _, _ = self._polyline().at(x)
         return q
 
-    def _slope(self, x: float) -> FloatArray:
-        """Time derivative of :meth:`_path` at ``x`` [s] (right-hand) [rad/s]."""
-        stamps, targets = self._stamps, self._targets
-        if x < stamps[0] or len(stamps) < 2:
-            return np.zeros_like(targets[0])
-        if x >= stamps[-1]:
-            d, period = x - stamps[-1], self.period
-            sign = 1.0 if d < period else (-1.0 if d < 2.0 * period else 0.0)
-            slope: FloatArray = sign * self._last_slope()
-            return slope
-        k = bisect.bisect_right(stamps, x) - 1
-        slope = (targets[k + 1] - targets[k]) / (stamps[k + 1] - stamps[k])
-        return slope
+    def _smoothed(self, tau: float, w: float) -> Reference:
+        """The path smoothed by the triangular kernel of half-width ``w`` around ``tau``.
 
-    def _pieces(self, tau: float, w: float) -> list[float]:
-        """Breakpoints of the path and of the kernel in [tau - w, tau + w] [s]."""
-        low, high = tau - w, tau + w
-        points = {low, tau, high}
-        points.update(s for s in self._stamps if low < s < high)
-        if len(self._stamps) >= 2:
-            period = self.period
-            end = self._stamps[-1]
-            points.update(p for p in (end + period, end + 2.0 * period) if low < p < high)
-        return sorted(points)
+        The triangle is a box of width w convolved with itself, so the smoothed
+        path is the second difference, at spacing w, of the path's second
+        integral (divided by w^2), its velocity that of the first integral and
+        its acceleration that of the path: exact, from three evaluations.
+        """
+        q, first, second = self._polyline().at(np.array([tau - w, tau, tau + w]))
+        scale = 1.0 / (w * w)
+        return Reference((second[0] - 2.0 * second[1] + second[2]) * scale,
+                         (first[0] - 2.0 * first[1] + first[2]) * scale,
+                         (q[0] - 2.0 * q[1] + q[2]) * scale)
 
-    @staticmethod
-    def _kernel(s: float, w: float) -> float:
-        """Triangular kernel of half-width ``w`` [s] (unit area) at offset ``s`` [s]."""
-        return max(w - abs(s), 0.0) / (w * w)
 
-    def _smoothed(self, tau: float, w: float) -> FloatArray:
-        """Kernel-weighted mean of the path around ``tau`` [rad] (Simpson, exact)."""
-        points = self._pieces(tau, w)
-        total = np.zeros_like(self._targets[0])
-        for x0, x1 in itertools.pairwise(points):
-            xm = 0.5 * (x0 + x1)
-            total += (x1 - x0) / 6.0 * (
-                self._path(x0) * self._kernel(x0 - tau, w)
-                + 4.0 * self._path(xm) * self._kernel(xm - tau, w)
-                + self._path(x1) * self._kernel(x1 - tau, w))
-        return total
+class Polyline:
+    """A piecewise-linear path through knots, held before the first and after the last.
 
-    def _velocity(self, tau: float, w: float) -> FloatArray:
-        """Kernel-weighted mean of the path's slope around ``tau`` [rad/s]."""
-        points = self._pieces(tau, w)
-        total = np.zeros_like(self._targets[0])
-        for x0, x1 in itertools.pairwise(points):
-            weight = (x1 - x0) * 0.5 * (self._kernel(x0 - tau, w) + self._kernel(x1 - tau, w))
-            total += self._slope(0.5 * (x0 + x1)) * weight
-        return total
+    With its first and second integrals from the first knot, in closed form
+    (quadratic and cubic on each piece), for the kernel smoothing.
 
-    @staticmethod
-    def _second_difference(f: object, tau: float, w: float) -> FloatArray:
-        """(f(tau + w) - 2 f(tau) + f(tau - w)) / w^2: the derivative of a kernel mean."""
-        assert callable(f)
-        value: FloatArray = (f(tau + w) - 2.0 * f(tau) + f(tau - w)) / (w * w)
-        return value
+    Args:
+        knots: increasing times [s], (n,).
+        values: positions at the knots [rad], (n, dof).
+    """
+
+    def __init__(self, knots: FloatArray, values: FloatArray) -> None:
+        spans = np.diff(knots)[:, None]
+        slopes = np.diff(values, axis=0) / spans
+        first = np.cumsum(0.5 * (values[:-1] + values[1:]) * spans, axis=0)
+        self.knots = knots
+        self.values = values
+        self.slopes = np.vstack([slopes, np.zeros((1, values.shape[1]))])  # held after
+        self.first = np.vstack([np.zeros((1, values.shape[1])), first])
+        integrand = (self.first[:-1] * spans + values[:-1] * spans**2 / 2.0
+                     + slopes * spans**3 / 6.0)
+        self.second = np.vstack([np.zeros((1, values.shape[1])),
+                                 np.cumsum(integrand, axis=0)])
+
+    def at(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The path, its first and its second integral at times ``x`` [s], each (len(x), dof)."""
+        k = np.maximum(np.searchsorted(self.knots, x, side="right") - 1, 0)
+        u = (x - self.knots[k])[:, None]
+        m = np.where(u < 0.0, 0.0, self.slopes[k])  # held before the first knot
+        y, c1 = self.values[k], self.first[k]
+        path: FloatArray = y + m * u
+        first: FloatArray = c1 + (y + m * u / 2.0) * u
+        second: FloatArray = self.second[k] + (c1 + (y / 2.0 + m * u / 6.0) * u) * u
+        return path, first, second
 
 
 class Tracker:
     """Follows a reference tick by tick, always within the joint limits.
 
     Args:
-        limits: the joint limits (positions, velocity, acceleration, jerk).
+        limits: the joint limits the reference is followed within.
         dt: the tick [s].
         bandwidth: the correction's triple pole [Hz].
         margin: distance kept from the position limits [rad].
+        hard: the limits the guard holds whatever the reference and the state
+            (a state beyond ``limits``, from a faster motion before, is brought
+            back within them using these); None: ``limits``.
     """
 
     def __init__(self, limits: KinematicLimits, dt: float, bandwidth: float = 4.0,
-                 margin: float = POSITION_MARGIN) -> None:
+                 margin: float = POSITION_MARGIN, hard: KinematicLimits | None = None) -> None:
         self.limits = limits
+        self.hard = limits if hard is None else hard
         self.dt = dt
         omega = 2.0 * np.pi * bandwidth
         self.gains = (omega / 3.0, omega, 3.0 * omega)  # position, velocity, acceleration
-        self.lower = limits.lower + margin
-        self.upper = limits.upper - margin
+        self.lower = self.hard.lower + margin
+        self.upper = self.hard.upper - margin
 
     def step(self, state: Setpoint, reference: Setpoint | Reference) -> Setpoint:
         """The commanded state one tick after ``state``, following ``reference``.
 
         Args:
             state: the commanded state now.
-            reference: the reference at the time of the next tick; its jerk, when
-                it has one (:class:`Reference`), is fed forward.
+            reference: the reference at the time of the next tick.
 
         Returns:
             The next commanded state: within every limit whatever the reference.
         """
-        jerk = self.wanted_jerk(state, reference)
+        jerk = _clip(self.wanted_jerk(state, reference), -self.limits.jerk, self.limits.jerk)
         return self.advance(state, self.guard(state, state.ddq + jerk * self.dt))
 
     def wanted_jerk(self, state: Setpoint, reference: Setpoint | Reference) -> FloatArray:
         """Feed-forward plus cascaded correction [rad/s^3], before the guard.
 
-        The reference is taken back to this tick's time along its own jerk, so a
-        state on a reference of piecewise-constant jerk stays on it exactly.
+        The reference is taken back to this tick's time along its acceleration.
+        The position correction's braking curve only counts on the
+        acceleration the reference leaves free (at least
+        :data:`CORRECTION_FLOOR` of the limit): a correction that counted on
+        the whole limit while the reference uses most of it would overshoot,
+        and go on overshooting.
         """
         lim, dt = self.limits, self.dt
         kp, kv, ka = self.gains
-        j_ref = reference.jerk if isinstance(reference, Reference) else np.zeros_like(state.q)
-        j_ref = np.clip(np.nan_to_num(j_ref), -lim.jerk, lim.jerk)  # what can be fed forward
-        a_ref = np.clip(reference.ddq - j_ref * dt, -lim.acceleration, lim.acceleration)
-        v_ref = reference.dq - reference.ddq * dt + j_ref * dt * dt / 2.0
-        q_ref = reference.q - reference.dq * dt + reference.ddq * dt * dt / 2.0 \
-            - j_ref * dt**3 / 6.0
-        v_want = np.clip(v_ref + _sqrt_control(q_ref - state.q, kp, 0.5 * lim.acceleration),
-                         -lim.velocity, lim.velocity)
-        a_want = np.clip(a_ref + _sqrt_control(v_want - state.dq, kv, 0.5 * lim.jerk),
-                         -lim.acceleration, lim.acceleration)
-        wanted: FloatArray = j_ref + ka * (a_want - state.ddq)
+        ddq = np.nan_to_num(reference.ddq)
+        v_ref = reference.dq - ddq * dt
+        q_ref = reference.q - reference.dq * dt + ddq * dt * dt / 2.0
+        a_ref = _clip(ddq, -lim.acceleration, lim.acceleration)
+        if FF_FADE is not None:
+            lo, hi = FF_FADE
+            scale = _clip((hi - np.abs(ddq) / lim.acceleration) / (hi - lo), 0.0, 1.0)
+            a_ref = a_ref * scale
+        free = np.maximum(lim.acceleration - np.abs(a_ref), CORRECTION_FLOOR * lim.acceleration)
+        v_want = _clip(v_ref + _sqrt_control(q_ref - state.q, kp, 0.5 * free),
+                       -lim.velocity, lim.velocity)
+        a_want = _clip(a_ref + _sqrt_control(v_want - state.dq, kv, 0.5 * lim.jerk),
+                       -lim.acceleration, lim.acceleration)
+        wanted: FloatArray = ka * (a_want - state.ddq)
         return wanted
 
     def guard(self, state: Setpoint, wanted: FloatArray) -> FloatArray:
@@ -370,9 +505,9 @@ class Tracker:
         v_low, v_high = self._velocity_bounds(state)
         p_low, p_high = self._position_bounds(state, low, high)
         floor, ceiling = np.maximum(low, p_low), np.minimum(high, p_high)
-        chosen = np.clip(np.clip(wanted, v_low, v_high), floor, ceiling)
+        chosen = _clip(_clip(wanted, v_low, v_high), floor, ceiling)
         chosen = np.where(floor > ceiling, p_high, chosen)  # no room either way: brake up
-        clipped: FloatArray = np.clip(chosen, low, high)
+        clipped: FloatArray = _clip(chosen, low, high)
         return clipped
 
     def advance(self, state: Setpoint, acceleration: FloatArray) -> Setpoint:
@@ -385,7 +520,7 @@ class Tracker:
 
     def _rate_bounds(self, state: Setpoint) -> tuple[FloatArray, FloatArray]:
         """Next accelerations allowed by the jerk and acceleration limits [rad/s^2]."""
-        lim, dt = self.limits, self.dt
+        lim, dt = self.hard, self.dt
         step = lim.jerk * dt
         low = np.maximum(state.ddq - step, -lim.acceleration)
         high = np.minimum(state.ddq + step, lim.acceleration)
@@ -397,7 +532,7 @@ class Tracker:
         With a1 the next acceleration, v1 = v + (a + a1) dt / 2; the bound is
         the root of v1 + a1 |a1| / 2J = V (closed form on each sign of a1).
         """
-        lim, dt = self.limits, self.dt
+        lim, dt = self.hard, self.dt
         j = lim.jerk
 
         def largest(room: FloatArray) -> FloatArray:
@@ -416,9 +551,30 @@ class Tracker:
         The stop's extent grows with the next acceleration, so each bound is
         found by bisection (only where it lies inside [low, high]).
         """
-        p_high = self._bisect(state, low, high, upper=True)
-        p_low = self._bisect(state, low, high, upper=False)
+        if self._far_from_limits(state):
+            return low, high
+        extremes = self.advance(state, np.stack([high, low]))  # the widest stops
+        low_q, high_q = self._stop_extent(extremes)
+        p_high = high if np.all(high_q[0] <= self.upper) else self._bisect(
+            state, low, high, upper=True)
+        p_low = low if np.all(low_q[1] >= self.lower) else self._bisect(
+            state, low, high, upper=False)
         return p_low, p_high
+
+    def _far_from_limits(self, state: Setpoint) -> bool:
+        """Whether every stop from the next tick surely ends inside the position limits.
+
+        A cheap bound: after the tick the speed is at most ``v1 = |v| + (|a| + A)
+        dt / 2 + A^2 / 2J`` counting the ramp of the acceleration to zero, and
+        the stop takes at most ``2 A / J + v1 / A``; it covers less than their
+        product, plus the tick itself.
+        """
+        lim, dt = self.hard, self.dt
+        a_max, j_max = lim.acceleration, lim.jerk
+        speed = np.abs(state.dq) + (np.abs(state.ddq) + a_max) * dt / 2.0
+        v1 = speed + a_max * a_max / (2.0 * j_max)
+        reach = v1 * (2.0 * a_max / j_max + v1 / a_max) + speed * dt
+        return bool(np.all(state.q + reach < self.upper) and np.all(state.q - reach > self.lower))
 
     def _bisect(self, state: Setpoint, low: FloatArray, high: FloatArray,
                 upper: bool) -> FloatArray:
@@ -447,9 +603,9 @@ class Tracker:
         The closed form of :class:`armd.trajectory.AnalyticBrake` for |a| <= A,
         vectorised over joints.
         """
-        a_max, j_max = self.limits.acceleration, self.limits.jerk
+        a_max, j_max = self.hard.acceleration, self.hard.jerk
         sign = np.where(state.dq + state.ddq * np.abs(state.ddq) / (2.0 * j_max) >= 0, 1.0, -1.0)
-        v, a = sign * state.dq, np.clip(sign * state.ddq, -a_max, a_max)
+        v, a = sign * state.dq, _clip(sign * state.ddq, -a_max, a_max)
         peak = np.sqrt(np.maximum(j_max * v + a * a / 2.0, 0.0))
         hold = np.maximum((v + a * a / (2.0 * j_max) - a_max * a_max / j_max) / a_max, 0.0)
         hold = np.where(peak > a_max, hold, 0.0)
@@ -463,10 +619,16 @@ class Tracker:
         d3 = t3 * (v2 + t3 * (-peak / 2.0 + t3 * j_max / 6.0))
         # backwards dip: v < 0 turned around by a > 0 in the first phase
         disc = np.maximum(a * a + 2.0 * j_max * v, 0.0)
-        turn = np.clip((a - np.sqrt(disc)) / j_max, 0.0, t1)
+        turn = _clip((a - np.sqrt(disc)) / j_max, 0.0, t1)
         dip = np.minimum(turn * (v + turn * (a / 2.0 - turn * j_max / 6.0)), 0.0)
         far, near = sign * (d1 + d2 + d3), sign * dip
         return state.q + np.minimum(far, near), state.q + np.maximum(far, near)
+
+
+def _clip(x: FloatArray, low: FloatArray | float, high: FloatArray | float) -> FloatArray:
+    """np.clip without its dispatch overhead (a few microseconds a call on small arrays)."""
+    clipped: FloatArray = np.minimum(np.maximum(x, low), high)
+    return clipped
 
 
 def _sqrt_control(error: FloatArray, gain: float, limit: FloatArray) -> FloatArray:
