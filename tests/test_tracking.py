@@ -7,7 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from armd.loop.tracking import Reference, Timeline, Tracker
+from armd.loop.follow import TrackingMotion
+from armd.loop.stream import StreamCommand, TrackOptions
+from armd.loop.tracking import Reference, Tracker
 from armd.robot import FloatArray, Robot, load_robot
 from armd.trajectory import KinematicLimits, Setpoint
 
@@ -36,12 +38,17 @@ class Run:
 
 
 def simulate(robot: Robot, messages: list[tuple[float, FloatArray]], seconds: float,
-             timeline: Timeline | None = None, arrivals: list[float] | None = None,
-             start: FloatArray | None = None) -> Run:
-    """Ticks at 500 Hz; messages (stamp, q) arrive at ``arrivals`` (default: their stamps)."""
-    timeline = Timeline(limits=KinematicLimits.of(robot)) if timeline is None else timeline
-    tracker = Tracker(KinematicLimits.of(robot), DT)
-    state = Setpoint.at_rest(centre(robot) if start is None else start)
+             arrivals: list[float] | None = None, start: FloatArray | None = None,
+             delay: float | None = None, max_step: float | None = None
+             ) -> tuple[Run, TrackingMotion]:
+    """Ticks at 500 Hz through the follower; messages (stamp, q) arrive at ``arrivals``.
+
+    Arrivals default to the stamps; every message is sent stamped, with the next
+    sequence number in the order of arrival.
+    """
+    motion = TrackingMotion(("", "test"), KinematicLimits.of(robot), DT,
+                            Setpoint.at_rest(centre(robot) if start is None else start), 0.0,
+                            delay, max_step)
     arrivals = [m[0] for m in messages] if arrivals is None else arrivals
     order = sorted(range(len(messages)), key=lambda i: arrivals[i])
     ticks = int(seconds / DT)
@@ -49,16 +56,16 @@ def simulate(robot: Robot, messages: list[tuple[float, FloatArray]], seconds: fl
     accepted: list[bool] = []
     i = 0
     for k in range(ticks):
-        t = k * DT
+        t = (k + 1) * DT
         while i < len(order) and arrivals[order[i]] <= t + 1e-12:
             stamp, q = messages[order[i]]
-            accepted.append(timeline.add(stamp, q, arrivals[order[i]]))
+            command = StreamCommand("test", i + 1, 1.0, "joint", np.asarray(q, dtype=float),
+                                    track=TrackOptions("track", stamp, delay, max_step),
+                                    received=arrivals[order[i]])
+            accepted.append(motion.add(command, t) == 0)
             i += 1
-        reference = timeline.sample(t)
-        if reference is not None:
-            state = tracker.step(state, reference)
-        out[:, k] = state
-    return Run(np.arange(ticks) * DT, out[0], out[1], out[2], accepted)
+        out[:, k] = motion.sample(t)
+    return Run((np.arange(ticks) + 1) * DT, out[0], out[1], out[2], accepted), motion
 
 
 def stream(robot: Robot, rate: float, seconds: float, noise: float = 0.0,
@@ -95,11 +102,11 @@ def lag_and_error(robot: Robot, run: Run, skip: float = 1.5) -> tuple[float, Flo
     return lag, np.abs(run.q[keep] - sine(robot, t - lag)).ravel()
 
 
-def report(name: str, robot: Robot, rate: float, noise: float, run: Run, timeline: Timeline,
-           lag: float, error: FloatArray) -> None:
+def report(name: str, robot: Robot, rate: float, noise: float, run: Run,
+           motion: TrackingMotion, lag: float, error: FloatArray) -> None:
     v, a, j = peaks(robot, run)
     ROWS.append(f"{name:6} {rate:5.0f} Hz noise {noise * 1e3:3.0f} mrad  delay "
-                f"{timeline.delay * 1e3:5.1f} ms  lag {lag * 1e3:5.1f} ms  error p50 "
+                f"{motion.timeline.delay * 1e3:5.1f} ms  lag {lag * 1e3:5.1f} ms  error p50 "
                 f"{np.percentile(error, 50) * 1e3:5.2f} p99 {np.percentile(error, 99) * 1e3:6.2f}"
                 f" mrad  peak v {v:.2f} a {a:.2f} j {j:.2f}")
     print("\n" + ROWS[-1])
@@ -108,14 +115,13 @@ def report(name: str, robot: Robot, rate: float, noise: float, run: Run, timelin
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 @pytest.mark.parametrize("rate", [10.0, 30.0, 100.0])
 def test_a_sine_stream_is_followed_with_the_buffer_lag_only(robot: Robot, rate: float) -> None:
-    timeline = Timeline(limits=KinematicLimits.of(robot))
-    run = simulate(robot, stream(robot, rate, 3.6), 3.6, timeline)
+    run, motion = simulate(robot, stream(robot, rate, 3.6), 3.6)
     assert_within_limits(robot, run)
     lag, error = lag_and_error(robot, run)
-    report(robot.name, robot, rate, 0.0, run, timeline, lag, error)
-    assert timeline.delay == pytest.approx(2.0 / rate)  # prompt targets: two periods
+    report(robot.name, robot, rate, 0.0, run, motion, lag, error)
+    assert motion.timeline.delay == pytest.approx(2.0 / rate)  # prompt targets: two periods
     if rate == 30.0:
-        assert lag <= timeline.delay + 0.010
+        assert lag <= motion.timeline.delay + 0.010
     if rate == 100.0:
         assert lag <= 0.030
     assert np.percentile(error, 50) <= 0.005
@@ -124,12 +130,12 @@ def test_a_sine_stream_is_followed_with_the_buffer_lag_only(robot: Robot, rate: 
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 @pytest.mark.parametrize("rate", [10.0, 30.0, 100.0])
 def test_noisy_targets_never_break_the_limits(robot: Robot, rate: float) -> None:
-    timeline = Timeline(limits=KinematicLimits.of(robot))
-    run = simulate(robot, stream(robot, rate, 3.6, noise=0.002, seed=int(rate)), 3.6,
-                   timeline)
+    run, motion = simulate(robot, stream(robot, rate, 3.6, noise=0.002, seed=int(rate)), 3.6)
     assert_within_limits(robot, run)
     lag, error = lag_and_error(robot, run)
-    report(robot.name, robot, rate, 0.002, run, timeline, lag, error)  # reported only
+    report(robot.name, robot, rate, 0.002, run, motion, lag, error)
+    assert motion.timeline.delay > 2.0 / rate  # the smoothing widened for the noise
+    assert np.percentile(error, 50) <= 0.005
 
 
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
@@ -138,10 +144,10 @@ def test_a_dropped_and_a_reordered_message_cause_no_spike(robot: Robot) -> None:
     arrivals = [stamp for stamp, _ in messages]
     arrivals[81] = arrivals[82] + 1e-3  # 81 comes after 82
     del messages[60], arrivals[60]  # lost
-    run = simulate(robot, messages, 4.0, arrivals=arrivals)
+    run, _ = simulate(robot, messages, 4.0, arrivals=arrivals)
     assert all(run.accepted)
     assert_within_limits(robot, run)
-    clean = simulate(robot, stream(robot, 30.0, 4.0), 4.0)
+    clean, _ = simulate(robot, stream(robot, 30.0, 4.0), 4.0)
     assert np.max(np.abs(run.q - clean.q)) <= 0.005
     assert np.max(np.abs(run.ddq - clean.ddq)) <= 3.0  # the bridge over the gap
 
@@ -150,14 +156,17 @@ def test_a_dropped_and_a_reordered_message_cause_no_spike(robot: Robot) -> None:
 def test_a_step_is_followed_at_the_limits_or_dropped(robot: Robot) -> None:
     home = centre(robot)
     far = np.clip(home + 2.0, robot.lower + 0.05, robot.upper - 0.05)
-    messages = [(k / 30.0, home if k < 15 else far) for k in range(90)]
-    run = simulate(robot, messages, 3.0)  # clamp
+    messages = [(k / 30.0, home if k < 15 else far) for k in range(120)]
+    run, _ = simulate(robot, messages, 4.0)  # clamp
     assert_within_limits(robot, run)
     moved = far - home
     assert np.all(np.abs(run.q[-1] - far) <= 1e-3)
-    peak_v = np.max(np.abs(run.dq) / robot.max_velocity, axis=0)
-    assert np.all(peak_v[np.abs(moved) > 1.0] >= 0.9)  # long moves reach (near) full speed
-    dropped = simulate(robot, messages, 3.0, Timeline(max_step=0.5))
+    beyond = np.maximum((run.q - far) * np.sign(moved), (home - run.q) * np.sign(moved))
+    assert np.max(beyond) <= 0.003  # no overshoot to speak of, no move backwards
+    reached = run.t[np.argmax(np.all(np.abs(run.q - far) <= 1e-3, axis=1))]
+    assert reached - 0.5 <= 2.0  # 2 rad: about 1.5 s at the offsets' 0.8 of the limits
+    assert np.max(np.abs(run.dq) / robot.max_velocity) >= 0.7  # the slowest joint: near it
+    dropped, _ = simulate(robot, messages, 3.0, max_step=0.5)
     assert dropped.accepted[:15] == [True] * 15 and not any(dropped.accepted[15:])
     assert np.max(np.abs(dropped.q - home)) <= 1e-9
 
@@ -165,15 +174,12 @@ def test_a_step_is_followed_at_the_limits_or_dropped(robot: Robot) -> None:
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 def test_when_the_stream_stops_the_arm_comes_to_rest_on_the_last_target(robot: Robot) -> None:
     messages = stream(robot, 30.0, 2.3)  # stops moving fast
-    timeline = Timeline()
-    run = simulate(robot, messages, 4.0, timeline)
+    run, motion = simulate(robot, messages, 4.0)
     assert_within_limits(robot, run)
     last = messages[-1][1]
-    reference = timeline.sample(4.0)
-    assert reference is not None
-    assert np.allclose(reference.q, last) and np.allclose(reference.dq, 0.0)
-    assert np.all(np.abs(run.q[-1] - last) <= 1e-4)
-    assert np.all(np.abs(run.dq[-1]) <= 1e-4) and np.all(np.abs(run.ddq[-1]) <= 1e-3)
+    assert motion.timeline.ran_out
+    assert np.all(np.abs(run.q[-1] - last) <= 1e-6)
+    assert np.all(np.abs(run.dq[-1]) <= 1e-6) and np.all(np.abs(run.ddq[-1]) <= 1e-6)
 
 
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)

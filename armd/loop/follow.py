@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from armd.loop.stream import StreamCommand
-from armd.loop.tracking import ArrivalClock, Timeline, Tracker
+from armd.loop.tracking import ArrivalClock, Reference, Timeline, Tracker
 from armd.robot import FloatArray
 from armd.trajectory import KinematicLimits, Motion, PlanningError, Setpoint, TrajectoryPlanner
 
@@ -37,6 +37,19 @@ SMOOTHSTEP_PEAK = 10.0 / math.sqrt(3.0)
 FADE_SHARE = 0.5
 #: Shortest cross-fade between chunks [s].
 MIN_FADE = 0.1
+#: Gap between the commanded state and the reference beyond which it is closed by a
+#: planned offset rather than by the tracker's correction: position [rad], velocity [rad/s].
+OFFSET_GAP = (0.005, 0.1)
+#: Share of the limits an offset is planned with, at most and at least: what the
+#: reference has left of them recently [-].
+OFFSET_SHARE = (0.8, 0.2)
+#: How fast the reference's remembered peak demand (|v|/V, |a|/A) decays [1/s].
+DEMAND_DECAY = 2.0
+#: How long after the reference last asked beyond the limits no offset is planned [s].
+CALM = 0.1
+#: An offset is planned again when the reference leaves this many times the share of
+#: the limits it was planned with [-].
+REPLAN_GAIN = 1.5
 
 
 def smoothstep(x: FloatArray) -> FloatArray:
@@ -73,6 +86,10 @@ class TrackingMotion:
         self.planner = TrajectoryPlanner(limits)
         self.speed = speed
         self._settle: tuple[float | None, Motion] | None = None  # (newest stamp, rest motion)
+        self._offset: Motion | None = None  # the planned gap to the reference, closing
+        self._demand = np.zeros_like(following.lower)  # the reference's recent peak demand
+        self._unfollowable = -math.inf  # when the reference last asked beyond the limits [s]
+        self._share = np.ones_like(following.lower)  # of the limits, the offset's plan
         self.dt = dt
         self.dropped = 0  # targets refused: beyond max_step, late, repeated
         self._state = start
@@ -161,7 +178,7 @@ class TrackingMotion:
         last, target = self.timeline.last_stamp, self.timeline.last_target
         if not self.timeline.ran_out or target is None:
             self._settle = None
-            return self.tracker.step(self._state, reference)
+            return self.tracker.step(self._state, self._with_offset(reference, t))
         if self._settle is None or self._settle[0] != last:
             motion = self._rest_on(target, t - self.dt)
             if motion is None:
@@ -182,3 +199,61 @@ class TrackingMotion:
         except PlanningError:
             return None
         return motion if len(motion.segments) == 1 else None
+
+    def _with_offset(self, reference: Reference, t: float) -> Reference:
+        """The reference plus the offset closing the gap from the commanded state to it.
+
+        A gap larger than :data:`OFFSET_GAP` (a stream that starts or resumes
+        while the reference moves, a step just followed at the limits) is not
+        left to the tracker's correction, whose braking curves would overshoot
+        a moving reference: it becomes an offset added to the reference, taken
+        to zero by a time-optimal jerk-limited plan within the share of the
+        limits the reference has left recently (:data:`OFFSET_SHARE`), planned
+        again only when the tracker falls behind it (a plan from a state on it
+        is its own remainder) or when the reference leaves much more room.
+        The tracker then follows a reference that starts where the arm is.
+        Only once the reference has kept within the limits for :data:`CALM`,
+        and for a gap whose rates are within the plan's limits: a step is first
+        followed by the tracker, then closed by an offset once it has settled;
+        a path faster than the limits, or a gap opening faster than an offset
+        could brake it, is left to the tracker.
+        """
+        lim = self.tracker.limits
+        demand = np.maximum(np.abs(reference.dq) / lim.velocity,
+                            np.abs(reference.ddq) / lim.acceleration)
+        offset = None if self._offset is None else self._offset.sample(t)
+        combined = reference if offset is None else Reference(
+            reference.q + offset.q, reference.dq + offset.dq, reference.ddq + offset.ddq)
+        if self._offset is not None and self._offset.done(t):
+            self._offset = None
+        coasting = self.tracker.advance(self._state, self._state.ddq)  # no jerk this tick
+        gap_q = np.max(np.abs(combined.q - coasting.q))
+        gap_v = np.max(np.abs(combined.dq - coasting.dq))
+        fading = self._demand - DEMAND_DECAY * self.dt
+        if np.all(demand < 1.0):
+            self._demand = np.maximum(demand, fading)
+        else:  # a step, or a path faster than the limits: the tracker's, for a while
+            self._demand, self._unfollowable = fading, t
+        most, least = OFFSET_SHARE
+        share = np.clip(1.0 - self._demand, least, most)
+        roomier = self._offset is not None and bool(np.any(share >= REPLAN_GAIN * self._share))
+        if (gap_q <= OFFSET_GAP[0] and gap_v <= OFFSET_GAP[1] and not roomier) \
+                or t - self._unfollowable < CALM:
+            return combined
+        start = Setpoint(coasting.q - reference.q, coasting.dq - reference.dq,
+                         coasting.ddq - reference.ddq)
+        self._share = share
+        anywhere = np.full_like(share, np.inf)  # an offset has no position limits
+        room = KinematicLimits(-anywhere, anywhere, lim.velocity * share,
+                               lim.acceleration * share, lim.jerk * share)
+        if np.any(np.abs(start.dq) > room.velocity) \
+                or np.any(np.abs(start.ddq) > room.acceleration):
+            return combined  # it would brake first, far: the tracker's, slowly but surely
+        try:
+            self._offset = TrajectoryPlanner(room).to_position(start, np.zeros_like(share), t)
+        except PlanningError:
+            self._offset = None
+            return combined
+        planned = self._offset.sample(t)
+        return Reference(reference.q + planned.q, reference.dq + planned.dq,
+                         reference.ddq + planned.ddq)

@@ -2,31 +2,31 @@
 
 Pure and tick-driven (no zenoh, no asyncio): the control loop feeds every
 accepted stream message to :meth:`Timeline.add` and, once per tick, samples
-:meth:`Timeline.sample` and hands the reference to :meth:`Tracker.step`.
+:meth:`Timeline.sample` and hands the reference to :meth:`Tracker.step`
+(:class:`armd.loop.follow.TrackingMotion` does both, and closes large gaps).
 
 :class:`Timeline` is a jitter buffer and the reference.  Targets are placed on
-loop time by their stamps, kept sorted and bounded, and played back ``delay``
-seconds behind (two input periods by default).  The reference is the
-piecewise-linear path through the targets smoothed by a centred triangular
-kernel of half-width ``w`` (one input period by default): that is zero-phase
-(no lag beyond the buffer), its acceleration is continuous and its jerk
-bounded, and for evenly spaced targets with ``w`` one period it is exactly the
-uniform cubic B-spline of the targets.  It only looks ``w`` ahead of the
-played time, so with the default delay one period of lateness is absorbed.
-Past the newest target the path is extrapolated for one input period, then
-returns to and holds the last target.
+loop time by their stamps (:class:`ArrivalClock` stamps the ones sent without),
+kept sorted and bounded, and played back ``delay`` seconds behind: by default
+just enough for the smoothing to read only targets that have come (two input
+periods for prompt, clean targets).  The reference is the piecewise-linear
+path through the targets smoothed by a centred kernel of two boxes, one input
+period wide each by default (the uniform cubic B-spline of the targets):
+zero-phase, so no lag beyond the buffer, with its acceleration about the
+targets' own.  Noisy targets widen the boxes (and the delay) until the noise
+takes at most half the acceleration limit.  Past the newest target the path
+is extrapolated for one input period, then returns to and holds the last
+target.  The smoothing is computed in closed form (:class:`Polyline`).
 
 :class:`Tracker` turns the reference into the commanded state of the next
-tick: feed-forward of the reference's jerk, acceleration and velocity, plus a
-cascade of position → velocity → acceleration corrections (a triple pole at
-``bandwidth`` while small; square-root shaped, like a braking curve, when
-large, so a jump is followed at the limits without overshoot).  The wanted
-jerk then goes through a guard that holds every limit by construction: the
-next acceleration is clipped so that |jerk| <= J, |a| <= A, the velocity
-reached after ramping the acceleration to zero at J stays within V, and the
-time-optimal stop at (A, J) from the next state (see
-:class:`armd.trajectory.AnalyticBrake`) stays inside the position limits
-less a small margin.
+tick: feed-forward of the reference's acceleration and velocity, plus linear
+position → velocity → acceleration corrections with nested saturations (a
+triple pole at ``bandwidth``).  The wanted jerk then goes through a guard that
+holds every limit by construction: the next acceleration is clipped so that
+|jerk| <= J, |a| <= A, the velocity reached after ramping the acceleration to
+zero at J stays within V, and the time-optimal stop at (A, J) from the next
+state (see :class:`armd.trajectory.AnalyticBrake`) stays inside the position
+limits less a small margin.
 """
 
 from __future__ import annotations
@@ -53,16 +53,18 @@ PERIOD_WINDOW = 24
 #: Fastest rate at which the delay moves towards what it should be [s per s].
 DELAY_SLEW = 0.1
 #: Shortest smoothing half-width, as a share of the input period [-].
-MIN_SMOOTHING = 0.25
+MIN_SMOOTHING = 0.5
 #: Share of the acceleration limit that the target noise may take in the reference [-].
 NOISE_SHARE = 0.5
 #: Share of the way an arrival pulls the smoothed arrival clock [-].
 CLOCK_GAIN = 0.1
 #: Input periods an arrival may be off its predicted stamp before the clock follows it.
 CLOCK_RESYNC = 2.0
-FF_FADE = None
-#: Least share of the acceleration limit the position correction counts on [-].
+#: Least share of the acceleration limit left to the tracker's correction [-].
 CORRECTION_FLOOR = 0.25
+#: Share of that correction the velocity correction may ask for within the velocity
+#: loop's time constant [-].
+NESTED = 0.5
 #: Distance the guard keeps from the position limits [rad].
 POSITION_MARGIN = 1e-4
 #: Share of the velocity limit the guard keeps clear (absorbs rounding) [-].
@@ -131,16 +133,20 @@ class Timeline:
     """Jitter buffer of streamed targets and the smooth reference through them.
 
     The reference at loop time t is the path through the targets (straight
-    between them) at ``tau = t - delay``, smoothed by a centred triangular
-    kernel of half-width ``w``.  To be a function of targets that have
-    arrived, the kernel's reach ``tau + w`` must lie before the stamp of a
-    target that has come: with input period P and lateness L (how long after
-    its stamp a target arrives, the 90th percentile of the recent ones), that
-    takes ``delay >= P + w + L``.  The automatic delay is exactly that, with
-    ``w`` the larger of ``P - L`` (so about two periods in all on a prompt
-    link) and what the targets' noise needs to stay within
-    :data:`NOISE_SHARE` of the acceleration limit; a delay given by the sender
-    sets ``w`` to what fits in it.
+    between them) at ``tau = t - delay``, smoothed by a centred kernel: two
+    boxes in a row, of widths b1 >= b2, which reaches ``w = (b1 + b2) / 2``
+    either side.  With b1 the input period P the smoothed path is the
+    quadratic B-spline of the targets smoothed once more: its acceleration
+    stays within about the targets' own (b1 = b2 = P is the cubic B-spline).
+    To be a function of targets that have arrived, the reach ``tau + w`` must
+    lie before the stamp of a target that has come: with lateness L (how long
+    after its stamp a target arrives, the 90th percentile of the recent
+    ones), that takes ``delay >= P + w + L``.  The automatic delay is exactly
+    that, with ``w`` the larger of ``P - L`` (two periods in all) and what the
+    targets' noise needs to stay within :data:`NOISE_SHARE` of the
+    acceleration limit (then b1 = b2 = w); a delay given by the sender sets
+    ``w`` to what fits in it (b2 shrinks first, then b1: with less than half
+    a period to spare the acceleration comes in pulses).
 
     Args:
         delay: playback delay [s]; None: automatic (see above), at most ``max_delay``.
@@ -171,6 +177,7 @@ class Timeline:
         self._noise_width = 0.0  # the widest of them [s]
         self._noted = 0  # targets noted
         self._wanted_delay = self._smoothing = 0.0
+        self._boxes = (0.0, 0.0)  # widths of the two boxes whose convolution is the kernel [s]
         self._late = 0.0
         self._delay = delay if delay is not None else 2.0 * DEFAULT_PERIOD
         self._played = -np.inf  # latest reference time played [s]
@@ -284,18 +291,22 @@ class Timeline:
         """The reference at loop time ``t`` [s], played ``delay`` behind; None before any target.
 
         Played time never goes back; the automatic delay moves towards what it
-        needs at a rate of at most :data:`DELAY_SLEW`.
+        needs at a rate of at most :data:`DELAY_SLEW` (played time then runs a
+        little slower or faster, and the reference's derivatives with it).
         """
         if not self._stamps:
             return None
         self._update_delay(t)
-        tau = max(t - self._delay, self._played)
+        before, then = self._played, self._clock
+        tau = max(t - self._delay, before)
         self._played, self._clock = tau, t
-        w = self.smoothing
-        self._prune(tau - w)
-        reference = self._smoothed(tau, w)
-        self._last = reference.q
-        return reference
+        self._prune(tau - self.smoothing)
+        path = self._smoothed(tau)
+        self._last = path.q
+        # the path's derivatives are per unit of played time: per unit of loop time they
+        # scale with the playback rate (0 while a longer delay waits, ~1 +- DELAY_SLEW)
+        rate = (tau - before) / (t - then) if np.isfinite(before) and t > then else 1.0
+        return Reference(path.q, rate * path.dq, rate * rate * path.ddq)
 
     def _note(self, stamp: float, target: FloatArray, arrival: float | None) -> None:
         """Update the period, lateness and noise estimates with an accepted target."""
@@ -338,7 +349,13 @@ class Timeline:
             fits = max(self._wanted_delay - period - late, noise)
         else:
             fits = self.fixed_delay - period - late
-        self._smoothing = max(fits, least, 1e-4)
+        reach = max(fits, least, 1e-4)
+        longer = max(period, noise)
+        if 2.0 * reach < 1.1 * longer:
+            longer = 2.0 * reach / 1.1
+        shorter = min(max(2.0 * reach - longer, 0.1 * longer), longer)
+        self._boxes = (longer, shorter)
+        self._smoothing = 0.5 * (longer + shorter)
 
     def _too_far(self, target: FloatArray) -> bool:
         reference = self._last if self._last is not None else (
@@ -379,19 +396,22 @@ class Timeline:
         q, _, _ = self._polyline().at(x)
         return q
 
-    def _smoothed(self, tau: float, w: float) -> Reference:
-        """The path smoothed by the triangular kernel of half-width ``w`` around ``tau``.
+    def _smoothed(self, tau: float) -> Reference:
+        """The path at ``tau`` [s] smoothed by two boxes (widths b1, b2) in a row.
 
-        The triangle is a box of width w convolved with itself, so the smoothed
-        path is the second difference, at spacing w, of the path's second
-        integral (divided by w^2), its velocity that of the first integral and
-        its acceleration that of the path: exact, from three evaluations.
+        Averaging over a box of width b is a difference of the integral at
+        spacing b (divided by b); two in a row are a double difference of the
+        path's second integral, its velocity that of the first integral, its
+        acceleration that of the path itself: exact, from four evaluations.
         """
-        q, first, second = self._polyline().at(np.array([tau - w, tau, tau + w]))
-        scale = 1.0 / (w * w)
-        return Reference((second[0] - 2.0 * second[1] + second[2]) * scale,
-                         (first[0] - 2.0 * first[1] + first[2]) * scale,
-                         (q[0] - 2.0 * q[1] + q[2]) * scale)
+        b1, b2 = self._boxes
+        reach = 0.5 * (b1 + b2)
+        q, first, second = self._polyline().at(
+            np.array([tau + reach, tau + reach - b1, tau + reach - b2, tau - reach]))
+        scale = 1.0 / (b1 * b2)
+        return Reference((second[0] - second[1] - second[2] + second[3]) * scale,
+                         (first[0] - first[1] - first[2] + first[3]) * scale,
+                         (q[0] - q[1] - q[2] + q[3]) * scale)
 
 
 class Polyline:
@@ -470,11 +490,15 @@ class Tracker:
         """Feed-forward plus cascaded correction [rad/s^3], before the guard.
 
         The reference is taken back to this tick's time along its acceleration.
-        The position correction's braking curve only counts on the
+        The corrections are linear and saturated, nested (position into
+        velocity into acceleration): the acceleration correction at most the
         acceleration the reference leaves free (at least
-        :data:`CORRECTION_FLOOR` of the limit): a correction that counted on
-        the whole limit while the reference uses most of it would overshoot,
-        and go on overshooting.
+        :data:`CORRECTION_FLOOR` of the limit), the velocity correction at most
+        :data:`NESTED` of what that can change within the velocity loop's time
+        constant.  Each inner loop then has room to follow the one outside it
+        whatever the errors, so large errors are closed slowly but never
+        overshoot into a limit cycle (large gaps are the follower's job: see
+        :class:`armd.loop.follow.TrackingMotion`).
         """
         lim, dt = self.limits, self.dt
         kp, kv, ka = self.gains
@@ -482,14 +506,11 @@ class Tracker:
         v_ref = reference.dq - ddq * dt
         q_ref = reference.q - reference.dq * dt + ddq * dt * dt / 2.0
         a_ref = _clip(ddq, -lim.acceleration, lim.acceleration)
-        if FF_FADE is not None:
-            lo, hi = FF_FADE
-            scale = _clip((hi - np.abs(ddq) / lim.acceleration) / (hi - lo), 0.0, 1.0)
-            a_ref = a_ref * scale
         free = np.maximum(lim.acceleration - np.abs(a_ref), CORRECTION_FLOOR * lim.acceleration)
-        v_want = _clip(v_ref + _sqrt_control(q_ref - state.q, kp, 0.5 * free),
+        top = NESTED * free / kv
+        v_want = _clip(v_ref + _clip(kp * (q_ref - state.q), -top, top),
                        -lim.velocity, lim.velocity)
-        a_want = _clip(a_ref + _sqrt_control(v_want - state.dq, kv, 0.5 * lim.jerk),
+        a_want = _clip(a_ref + _clip(kv * (v_want - state.dq), -free, free),
                        -lim.acceleration, lim.acceleration)
         wanted: FloatArray = ka * (a_want - state.ddq)
         return wanted
@@ -629,17 +650,3 @@ def _clip(x: FloatArray, low: FloatArray | float, high: FloatArray | float) -> F
     """np.clip without its dispatch overhead (a few microseconds a call on small arrays)."""
     clipped: FloatArray = np.minimum(np.maximum(x, low), high)
     return clipped
-
-
-def _sqrt_control(error: FloatArray, gain: float, limit: FloatArray) -> FloatArray:
-    """Linear correction ``gain * error`` near zero, a braking curve beyond.
-
-    Beyond ``limit / gain**2`` the correction is sqrt(2 limit (|e| - limit / 2 gain^2)):
-    what decelerating at ``limit`` from it would cover exactly (continuous in
-    value and slope where the two meet).
-    """
-    linear = limit / (gain * gain)
-    magnitude = np.abs(error)
-    far = np.sqrt(2.0 * limit * np.maximum(magnitude - linear / 2.0, 0.0))
-    shaped: FloatArray = np.where(magnitude <= linear, gain * magnitude, far)
-    return np.sign(error) * shaped
