@@ -451,11 +451,7 @@ def test_a_sender_whose_clock_is_off_by_seconds_is_followed_through_the_offset(
 
 @pytest.mark.parametrize("shift", [
     -5.0,
-    pytest.param(5.0, marks=pytest.mark.xfail(strict=True, reason=(
-        "gap (issue 11): a stamp seconds ahead of the daemon's clock is accepted and waits on "
-        "the timeline (the reference holds the earliest waiting target, and moves on only as "
-        "the buffer overflows); nothing refuses or counts it, and nothing bounds how far "
-        "ahead of the daemon's clock a stamp may be"))),
+    5.0,
 ])
 def test_targets_stamped_on_a_wrong_clock_are_refused_and_counted(
         arm: Arm, recorder: Recorder, monkeypatch: pytest.MonkeyPatch, shift: float) -> None:

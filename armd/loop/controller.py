@@ -870,6 +870,10 @@ class ControlLoop:
             self._motion = motion
         refused = motion.add(command, t)
         stream = self._stream
+        if stream is not None:
+            stream.delay = motion.timeline.delay
+            if command.type == "chunk":
+                stream.covered_until = max(stream.covered_until, motion.covered_until)
         if refused and stream is not None:
             stream.dropped_targets += refused
             if t - stream.reported_at >= 1.0:  # one event a second at most
@@ -883,10 +887,13 @@ class ControlLoop:
     def _watch_stream(self, t: float) -> None:
         """The watchdog: no message within the sender's timeout brings the arm to rest."""
         stream = self._stream
-        if stream is None or not stream.active or t - stream.last_at <= stream.timeout:
+        if stream is None or not stream.active \
+                or t - max(stream.last_at, stream.covered_until) <= stream.timeout:
             return
         reason = (f"watchdog: no stream message for {t - stream.last_at:.3f} s "
-                  f"(timeout {stream.timeout:g} s)")
+                  f"(timeout {stream.timeout:g} s"
+                  + (", counted from the last chunk row" if stream.covered_until > stream.last_at
+                     else "") + ")")
         log.warning("stream %r ended: %s", stream.session, reason)
         self._end_stream(t, reason, close=False)  # the sender may start again
         self._begin_stop(t, None, reason, close_stream=False)

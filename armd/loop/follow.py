@@ -5,19 +5,24 @@ is to a goal: the loop samples it once per tick.  Each accepted stream message
 puts its target(s) on a :class:`~armd.loop.tracking.Timeline` (at its stamp,
 or its arrival), and each tick the :class:`~armd.loop.tracking.Tracker`
 follows the timeline's smooth reference, within every joint limit whatever
-arrives.
+arrives.  A gap between the arm and the reference (a stream that starts while
+its targets move, a step) is closed by a planned offset rather than by the
+tracker's slow correction; once the targets stop, a planned motion brings the
+arm to rest on the last one.
 
 Chunks (``{"type": "chunk", "q": rows, "dt", "t0"?}``): row k is meant to be
 reached at ``t0 + k dt`` (default ``t0``: its arrival plus the delay), so it is
-placed on the timeline at ``t0 + k dt - delay``.  Rows for times the reference
-already reads (up to the played time plus the smoothing) are skipped: the path
-there stays as it was.  Where the rest overlap targets already waiting, the
-two are cross-faded from the first of them, the old one's weight falling from 1
-to 0 along a quintic smoothstep (zero slope and curvature at both ends) over
-the shortest fade that keeps its acceleration within half the limit (at least
-0.1 s, at most the overlap), and the old targets after it are replaced: the
-reference then has continuous position, velocity and acceleration across the
-switch, and the tracker holds the limits in any case.
+placed on the timeline at ``t0 + k dt - delay``.  Rows for times already
+played are dropped (and counted), rows the reference already reads (up to the
+played time plus the smoothing) are skipped: the path there stays as it was.
+A chunk's last row is where its path ends: no extrapolation past it.  Where
+the rest overlap targets already waiting, the two are cross-faded from the
+first of them, the old one's weight falling from 1 to 0 along a quintic
+smoothstep (zero slope and curvature at both ends) over the shortest fade that
+keeps its acceleration and jerk within half the limits (at least 0.1 s, at
+most the overlap), and the old targets after it are replaced: the reference
+then has continuous position, velocity and acceleration across the switch,
+and the tracker holds the limits in any case.
 """
 
 from __future__ import annotations
@@ -31,10 +36,13 @@ from armd.loop.tracking import ArrivalClock, Reference, Timeline, Tracker
 from armd.robot import FloatArray
 from armd.trajectory import KinematicLimits, Motion, PlanningError, Setpoint, TrajectoryPlanner
 
-#: Peak second derivative of the quintic smoothstep on [0, 1] (10 / sqrt(3)) [-].
-SMOOTHSTEP_PEAK = 10.0 / math.sqrt(3.0)
+#: Peak second and third derivatives of the quintic smoothstep on [0, 1] [-].
+SMOOTHSTEP_PEAK, SMOOTHSTEP_JERK = 10.0 / math.sqrt(3.0), 60.0
 #: Share of the acceleration limit a chunk's cross-fade may ask for [-].
 FADE_SHARE = 0.5
+#: Furthest a target's stamp (a chunk's t0) may be ahead of its arrival [s]: beyond,
+#: the sender's clock is wrong, and the target is refused (counted).
+MAX_AHEAD = 1.0
 #: Shortest cross-fade between chunks [s].
 MIN_FADE = 0.1
 #: Gap between the commanded state and the reference beyond which it is closed by a
@@ -95,6 +103,7 @@ class TrackingMotion:
         self._state = start
         self._t = t
         self.target = start.q.copy()  # where it is: a stream has no end
+        self.covered_until = -math.inf  # loop time the latest chunk row is meant for [s]
 
     @property
     def duration(self) -> float:
@@ -108,13 +117,20 @@ class TrackingMotion:
     def add(self, command: StreamCommand, arrival: float) -> int:
         """Put a message's target(s) on the timeline; returns how many were refused.
 
+        Refused: a target (or a whole chunk) meant for more than
+        :data:`MAX_AHEAD` after its arrival, one for a time already played, a
+        repeated stamp, one beyond ``max_step``.
+
         Args:
             command: a ``joint`` or ``chunk`` message of this stream.
             arrival: loop time it reached the loop [s].
         """
         options = command.track
         arrival = arrival if command.received is None else command.received
-        if command.type != "chunk":
+        meant = options.t0 if command.type == "chunk" else options.stamp
+        if meant is not None and meant - arrival > MAX_AHEAD:  # a wrong clock, not a plan
+            refused = len(command.values) if command.type == "chunk" else 1
+        elif command.type != "chunk":
             stamp = self.clock.stamp(arrival) if options.stamp is None else options.stamp
             refused = 0 if self.timeline.add(stamp, command.values, arrival) else 1
         else:
@@ -124,35 +140,42 @@ class TrackingMotion:
 
     def _add_chunk(self, rows: FloatArray, spacing: float, t0: float | None,
                    arrival: float) -> int:
+        """Place a chunk's rows; returns how many were for times already played."""
         timeline = self.timeline
+        timeline.extrapolate = False  # the last row is where the chunk ends
+        timeline.expect_period(spacing)
         delay = timeline.delay
         start = (arrival + delay if t0 is None else t0) - delay
         stamps: FloatArray = start + spacing * np.arange(len(rows), dtype=float)
-        # the reference now reads the path up to played + w: from there on it may change
+        self.covered_until = max(self.covered_until, float(stamps[-1]) + delay)
+        late = int(np.count_nonzero(stamps <= timeline.played))
+        # the reference already reads the path up to played + w: rows before stay as they are
         keep = stamps > timeline.played + timeline.smoothing
         stamps, rows = stamps[keep], rows[keep]
         if not len(stamps):
-            return 0  # every row is for a time already played: nothing to change
+            return late
         blended = self._cross_fade(stamps, rows)
         timeline.discard_from(float(stamps[0]))
-        return sum(not timeline.add(float(s), q) for s, q in zip(stamps, blended, strict=True))
+        return late + sum(not timeline.add(float(s), q)
+                          for s, q in zip(stamps, blended, strict=True))
 
     def _cross_fade(self, stamps: FloatArray, rows: FloatArray) -> FloatArray:
         """The chunk's rows blended into the path waiting on the timeline where they overlap.
 
         The fade lasts as long as the overlap, but no longer than it takes for
-        the smoothstep's peak acceleration (5.77 x the gap / its duration^2) to
-        stay within :data:`FADE_SHARE` of the limit, and at least
+        the smoothstep's peak acceleration (5.77 gap / T^2) and jerk (60 gap /
+        T^3) to stay within :data:`FADE_SHARE` of the limits, and at least
         :data:`MIN_FADE`: the newer chunk takes over as soon as the limits allow.
         """
         old_end = self.timeline.last_stamp
         if old_end is None or old_end <= stamps[0]:
             return rows
         old = np.array([self.timeline.position_at(float(s)) for s in stamps])
-        gap = float(np.max(np.abs(rows[0] - old[0]) / self.tracker.limits.acceleration))
-        fade = min(max(math.sqrt(SMOOTHSTEP_PEAK * gap / FADE_SHARE), MIN_FADE),
-                   old_end - stamps[0])
-        weight = smoothstep((stamps - stamps[0]) / fade)[:, None]
+        lim = self.tracker.limits
+        gap = np.abs(rows[0] - old[0]) / FADE_SHARE
+        fade = max(math.sqrt(float(np.max(SMOOTHSTEP_PEAK * gap / lim.acceleration))),
+                   math.cbrt(float(np.max(SMOOTHSTEP_JERK * gap / lim.jerk))), MIN_FADE)
+        weight = smoothstep((stamps - stamps[0]) / min(fade, old_end - stamps[0]))[:, None]
         blended: FloatArray = (1.0 - weight) * old + weight * rows
         return blended
 

@@ -312,10 +312,14 @@ class StreamSession:
         ignored: messages ignored (out of order, repeated, after the session ended).
         active: still being followed.
         reason: why it ended, once it has.
+        delay: the jitter buffer in use [s] (tracked streams), or None.
+        covered_until: loop time the latest chunk's last row is meant for [s]: the
+            watchdog counts from it when it is later than the latest message.
     """
 
-    __slots__ = ("active", "dropped_targets", "ignored", "key", "last_at", "reason", "received",
-                 "reported_at", "seq", "session", "timeout", "type")
+    __slots__ = ("active", "covered_until", "delay", "dropped_targets", "ignored", "key",
+                 "last_at", "reason", "received", "reported_at", "seq", "session", "timeout",
+                 "type")
 
     def __init__(self, command: StreamCommand, t: float) -> None:
         self.session = command.session
@@ -330,6 +334,8 @@ class StreamSession:
         self.reason = ""
         self.dropped_targets = 0  # joint targets the step governor (or lateness) refused
         self.reported_at = -math.inf  # loop time of the last target_dropped event [s]
+        self.delay: float | None = None
+        self.covered_until = -math.inf
 
     def to_wire(self, t: float, dropped: FloatArray | None) -> dict[str, object]:
         """The ``stream`` map of state at loop time ``t`` [s]."""
@@ -338,6 +344,8 @@ class StreamSession:
             "seq": self.seq, "received": self.received, "ignored": self.ignored,
             "dropped_targets": self.dropped_targets,
             "age": round(t - self.last_at, 6), "timeout": self.timeout, "reason": self.reason}
+        if self.delay is not None:
+            wire["delay"] = round(self.delay, 6)
         if dropped is not None and self.type == "twist":
             wire["dropped"] = [round(float(x), 6) for x in dropped]
         return wire

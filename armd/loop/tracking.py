@@ -70,7 +70,7 @@ POSITION_MARGIN = 1e-4
 #: Share of the velocity limit the guard keeps clear (absorbs rounding) [-].
 VELOCITY_MARGIN = 1e-5
 #: Bisection steps of the position guard (resolution 2 J dt / 2**steps).
-_BISECTIONS = 24
+_BISECTIONS = 14
 #: Targets between two noise estimates [-].
 NOISE_EVERY = 4
 #: How long a noise estimate holds the smoothing wide [s].
@@ -165,6 +165,7 @@ class Timeline:
         self.fixed_delay = delay
         self.max_step = max_step
         self.limits = limits
+        self.extrapolate = True  # off for chunks: a chunk's last row is where it ends
         self.capacity = capacity
         self.max_delay = max_delay
         self._stamps: list[float] = []
@@ -261,15 +262,29 @@ class Timeline:
 
     @property
     def ran_out(self) -> bool:
-        """Whether the reference has used up its one period of extrapolation.
+        """Whether the reference has used up the path (and its extrapolation).
 
         True once the kernel's reach ``played + w`` passes the newest target by
-        one input period: no target came to continue the path, so the arm
-        should come to rest on the newest one.
+        one input period (right away when :attr:`extrapolate` is off): no
+        target came to continue the path, so the arm should come to rest on
+        the newest one.
         """
         if not self._stamps or not np.isfinite(self._played):
             return False
-        return self._played + self.smoothing >= self._stamps[-1] + self._period
+        beyond = self._period if self.extrapolate else 0.0
+        return self._played + self.smoothing >= self._stamps[-1] + beyond
+
+    def expect_period(self, period: float) -> None:
+        """Take ``period`` [s] as the input period until targets say otherwise.
+
+        A chunk knows its spacing: with it from the first row the automatic
+        delay is right from the start, and the rows land where they are meant.
+        """
+        if not self._stamps:
+            self._period = period
+            self._widths()
+            if self.fixed_delay is None:
+                self._delay = self._wanted_delay
 
     def position_at(self, x: float) -> FloatArray:
         """The (unsmoothed) path through the targets at time ``x`` [s]; needs a target."""
@@ -379,11 +394,12 @@ class Timeline:
         """The path through the targets (rebuilt when they change), extrapolation included.
 
         Held before the first target; past the last, out along the last slope
-        for one period, back to the last target in another, then held there.
+        for one period, back to the last target in another, then held there
+        (held right away when :attr:`extrapolate` is off).
         """
         if self._line is None:
             stamps, targets = np.array(self._stamps), np.array(self._targets)
-            if len(stamps) >= 2:
+            if len(stamps) >= 2 and self.extrapolate:
                 slope = (targets[-1] - targets[-2]) / (stamps[-1] - stamps[-2])
                 period = self._period
                 stamps = np.append(stamps, stamps[-1] + period * np.array([1.0, 2.0]))
@@ -585,16 +601,18 @@ class Tracker:
     def _far_from_limits(self, state: Setpoint) -> bool:
         """Whether every stop from the next tick surely ends inside the position limits.
 
-        A cheap bound: after the tick the speed is at most ``v1 = |v| + (|a| + A)
-        dt / 2 + A^2 / 2J`` counting the ramp of the acceleration to zero, and
-        the stop takes at most ``2 A / J + v1 / A``; it covers less than their
-        product, plus the tick itself.
+        A cheap bound: after the tick the acceleration is at most
+        ``a1 = |a| + J dt`` and the speed ``v1 = |v| + (|a| + a1) dt / 2``;
+        ramping ``a1`` down adds at most ``a1^2 / 2J``, to ``u``; the stop
+        from there covers less than ``u^2 / 2A + u (A + a1) / J``, plus the
+        tick itself.
         """
         lim, dt = self.hard, self.dt
         a_max, j_max = lim.acceleration, lim.jerk
-        speed = np.abs(state.dq) + (np.abs(state.ddq) + a_max) * dt / 2.0
-        v1 = speed + a_max * a_max / (2.0 * j_max)
-        reach = v1 * (2.0 * a_max / j_max + v1 / a_max) + speed * dt
+        a1 = np.minimum(np.abs(state.ddq) + j_max * dt, a_max)
+        v1 = np.abs(state.dq) + (np.abs(state.ddq) + a1) * dt / 2.0
+        u = v1 + a1 * a1 / (2.0 * j_max)
+        reach = u * u / (2.0 * a_max) + u * (a_max + a1) / j_max + v1 * dt
         return bool(np.all(state.q + reach < self.upper) and np.all(state.q - reach > self.lower))
 
     def _bisect(self, state: Setpoint, low: FloatArray, high: FloatArray,
