@@ -60,8 +60,9 @@ Measured per row (pure functions in :mod:`armd.bench.tracking_metrics`):
 - *lag*: the delay of the commanded positions behind the reference (the
   continuous sine the targets were sampled from, at the commanded times), from
   their cross-correlation, to a fraction of a tick;
-- *tracking error*: p50/p99 over the ticks (from :data:`MAX_LAG` after the
-  start; chunk rows from :data:`CHUNK_SETTLE` after the first chunk's arrival)
+- *tracking error*: p50/p99 over the ticks (from :data:`STREAM_SETTLE` after
+  the start, as the lag; chunk rows from :data:`CHUNK_SETTLE` after the first
+  chunk's arrival)
   of the max over joints of |commanded - reference|, with the lag removed (the
   reference delayed by it) and without;
 - peak |velocity|, |acceleration|, |jerk| / limit: for daemon rows from
@@ -152,6 +153,10 @@ LAG_GOAL_100 = 0.030
 ERROR_GOAL = 0.005
 #: Jerk values this close to a chunk switch count as the switch's, in chunk periods [-].
 SWITCH_WINDOW = 0.5
+#: The stream rows' lag and errors count from this long after the sine's start [s]: it
+#: starts at full speed while the arm waits at rest, and a follower that keeps the
+#: limits needs about a second to catch up (``rest`` never does).
+STREAM_SETTLE = 1.5
 #: The chunk rows' errors and switches count from this long after the first chunk's
 #: arrival [s]: the arm waits at rest for it, and it arrives mid-motion, so a player
 #: that keeps the limits needs about half a second to catch up.
@@ -669,7 +674,8 @@ def _goal_run(arm: Arm, motion: SineMotion, rate: float, duration: float,
 
 def _analyse(name: str, rate: float, sent: Sent, states: States, motion: SineMotion,
              limits: Limits, loop_rate: float, end: float | None = None,
-             steady: float = MAX_LAG, delay: tuple[float, str] = (math.nan, "")) -> RunResult:
+             steady: float = STREAM_SETTLE, delay: tuple[float, str] = (math.nan, "")
+             ) -> RunResult:
     """The row of a daemon run.
 
     Args:
@@ -752,14 +758,16 @@ def _uniform(t: FloatArray, q: FloatArray, dt: float) -> tuple[FloatArray, Float
 
 
 def _tracking(t: FloatArray, q: FloatArray, motion: SineMotion, origin: float,
-              settle: float = MAX_LAG) -> tuple[float, Errors]:
+              settle: float = STREAM_SETTLE) -> tuple[float, Errors]:
     """Lag [s] and errors [rad] of ``q`` on the uniform grid ``t`` behind the sine.
 
-    The sine started at ``origin`` [s]; errors count from ``settle`` [s] after it.
+    The sine started at ``origin`` [s]; the lag and the errors count from ``settle``
+    [s] after it (the lag's correlation window starts there).
     """
     dt = float(t[1] - t[0])
     reference = motion.at(t - origin)
-    lag = lag_by_xcorr(q, reference, dt, MAX_LAG)
+    window = t - origin >= max(settle - MAX_LAG, 0.0)
+    lag = lag_by_xcorr(q[window], reference[window], dt, MAX_LAG)
     steady = t - origin >= settle
     raw = tracking_error(q[steady], reference[steady])
     if math.isnan(lag):
