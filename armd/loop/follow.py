@@ -78,7 +78,8 @@ class TrackingMotion:
         dt: the control period [s].
         start: the commanded state to start from.
         t: loop time of ``start`` [s].
-        delay: the jitter buffer [s], or None: two input periods.
+        delay: the jitter buffer [s], or None: automatic (see
+            :class:`~armd.loop.tracking.Timeline`).
         max_step: targets further than this from the reference are dropped [rad].
         speed: fraction of the limits used to follow, in (0, 1].
     """
@@ -228,55 +229,77 @@ class TrackingMotion:
 
         A gap larger than :data:`OFFSET_GAP` (a stream that starts or resumes
         while the reference moves, a step just followed at the limits) is not
-        left to the tracker's correction, whose braking curves would overshoot
-        a moving reference: it becomes an offset added to the reference, taken
-        to zero by a time-optimal jerk-limited plan within the share of the
-        limits the reference has left recently (:data:`OFFSET_SHARE`), planned
-        again only when the tracker falls behind it (a plan from a state on it
-        is its own remainder) or when the reference leaves much more room.
-        The tracker then follows a reference that starts where the arm is.
-        Only once the reference has kept within the limits for :data:`CALM`,
-        and for a gap whose rates are within the plan's limits: a step is first
-        followed by the tracker, then closed by an offset once it has settled;
-        a path faster than the limits, or a gap opening faster than an offset
-        could brake it, is left to the tracker.
+        left to the tracker's saturated correction, which closes it slowly: it
+        becomes an offset added to the reference, taken to zero by a
+        time-optimal jerk-limited plan within the share of the limits the
+        reference has left recently (:data:`OFFSET_SHARE`), planned again only
+        when the tracker falls behind it (a plan from a state on it is its own
+        remainder) or when the reference leaves much more room.  The tracker
+        then follows a reference that starts where the arm is.  Only once the
+        reference has kept within the limits for :data:`CALM`, and for a gap
+        whose rates are within the plan's limits: a step is first followed by
+        the tracker, then closed by an offset once it has settled; a path
+        faster than the limits, or a gap opening faster than an offset could
+        brake it, is left to the tracker.
+        """
+        share = self._room_left(reference, t)
+        combined = reference
+        if self._offset is not None:
+            combined = _shifted(reference, self._offset.sample(t))
+            if self._offset.done(t):
+                self._offset = None
+        coasting = self.tracker.advance(self._state, self._state.ddq)  # no jerk this tick
+        gap_q = np.max(np.abs(combined.q - coasting.q))
+        gap_v = np.max(np.abs(combined.dq - coasting.dq))
+        roomier = self._offset is not None and bool(np.any(share >= REPLAN_GAIN * self._share))
+        if (gap_q <= OFFSET_GAP[0] and gap_v <= OFFSET_GAP[1] and not roomier) \
+                or t - self._unfollowable < CALM:
+            return combined
+        gap = Setpoint(coasting.q - reference.q, coasting.dq - reference.dq,
+                       coasting.ddq - reference.ddq)
+        offset = self._plan_offset(gap, share, t)
+        if offset is None:
+            return combined
+        self._offset, self._share = offset, share
+        return _shifted(reference, offset.sample(t))
+
+    def _room_left(self, reference: Reference, t: float) -> FloatArray:
+        """The share of the limits the reference has left recently, per joint [-].
+
+        Remembers its peak demand (|v| / V, |a| / A, decaying at
+        :data:`DEMAND_DECAY`), and when it last asked beyond the limits.
         """
         lim = self.tracker.limits
         demand = np.maximum(np.abs(reference.dq) / lim.velocity,
                             np.abs(reference.ddq) / lim.acceleration)
-        offset = None if self._offset is None else self._offset.sample(t)
-        combined = reference if offset is None else Reference(
-            reference.q + offset.q, reference.dq + offset.dq, reference.ddq + offset.ddq)
-        if self._offset is not None and self._offset.done(t):
-            self._offset = None
-        coasting = self.tracker.advance(self._state, self._state.ddq)  # no jerk this tick
-        gap_q = np.max(np.abs(combined.q - coasting.q))
-        gap_v = np.max(np.abs(combined.dq - coasting.dq))
         fading = self._demand - DEMAND_DECAY * self.dt
         if np.all(demand < 1.0):
             self._demand = np.maximum(demand, fading)
         else:  # a step, or a path faster than the limits: the tracker's, for a while
             self._demand, self._unfollowable = fading, t
         most, least = OFFSET_SHARE
-        share = np.clip(1.0 - self._demand, least, most)
-        roomier = self._offset is not None and bool(np.any(share >= REPLAN_GAIN * self._share))
-        if (gap_q <= OFFSET_GAP[0] and gap_v <= OFFSET_GAP[1] and not roomier) \
-                or t - self._unfollowable < CALM:
-            return combined
-        start = Setpoint(coasting.q - reference.q, coasting.dq - reference.dq,
-                         coasting.ddq - reference.ddq)
-        self._share = share
+        share: FloatArray = np.clip(1.0 - self._demand, least, most)
+        return share
+
+    def _plan_offset(self, gap: Setpoint, share: FloatArray, t: float) -> Motion | None:
+        """The offset from ``gap`` to zero within ``share`` of the limits, or None.
+
+        None when the gap's velocity or acceleration is beyond those limits
+        (the plan would brake first, far off) or Ruckig fails.
+        """
+        lim = self.tracker.limits
         anywhere = np.full_like(share, np.inf)  # an offset has no position limits
         room = KinematicLimits(-anywhere, anywhere, lim.velocity * share,
                                lim.acceleration * share, lim.jerk * share)
-        if np.any(np.abs(start.dq) > room.velocity) \
-                or np.any(np.abs(start.ddq) > room.acceleration):
-            return combined  # it would brake first, far: the tracker's, slowly but surely
+        if np.any(np.abs(gap.dq) > room.velocity) or np.any(np.abs(gap.ddq) > room.acceleration):
+            return None
         try:
-            self._offset = TrajectoryPlanner(room).to_position(start, np.zeros_like(share), t)
+            return TrajectoryPlanner(room).to_position(gap, np.zeros_like(share), t)
         except PlanningError:
-            self._offset = None
-            return combined
-        planned = self._offset.sample(t)
-        return Reference(reference.q + planned.q, reference.dq + planned.dq,
-                         reference.ddq + planned.ddq)
+            return None
+
+
+def _shifted(reference: Reference, offset: Setpoint) -> Reference:
+    """``reference`` moved by ``offset`` (positions, velocities, accelerations)."""
+    return Reference(reference.q + offset.q, reference.dq + offset.dq,
+                     reference.ddq + offset.ddq)
