@@ -122,7 +122,8 @@ def test_a_wildcard_goal_is_refused_and_moves_nothing(daemon: Daemon, arm: Arm) 
         time.sleep(0.5)
         state = arm.state()
         assert state.mode == "idle"
-        np.testing.assert_allclose(state.q_cmd, DESK6.home, atol=1e-9)
+        # where the home goal left it (Ruckig lands within a few nrad): nothing moved
+        np.testing.assert_allclose(state.q_cmd, DESK6.home, atol=1e-6)
     finally:
         session.close()
 
