@@ -24,9 +24,12 @@ from armd.errors import ConfigError
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Directories searched for robot names, after ``$ARMD_ROBOT_PATH`` (colon-separated).
-BUILTIN_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
-REPO_ROBOTS = BUILTIN_ROBOTS
+#: The robots of a checkout (``robots/`` beside ``armd/``), when there is one.
+REPO_ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+#: The robots shipped with the package: a checkout's, else the installed copy
+#: (``armd/robots`` in a wheel or a plain ``pip install .``); searched for robot
+#: names after ``$ARMD_ROBOT_PATH`` (colon-separated).
+BUILTIN_ROBOTS = REPO_ROBOTS if REPO_ROBOTS.is_dir() else Path(__file__).resolve().parent / "robots"
 
 
 @dataclass(frozen=True)
