@@ -63,6 +63,17 @@ class ArmState:
         faults: active faults.
         loop: loop timing (rate, ticks, missed, lateness and compute percentiles [µs]).
         raw: the whole message as received.
+        ddq_cmd: commanded accelerations [rad/s²] (empty from a daemon that sends none).
+        backend: the servo bus's health (``rate`` [Hz], ``every``, ``timeouts``,
+            ``measured``...), or None in simulation.
+        stream: the stream followed, or the last one (``session``, ``type``, ``active``,
+            ``seq``, ``received``, ``ignored``, ``age`` [s], ``timeout`` [s], ``reason``,
+            ``dropped_targets``, ``delay`` [s] when tracked, ``dropped`` for twists), or
+            None before any.
+        control: the control lease (``owner``, ``priority``, ``name``, ``since``,
+            ``session``), or None while nobody holds it.
+        stops: stop requests applied so far.
+        intake: what ingestion dropped or refused (counters), or None.
     """
 
     t: float
@@ -79,16 +90,24 @@ class ArmState:
     faults: list[str]
     loop: dict[str, Any]
     raw: dict[str, Any] = field(repr=False)
+    ddq_cmd: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
+    backend: dict[str, Any] | None = None
+    stream: dict[str, Any] | None = None
+    control: dict[str, Any] | None = None
+    stops: int = 0
+    intake: dict[str, Any] | None = field(default=None, repr=False)
 
     @classmethod
     def from_wire(cls, m: dict[str, Any]) -> ArmState:
-        """Parse a state message."""
+        """Parse a state message (fields added to the contract later are optional)."""
         return cls(
             t=m["t"], seq=m["seq"], mode=m["mode"], q=np.array(m["q"]), dq=np.array(m["dq"]),
             q_cmd=np.array(m["q_cmd"]), dq_cmd=np.array(m["dq_cmd"]),
             ee_p=np.array(m["ee"]["p"]), ee_quat_xyzw=np.array(m["ee"]["quat_xyzw"]),
             goal=m["goal"], gripper_goal=m.get("gripper_goal"), faults=m["faults"],
-            loop=m["loop"], raw=m,
+            loop=m["loop"], raw=m, ddq_cmd=np.array(m.get("ddq_cmd", [])),
+            backend=m.get("backend"), stream=m.get("stream"), control=m.get("control"),
+            stops=int(m.get("stops") or 0), intake=m.get("intake"),
         )
 
 
