@@ -159,3 +159,73 @@ def test_so101_daemon_takes_pose_and_linear_goals() -> None:
             assert arm.state().gripper_goal["status"] == "succeeded"  # type: ignore[index]
     finally:
         assert daemon.stop()[0] == 0
+
+
+def collada(unit_meter: float, size: float) -> str:
+    """A COLLADA 1.4.1 document of one tetrahedron with edges ``size`` file units long."""
+    s = size
+    points = f"0 0 0 {s} 0 0 0 {s} 0 0 0 {s}"
+    return f"""<?xml version="1.0" encoding="utf-8"?>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1">
+  <asset><unit name="test" meter="{unit_meter}"/><up_axis>Z_UP</up_axis></asset>
+  <library_geometries><geometry id="tet" name="tet"><mesh>
+    <source id="tet-pos"><float_array id="tet-pos-array" count="12">{points}</float_array>
+      <technique_common><accessor source="#tet-pos-array" count="4" stride="3">
+        <param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/>
+      </accessor></technique_common></source>
+    <vertices id="tet-vtx"><input semantic="POSITION" source="#tet-pos"/></vertices>
+    <triangles count="4"><input semantic="VERTEX" source="#tet-vtx" offset="0"/>
+      <p>0 2 1 0 1 3 0 3 2 1 2 3</p></triangles>
+  </mesh></geometry></library_geometries>
+  <library_visual_scenes><visual_scene id="scene"><node id="tet-node">
+    <instance_geometry url="#tet"/></node></visual_scene></library_visual_scenes>
+  <scene><instance_visual_scene url="#scene"/></scene>
+</COLLADA>
+"""
+
+
+def urdf_robot_with_meshes(tmp_path: Path, dae: str) -> Path:
+    """so101 with a ``.dae`` visual and an STL collision mesh on its tool link, as ROS has them."""
+    meshes = tmp_path / "my_arm_description" / "meshes"
+    (meshes / "visual").mkdir(parents=True)
+    (meshes / "collision").mkdir()
+    (meshes / "visual" / "tip.dae").write_text(dae)
+    (meshes / "collision" / "tip.stl").write_bytes(TETRAHEDRON)
+    urdf = (REPO_ROBOTS / "so101" / "so101.urdf").read_text().replace(
+        '<link name="gripper_frame_link"/>',
+        '<link name="gripper_frame_link">'
+        '<visual><geometry><mesh filename="package://my_arm_description/meshes/visual/tip.dae"/>'
+        '</geometry></visual>'
+        '<collision><geometry>'
+        '<mesh filename="package://my_arm_description/meshes/collision/tip.stl"/>'
+        '</geometry></collision></link>')
+    (tmp_path / "my_arm_description" / "arm.urdf").write_text(urdf)
+    toml = (REPO_ROBOTS / "so101" / "robot.toml").read_text().replace(
+        'model = "so101.urdf"', 'model = "my_arm_description/arm.urdf"\npackage_dirs = ["."]')
+    (tmp_path / "robot.toml").write_text(toml)
+    return tmp_path / "robot.toml"
+
+
+def test_collada_visual_meshes_are_converted_in_metres(tmp_path: Path) -> None:
+    # 10 mm edges in a file whose unit is the millimetre: 0.01 m in the model
+    robot = load_robot(str(urdf_robot_with_meshes(tmp_path, collada(0.001, 10.0))))
+    sim = SimBackend(robot)  # what `armd --backend sim` builds
+    model = sim.model
+    assert model.nmesh == 2 and model.nu == robot.dof
+    visual = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MESH, "tip")
+    assert visual >= 0 and model.mesh_vertnum[visual] == 4
+    start = model.mesh_vertadr[visual]
+    vertices = model.mesh_vert[start:start + 4]
+    # MuJoCo moves a mesh to its inertia frame: compare the edge lengths, which stay
+    edges = sorted(np.linalg.norm(a - b) for i, a in enumerate(vertices) for b in vertices[i + 1:])
+    np.testing.assert_allclose(edges, [0.01] * 3 + [0.01 * np.sqrt(2)] * 3, rtol=1e-5)
+
+
+def test_an_unreadable_collada_mesh_falls_back_to_the_collision_mesh(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    robot = load_robot(str(urdf_robot_with_meshes(tmp_path, "<COLLADA>broken")))
+    with caplog.at_level("WARNING"):
+        model = SimBackend(robot).model
+    assert model.nmesh == 1  # the collision STL
+    lines = [r.getMessage() for r in caplog.records if "COLLADA" in r.getMessage()]
+    assert len(lines) == 1 and "tip.dae" in lines[0] and "collision meshes" in lines[0]

@@ -5,7 +5,8 @@ A URDF has no actuators, and ROS users' URDFs name meshes as
 URDF is read into an ``MjSpec`` with static bodies kept and visual geometry
 loaded, ``package://`` paths resolved against the folders given, a position
 actuator (servo) added per joint from ``robot.toml``'s ``[servo]`` table, a
-site for the tool frame and a floor; then compiled.
+site for the tool frame and a floor; then compiled.  COLLADA (``.dae``) meshes,
+which MuJoCo cannot decode, are converted on the way (:mod:`armd.backends.meshes`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import mujoco
 
+from armd.backends.meshes import load_foreign_meshes
 from armd.errors import ConfigError
 from armd.robot import Robot
 
@@ -63,6 +65,7 @@ def _compile_urdf(robot: Robot) -> mujoco.MjModel:
         raise ConfigError(f"{robot.model_path} has no <robot> element")
     spec = mujoco.MjSpec.from_string(text)
     spec.meshdir = str(robot.model_path.parent)
+    load_foreign_meshes(spec, robot.model_path.parent)
     servo = robot.servo
     for name in robot.joint_names:
         joint = spec.joint(name)
