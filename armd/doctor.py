@@ -48,7 +48,11 @@ if TYPE_CHECKING:
 
 __all__ = ["CHECKS", "Context", "Level", "Result", "exit_code", "main", "render", "run_checks"]
 
-DEFAULT_ROBOT = "so101"
+#: The daemon's default robot (``armd --robot``), so ``armd doctor`` right after the
+#: quick start checks the daemon the quick start started.
+DEFAULT_ROBOT = "desk6"
+#: Backends that drive no servos, so use no calibration.
+NO_CALIBRATION_BACKENDS = ("sim", "mock")
 #: How long the daemon may take to answer, and a state sample to arrive [s].
 DEFAULT_TIMEOUT = 2.0
 #: Groups that own serial devices (Debian/Ubuntu/Fedora, Arch).
@@ -116,6 +120,8 @@ class Context:
         timeout: wait for the daemon [s].
         robot_given: ``--robot`` was on the command line.
         sysfs, procfs, dev: roots of /sys, /proc and /dev (fake trees in tests).
+        seen: what earlier checks found that later ones use (``backend``: the
+            daemon's, once it answered); not part of the comparison.
     """
 
     robot: str = DEFAULT_ROBOT
@@ -129,6 +135,7 @@ class Context:
     sysfs: Path = Path("/sys")
     procfs: Path = Path("/proc")
     dev: Path = Path("/dev")
+    seen: dict[str, Any] = dataclasses.field(default_factory=dict, compare=False, hash=False)
 
     @property
     def arm_name(self) -> str:
@@ -657,6 +664,7 @@ def _daemon_report(ctx: Context, client: Any) -> list[Result]:
     from armd.errors import ArmdError
 
     info = client.info()
+    ctx.seen["backend"] = info.get("backend")
     found = (f"armd {info.get('version', '?')} on {ctx.connect}: arm {info.get('arm')}, "
              f"robot {info.get('robot')}, backend {info.get('backend')}, "
              f"{info.get('rate', 0):g} Hz")
@@ -699,10 +707,27 @@ def check_calibration(ctx: Context) -> list[Result]:
     if robot.bus is None:
         return [Result("calibration", Level.OK, f"{robot.name} has no [bus]: nothing to "
                        "calibrate")]
+    simulated = _simulated(ctx)
+    if simulated:
+        return [simulated]
     if ctx.calibration == "nominal":
         return [Result("calibration", Level.WARN, "nominal (servo zero at mid-turn): for "
                        "the emulator, not a real arm", _calibrate_fix(ctx, robot))]
     return [_calibration_file(ctx, robot)]
+
+
+def _simulated(ctx: Context) -> Result | None:
+    """OK when the daemon found runs a backend without servos and no file or port was named.
+
+    Returns:
+        The calibration's result, or None when the calibration file is to be checked.
+    """
+    backend = ctx.seen.get("backend")
+    if backend not in NO_CALIBRATION_BACKENDS or ctx.calibration or ctx.port:
+        return None
+    return Result("calibration", Level.OK, f"the daemon on {ctx.connect} runs backend "
+                  f"{backend}: no calibration used (for the real arm: armd doctor --robot "
+                  f"{ctx.robot} --port DEV)")
 
 
 def _calibration_file(ctx: Context, robot: Robot) -> Result:

@@ -16,7 +16,7 @@ from armd import doctor
 from armd.bus import calibration as cal
 from armd.bus.emulator import VirtualBus
 from armd.doctor import Context, Level, Result
-from tests.conftest import REPO, Daemon, free_port
+from tests.conftest import REPO, Daemon, free_port, start_daemon
 
 SO101_IDS = (1, 2, 3, 4, 5, 6)
 SO101_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll",
@@ -84,6 +84,44 @@ def test_daemon_of_another_arm_is_named(sim_daemon: Daemon) -> None:
     assert result.level is Level.FAIL
     assert "no armd for arm 'so101'" in result.finding and "desk6" in result.finding
     assert "--arm desk6 --robot desk6" in result.fix
+
+
+def test_defaults_are_the_daemons() -> None:
+    from armd.cli import daemon_parser
+
+    defaults = daemon_parser().parse_args([])
+    assert defaults.robot == doctor.DEFAULT_ROBOT
+    assert doctor.parser().parse_args([]).connect == "tcp/127.0.0.1:7447"
+
+
+def test_right_after_the_quick_start(calibration_dir: Path) -> None:
+    """``armd`` (all defaults: desk6, sim), then ``armd doctor``: the daemon and no
+    calibration to make (only the listen port differs, to be free)."""
+    daemon = start_daemon()
+    try:
+        code, text = run("--json", "--connect", daemon.endpoint, "--timeout", "5")
+    finally:
+        daemon.stop()
+    results = {r["name"]: r for r in json.loads(text)["results"]}
+    assert results["robot"]["level"] == "OK" and "desk6" in results["robot"]["finding"]
+    assert results["daemon"]["level"] == "OK", results["daemon"]
+    assert "backend sim" in results["daemon"]["finding"]
+    calibration = results["calibration"]
+    assert calibration["level"] == "OK" and "backend sim" in calibration["finding"], calibration
+    failed = [r for r in results.values() if r["level"] == "FAIL"]
+    assert code == (1 if failed else 0) and "daemon" not in {r["name"] for r in failed}
+
+
+def test_a_mock_daemon_needs_no_calibration_but_a_named_port_checks_it(
+        calibration_dir: Path) -> None:
+    ctx = Context(robot="so101", seen={"backend": "mock"})
+    result, = doctor.check_calibration(ctx)
+    assert result.level is Level.OK and "backend mock" in result.finding
+    result, = doctor.check_calibration(Context(robot="so101", port="/dev/ttyACM0",
+                                               seen={"backend": "mock"}))
+    assert result.level is Level.WARN and "no calibration at" in result.finding
+    result, = doctor.check_calibration(Context(robot="so101", seen={"backend": "serial"}))
+    assert result.level is Level.WARN
 
 
 def test_no_daemon_fails_with_the_fix() -> None:
@@ -291,7 +329,7 @@ def test_calibration_file_given_and_broken(tmp_path: Path) -> None:
 
 def test_calibration_through_the_command(calibration_dir: Path) -> None:
     cal.save(so101_calibration(), calibration_dir / "so101.json")
-    _, text = run("--json", "--connect", f"tcp/127.0.0.1:{free_port()}")
+    _, text = run("--json", "--robot", "so101", "--connect", f"tcp/127.0.0.1:{free_port()}")
     results = {r["name"]: r for r in json.loads(text)["results"]}
     assert results["calibration"]["level"] == "OK"
 
@@ -351,7 +389,7 @@ def test_scan_through_the_command(calibration_dir: Path) -> None:
     cal.save(so101_calibration(), calibration_dir / "so101.json")
     with VirtualBus(SO101_IDS) as bus:
         port = bus.port
-        _, text = run("--json", "--scan", "--port", port,
+        _, text = run("--json", "--robot", "so101", "--scan", "--port", port,
                       "--connect", f"tcp/127.0.0.1:{free_port()}")
     results = {r["name"]: r for r in json.loads(text)["results"]}
     assert results[f"scan {port}"]["level"] == "OK"
