@@ -78,6 +78,8 @@ BoolArray = np.typing.NDArray[np.bool_]
 
 #: Time the backend must work again after a failure before the fault clears [s].
 RECOVERY_HOLDOFF = 0.5
+#: How long a joint at rest may stay beyond the following tolerance before it is a fault [s].
+HOLD_DEBOUNCE = 0.25
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,7 @@ class ControlLoop:
         self._seq = 0
         self._now = 0.0
         self._last_failure = -math.inf
+        self._drifting_since: float | None = None  # a joint at rest beyond tolerance since [s]
         self.started = asyncio.Event()
 
     @property
@@ -675,7 +678,9 @@ class ControlLoop:
         goal_moving = (self.mode is Mode.MOVING and record is not None
                        and not record.status.terminal)
         if not goal_moving and self.mode is not Mode.STREAMING:
+            self._check_holding(t)
             return
+        self._drifting_since = None
         reason = self._lagging_joint()
         if not reason and goal_moving and record is not None and isinstance(record.goal, PathGoal):
             line = record.goal.line
@@ -686,6 +691,29 @@ class ControlLoop:
             log.warning("goal %d aborted: %s", record.id, reason)
             self._set_status(record, GoalStatus.ABORTED, reason=reason)
         self._begin_stop(t, None, reason, anchor=self._lagging_mask())
+
+    def _check_holding(self, t: float) -> None:
+        """Fault when the arm at rest stays away from its command (it cannot hold itself).
+
+        A joint further than ``following_tolerance`` from its command for
+        :data:`HOLD_DEBOUNCE` while no motion is commanded (servos too weak for
+        the load, a joint blocked or pushed away) is a fault naming the joint:
+        the state must not say ``idle`` over an arm that is falling.
+        """
+        if self.mode is Mode.STOPPING or self.mode is Mode.FAULT:
+            self._drifting_since = None
+            return
+        reason = self._lagging_joint()
+        if not reason:
+            self._drifting_since = None
+            return
+        if self._drifting_since is None:
+            self._drifting_since = t
+        elif t - self._drifting_since >= HOLD_DEBOUNCE:
+            self._drifting_since = None
+            self._fault(t, reason.replace("tracking failed", "holding failed", 1)
+                        + f" at rest for {HOLD_DEBOUNCE:g} s: the servos cannot hold it "
+                          "(too weak for the load?), or it is blocked or pushed")
 
     def _following_error(self) -> FloatArray:
         """|measured - commanded| per joint [rad], the gripper's counted as 0."""
