@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from armd.client import Arm, ArmState
-from armd.teleop.keyboard import Key, KeyDecoder, Teleop, quat_to_rpy
+from armd.teleop.keyboard import Key, KeyDecoder, Teleop, quat_to_rpy, terminal_size
 from tests.conftest import REPO, Daemon
 
 ANSI = re.compile(rb"\x1b\[[0-9;?]*[ -/]*[@-~]|\x1b[()][0-9A-B]")
@@ -213,9 +213,9 @@ def test_controller_shows_errors_and_goals_instead_of_raising(
 class PtyProgram:
     """``armd-teleop`` on a pseudo-terminal that is its controlling terminal."""
 
-    def __init__(self, *args: str) -> None:
+    def __init__(self, *args: str, size: tuple[int, int] = (40, 140)) -> None:
         self.master, self.slave = os.openpty()
-        fcntl.ioctl(self.slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
+        fcntl.ioctl(self.slave, termios.TIOCSWINSZ, struct.pack("HHHH", *size, 0, 0))
         self.settings = termios.tcgetattr(self.slave)
         self.output = bytearray()
         self._lock = threading.Lock()
@@ -304,8 +304,9 @@ def _take_controlling_terminal() -> None:
 def program(sim_daemon: Daemon, arm: Arm) -> Iterator[Callable[..., PtyProgram]]:
     started: list[PtyProgram] = []
 
-    def start(*args: str) -> PtyProgram:
-        prog = PtyProgram("--connect", sim_daemon.endpoint, "--arm", sim_daemon.name, *args)
+    def start(*args: str, size: tuple[int, int] = (40, 140)) -> PtyProgram:
+        prog = PtyProgram("--connect", sim_daemon.endpoint, "--arm", sim_daemon.name, *args,
+                          size=size)
         started.append(prog)
         prog.wait_text(r"mode: idle")
         return prog
@@ -353,6 +354,34 @@ def test_armd_teleop_in_a_terminal_jogs_stops_and_quits_cleanly(
     assert raw.rfind(b"\x1b[?1049l") > raw.rfind(b"\x1b[?1049h") >= 0  # left the alt screen
     assert raw.rfind(b"\x1b[?25h") > raw.rfind(b"\x1b[?25l")  # cursor shown again
     wait_rest(arm)
+
+
+def test_a_terminal_without_a_size_gets_80x24(program: Callable[..., PtyProgram]) -> None:
+    master, slave = os.openpty()
+    try:
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 0, 0, 0, 0))
+        assert tuple(terminal_size(slave)) == (80, 24)
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 0, 0, 0))
+        assert tuple(terminal_size(slave)) == (80, 30)
+    finally:
+        os.close(slave)
+        os.close(master)
+    prog = program(size=(0, 0))  # the readout is drawn (it waits for "mode: idle")
+    screen = prog.wait_text(r"joints \[deg\]:(.|\n)*j6")
+    assert "control: joint" in screen.string
+    prog.send(b"q")
+    assert prog.process.wait(15) == 0, prog.text()[-2000:]
+
+
+def test_help_names_the_leader_subcommand() -> None:
+    done = subprocess.run([*teleop_command(), "--help"], capture_output=True, text=True,
+                          timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert "armd-teleop leader --port DEV" in done.stdout
+    assert "armd-teleop leader --help" in done.stdout
+    leader = subprocess.run([*teleop_command(), "leader", "--help"], capture_output=True,
+                            text=True, timeout=30)
+    assert leader.returncode == 0 and "--port" in leader.stdout
 
 
 def test_a_killed_teleop_is_stopped_by_the_watchdog(

@@ -52,6 +52,9 @@ MAX_SEQUENCE = 32
 ESCAPE_TIMEOUT = 0.05
 #: Readout refresh period [s].
 REDRAW_PERIOD = 0.1
+#: The size assumed for a terminal that reports none (0x0, or no size at all)
+#: [columns, lines].
+FALLBACK_SIZE = os.terminal_size((80, 24))
 #: Tool speeds at 100 %: linear [m/s] and angular [rad/s].
 LINEAR_SPEED, ANGULAR_SPEED = 0.2, 1.0
 #: Speed of the home goal, as a fraction of the limits.
@@ -668,12 +671,9 @@ class Terminal:
             view = view[os.write(self.fd_out, view):]
 
     def draw(self, lines: list[str]) -> None:
-        """Redraw the readout in place if it changed."""
-        try:
-            columns = os.get_terminal_size(self.fd_out).columns
-        except OSError:
-            columns = 120
-        text = "".join(line[:columns] + "\x1b[K\r\n" for line in lines)
+        """Redraw the readout in place if it changed, clipped to the terminal's size."""
+        columns, rows = terminal_size(self.fd_out)
+        text = "".join(line[:columns] + "\x1b[K\r\n" for line in lines[:rows])
         if text != self._last:
             self._last = text
             self.write(b"\x1b[H" + text.encode() + b"\x1b[J")
@@ -684,6 +684,21 @@ class Terminal:
             return os.read(self.fd_in, 1024)
         except OSError:
             return b""
+
+
+def terminal_size(fd: int) -> os.terminal_size:
+    """The size of the terminal on ``fd`` [columns, lines].
+
+    A dimension the terminal reports as 0 (a serial console, some pseudo-terminals
+    whose creator set no size), or a terminal that reports none, falls back to
+    :data:`FALLBACK_SIZE` (80x24) instead of clipping the readout to nothing.
+    """
+    try:
+        size = os.get_terminal_size(fd)
+    except OSError:
+        return FALLBACK_SIZE
+    return os.terminal_size((size.columns or FALLBACK_SIZE.columns,
+                             size.lines or FALLBACK_SIZE.lines))
 
 
 @contextmanager
@@ -735,7 +750,11 @@ def run(teleop: Teleop, terminal: Terminal) -> int:
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     """The command line of ``armd-teleop``."""
     parser = argparse.ArgumentParser(
-        prog="armd-teleop", description="Jog an armd arm from the keyboard (h: keys).",
+        prog="armd-teleop", usage="%(prog)s [options]\n       %(prog)s leader --port DEV "
+        "[options]", description="Jog an armd arm from the keyboard (h: keys).\n\n"
+        "armd-teleop leader --port DEV [--arm NAME]: leader-follower teleoperation, a\n"
+        "leader arm moved by hand streamed to the follower daemon (its options:\n"
+        "armd-teleop leader --help).",
         epilog=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--arm", default="desk6", help="the arm's name (default: desk6)")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
