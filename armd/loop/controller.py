@@ -78,6 +78,11 @@ BoolArray = np.typing.NDArray[np.bool_]
 
 #: Time the backend must work again after a failure before the fault clears [s].
 RECOVERY_HOLDOFF = 0.5
+#: After this long [s] of ticks the loop says whether it keeps its rate.
+RATE_CHECK = 2.0
+#: Share of the grid's ticks missed, and of the period a median tick may cost, beyond
+#: which the rate is too high [-].
+MISSED_SHARE, BUSY_SHARE = 0.02, 0.8
 #: How long a joint at rest may stay beyond the following tolerance before it is a fault [s].
 HOLD_DEBOUNCE = 0.25
 
@@ -372,10 +377,32 @@ class ControlLoop:
                     self._internal_error(tick.time, exc)
                 compute = time.monotonic() - tick.wake
                 self.stats.record(tick.lateness, compute, tick.missed)
+                if self.stats.ticks == round(RATE_CHECK * self.config.rate):
+                    self._check_rate(tick.time)
                 if self.after_tick is not None:  # between ticks: never counted as compute
                     self.after_tick(tick.lateness, compute)
         finally:
             self._stop_backend()
+
+    def _check_rate(self, t: float) -> None:
+        """Say so, once, when the loop cannot keep its rate (too high for this machine).
+
+        Judged after :data:`RATE_CHECK` seconds of ticks: more than
+        :data:`MISSED_SHARE` of the grid's ticks missed, or a median tick
+        costing more than :data:`BUSY_SHARE` of the period.
+        """
+        report = self.stats.report
+        grid = report.ticks + report.missed
+        missed = report.missed / grid if grid else 0.0
+        busy = report.compute_us.p50 * 1e-6 * self.config.rate
+        if missed <= MISSED_SHARE and busy <= BUSY_SHARE:
+            return
+        message = (f"the loop cannot keep {self.config.rate:g} Hz on this machine: "
+                   f"{missed:.0%} of the ticks missed, a tick costs "
+                   f"{report.compute_us.p50:.0f} us of its {1e6 / self.config.rate:.0f} us "
+                   f"(median); lower --rate")
+        log.warning("%s", message)
+        self.sink.event({"kind": "loop", "t": t, "status": "overloaded", "message": message})
 
     def _finished(self) -> bool:
         if self._shutdown_at is None:
