@@ -29,13 +29,17 @@ from typing import TYPE_CHECKING, Any
 
 from armd.errors import ArmdError, ConfigError
 
-#: Tool subcommands -> the module whose ``main(argv) -> int`` runs them.
+#: Tool subcommands -> the module whose ``main(argv) -> int`` runs them
+#: (``module:function`` names another function of the same shape).
 SUBCOMMANDS = {
     "bench": "armd.bench",
     "scan": "armd.bus.scan",
     "calibrate": "armd.bus.calibrate",
     "emulate": "armd.bus.emulator",
     "doctor": "armd.doctor",
+    "echo": "armd.api.browse:echo_main",
+    "list": "armd.api.browse:list_main",
+    "info": "armd.api.browse:info_main",
 }
 
 
@@ -59,12 +63,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
         if tool is not None:
-            return int(importlib.import_module(SUBCOMMANDS[tool]).main(args[1:]))
+            return _run_tool(tool, args[1:])
         assert early is not None
         return _run_daemon(args, early)
     except ArmdError as exc:
         print(f"armd: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _run_tool(tool: str, args: list[str]) -> int:
+    """Run the tool subcommand ``tool`` with its arguments; its exit code."""
+    module, _, function = SUBCOMMANDS[tool].partition(":")
+    return int(getattr(importlib.import_module(module), function or "main")(args))
 
 
 class _EarlySignals:

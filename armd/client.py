@@ -34,7 +34,7 @@ import zenoh
 
 from armd.api.codec import ENCODING, decode
 from armd.api.keys import Keys
-from armd.api.transport import DEFAULT_ENDPOINT, open_session, zenoh_config
+from armd.api.transport import DEFAULT_ENDPOINT, client_config, open_session
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import FloatArray
 from armd.trust import ask, from_daemon, replier
@@ -53,6 +53,8 @@ class ArmState:
 
     Attributes:
         t: daemon loop time [s, monotonic on the daemon's machine].
+        wall: the same instant on the daemon's wall clock [s since the epoch]
+            (NaN from a daemon that does not send it).
         seq: sample counter.
         mode: ``idle``, ``moving``, ``holding``, ``streaming``, ``stopping`` or ``fault``.
         q, dq: measured positions [rad] and velocities [rad/s].
@@ -90,6 +92,7 @@ class ArmState:
     faults: list[str]
     loop: dict[str, Any]
     raw: dict[str, Any] = field(repr=False)
+    wall: float = math.nan
     ddq_cmd: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
     backend: dict[str, Any] | None = None
     stream: dict[str, Any] | None = None
@@ -105,7 +108,8 @@ class ArmState:
             q_cmd=np.array(m["q_cmd"]), dq_cmd=np.array(m["dq_cmd"]),
             ee_p=np.array(m["ee"]["p"]), ee_quat_xyzw=np.array(m["ee"]["quat_xyzw"]),
             goal=m["goal"], gripper_goal=m.get("gripper_goal"), faults=m["faults"],
-            loop=m["loop"], raw=m, ddq_cmd=np.array(m.get("ddq_cmd", [])),
+            loop=m["loop"], raw=m, wall=m.get("wall", math.nan),
+            ddq_cmd=np.array(m.get("ddq_cmd", [])),
             backend=m.get("backend"), stream=m.get("stream"), control=m.get("control"),
             stops=int(m.get("stops") or 0), intake=m.get("intake"),
         )
@@ -301,7 +305,7 @@ class Arm:
         self.daemon_zid: str | None = None  # learned at connect: only its answers count
         self._info: dict[str, Any] | None = None
         self.untrusted = 0  # samples and replies from other sessions, ignored
-        config = _client_config(endpoints, zenoh_config)
+        config = client_config(endpoints, zenoh_config)
         self.session = open_session(config, f"client of arm {name!r}")
         # by default the client's id is its zenoh session's: the daemon ties the lease,
         # the stream sessions and the kinematics work it queues to that session
@@ -840,12 +844,6 @@ class Arm:
                 if remaining is not None and remaining <= 0:
                     raise ArmdTimeout(f"goal {goal_id} still {status} after {timeout} s")
                 self._lock.wait(0.1 if remaining is None else min(remaining, 0.1))
-
-
-def _client_config(endpoints: list[str], config_file: str | Path | None) -> zenoh.Config:
-    if config_file is not None:
-        return zenoh_config(connect=endpoints or None, config_file=config_file)
-    return zenoh_config(listen=[], connect=endpoints)
 
 
 def _decode_error(payload: bytes) -> dict[str, Any]:

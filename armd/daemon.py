@@ -96,12 +96,12 @@ async def run_daemon(options: DaemonOptions,
     kinematics = Kinematics(robot)
     backend = make_backend(options.backend, robot, options.initial_q, options.viewer,
                            options.port, options.calibration, keys.arm)
-    session = _open(options, keys)
+    session, listening = _open(options, keys)
     with contextlib.ExitStack() as stack:
         stack.callback(session.close)
         _refuse_duplicate(session, keys, expect_peers=bool(options.connect))
         info = info_to_wire(keys, robot, kinematics, backend.kind, rate,
-                            rate / options.state_decimation)
+                            rate / options.state_decimation, listening)
         server = ApiServer(session, keys, info)
         config = LoopConfig(rate=rate, state_decimation=options.state_decimation,
                             clock=options.clock, spin=options.spin)
@@ -223,17 +223,19 @@ class _ShutdownSignals:
             self._control.request_shutdown()
 
 
-def _open(options: DaemonOptions, keys: Keys) -> zenoh.Session:
+def _open(options: DaemonOptions, keys: Keys) -> tuple[zenoh.Session, list[str]]:
+    """The daemon's zenoh session, and the endpoints it listens on (as configured)."""
     listen = options.listen
     if listen is None and options.zenoh_config is None:
         listen = (DEFAULT_ENDPOINT,)
     config = zenoh_config(listen, options.connect or None, options.zenoh_config)
-    for endpoint in _listen_endpoints(config):  # the file's too, not only --listen
+    listening = _listen_endpoints(config)
+    for endpoint in listening:  # the file's too, not only --listen
         if not is_loopback(endpoint):
             log.warning("armd: listening beyond this machine on %s: anyone who reaches it "
                         "can command the arm, unless its zenoh config requires credentials "
                         "(docs/security.md)", endpoint)
-    return open_session(config, f"armd {keys.arm}")
+    return open_session(config, f"armd {keys.arm}"), listening
 
 
 def _listen_endpoints(config: zenoh.Config) -> list[str]:

@@ -25,6 +25,7 @@ import functools
 import itertools
 import logging
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import zenoh
@@ -99,15 +100,34 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
     }
 
 
+def wall_time(t: float) -> float:
+    """Wall-clock time [s since the epoch] of the monotonic instant ``t`` [s].
+
+    Read from both clocks now, so a wall clock stepped by NTP is followed at
+    the next sample; two clock reads (under a microsecond) per call.
+    """
+    return time.time() - (time.monotonic() - t)
+
+
 def _goal_to_wire(goal: GoalRef | None) -> dict[str, Any] | None:
     return None if goal is None else {"id": goal.id, "status": goal.status}
 
 
 def info_to_wire(
     keys: Keys, robot: Robot, kinematics: Kinematics, backend: str, rate: float,
-    state_rate: float,
+    state_rate: float, endpoints: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The info map of docs/api.md."""
+    """The info map of docs/api.md.
+
+    Args:
+        keys: the arm's keys.
+        robot: its definition.
+        kinematics: its kinematics (the frames).
+        backend: the backend's kind (``sim``, ``mock``, ``serial``).
+        rate: the loop rate [Hz].
+        state_rate: the state publication rate [Hz].
+        endpoints: the zenoh endpoints the daemon listens on, as configured.
+    """
     return {
         "protocol": PROTOCOL,
         "version": __version__,
@@ -131,6 +151,7 @@ def info_to_wire(
             "joint": robot.gripper.joint, "open": robot.gripper.open,
             "closed": robot.gripper.closed},
         "ik_modes": ["pose", "axis", "position"],
+        "endpoints": list(endpoints),
     }
 
 
@@ -189,21 +210,32 @@ class ApiServer:
         self._intake_cache: dict[str, Any] | None = None  # state's intake map, and its time [s]
         self._intake_at = -1e9
         self.publish_errors = 0  # state or event samples zenoh refused
+        self._latest_state: bytes | None = None  # the newest state sample, for ``get``
 
     # -- the loop's sink (the loop's thread; events also from the ingestion thread) --
 
     def state(self, sample: StateSample) -> None:  # noqa: D102
         wire = state_to_wire(sample)
+        wire["wall"] = wall_time(sample.t)
         wire["control"] = self._lease_wire
         if sample.t - self._intake_at >= INTAKE_REFRESH:  # counters: fresh enough at 10 Hz
             self._intake_at, self._intake_cache = sample.t, self._intake_wire()
         wire["intake"] = self._intake_cache
-        self._put(self._state_pub, encode(wire))
+        payload = encode(wire)
+        self._latest_state = payload  # one reference swap: the ingestion thread reads it
+        self._put(self._state_pub, payload)
 
-    def event(self, event: dict[str, Any]) -> None:  # noqa: D102
+    def event(self, event: dict[str, Any]) -> None:
+        """Publish an event, stamped: ``t`` (loop clock, if the caller gave none) and ``wall``.
+
+        Called from the loop's thread and the ingestion thread.
+        """
+        t = event.get("t")
+        stamped = {**event, "t": time.monotonic() if t is None else t}
+        stamped["wall"] = wall_time(stamped["t"])
         if event.get("kind") == "goal":
-            self._remember(event)
-        self._put(self._event_pub, pack(event))
+            self._remember(stamped)
+        self._put(self._event_pub, pack(stamped))
 
     def _remember(self, event: dict[str, Any]) -> None:
         """Keep a goal's latest status for the ``status`` queryable (the newest 1024 goals)."""
@@ -255,10 +287,10 @@ class ApiServer:
             "fk": functools.partial(self._handle_kinematics, "fk"),
             "ik": functools.partial(self._handle_kinematics, "ik"),
             "token": self._handle_token, "status": self._handle_status,
-            "time": self._handle_time,
+            "time": self._handle_time, "state": self._handle_state,
         }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
             "info": _sender, "fk": _sender, "ik": _sender, "status": _sender,
-            "time": _sender}, self._refuse,
+            "time": _sender, "state": _sender}, self._refuse,
             self._keep_house)
         keys, session, intake = self.keys, self.session, self._intake
 
@@ -277,6 +309,7 @@ class ApiServer:
             session.declare_queryable(keys.control, knock("control")),
             session.declare_queryable(keys.status, knock("status")),
             session.declare_queryable(keys.time, knock("time")),
+            session.declare_queryable(keys.state, knock("state")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", direct(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
@@ -342,6 +375,14 @@ class ApiServer:
 
     def _handle_info(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         reply(query, self.keys.info, self._info)
+
+    def _handle_state(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
+        """The newest state sample, as published (``unavailable`` before the first)."""
+        latest = self._latest_state
+        if latest is None:
+            reply_error(query, {"error": "unavailable", "message": "no state yet"})
+            return
+        reply(query, self.keys.state, latest)
 
     def _handle_time(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
         """The daemon's clock now: ``{"t": loop time [s]}`` (the clock of state's ``t``)."""

@@ -8,6 +8,7 @@ control); explicit ``--listen``/``--connect`` override its endpoints.
 
 from __future__ import annotations
 
+import argparse
 import ipaddress
 import json
 import logging
@@ -55,6 +56,44 @@ def zenoh_config(
                 _check_endpoint(endpoint)
             config.insert_json5(f"{key}/endpoints", json.dumps(list(endpoints)))
     return config
+
+
+def client_config(endpoints: Sequence[str], config_file: str | Path | None = None
+                  ) -> zenoh.Config:
+    """A client's zenoh config: it connects to ``endpoints`` and listens on nothing.
+
+    Args:
+        endpoints: the daemon's (or a router's) endpoints; with a config file,
+            empty keeps the file's.
+        config_file: a zenoh JSON5 config used as the base (TLS, credentials).
+    """
+    if config_file is not None:
+        return zenoh_config(connect=list(endpoints) or None, config_file=config_file)
+    return zenoh_config(listen=[], connect=list(endpoints))
+
+
+def add_client_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--connect ENDPOINT`` (repeatable) and ``--zenoh-config FILE`` of a client tool."""
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help=f"zenoh endpoint of the daemon or a router, repeatable (default: "
+                        f"{DEFAULT_ENDPOINT}, or the config file's)")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file")
+
+
+def client_session(args: argparse.Namespace, what: str) -> zenoh.Session:
+    """Open the session :func:`add_client_arguments`' flags describe.
+
+    Raises:
+        ConfigError: a bad endpoint or config file, or zenoh cannot open it.
+    """
+    return open_session(client_config(client_endpoints(args), args.zenoh_config), what)
+
+
+def client_endpoints(args: argparse.Namespace) -> list[str]:
+    """The endpoints :func:`add_client_arguments`' flags name (default: the local daemon's)."""
+    if args.connect:
+        return list(args.connect)
+    return [] if args.zenoh_config is not None else [DEFAULT_ENDPOINT]
 
 
 def open_session(config: zenoh.Config, what: str) -> zenoh.Session:
