@@ -266,9 +266,11 @@ def daemon_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, help="control loop rate [Hz] (default: the robot's)")
     p.add_argument("--name", help="arm name: key prefix armd/<name>/ (default: the robot's name)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+                   help="zenoh endpoint to listen on, repeatable; replaces the default "
+                   "tcp/127.0.0.1:7447 (give it too to keep it)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to (repeatable)")
+                   help="zenoh endpoint (peer or router) to connect to, repeatable; added to "
+                   "what the daemon listens on")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="zenoh JSON5 config file")
     p.add_argument("--state-decimation", type=int, default=1, metavar="N",
                    help="publish state every N ticks (default 1: every tick)")

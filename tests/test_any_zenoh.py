@@ -127,3 +127,11 @@ def test_no_arm_found_exits_1_and_says_where(args: list[str]) -> None:
     done = run_armd(*args, "--connect", endpoint, "--timeout", "0.5")
     assert done.returncode == 1
     assert endpoint in done.stderr
+
+
+def test_listen_replaces_the_default_endpoint_and_help_says_so(sim_daemon: Daemon) -> None:
+    done = run_armd("info", "desk6", "--connect", sim_daemon.endpoint)
+    assert json.loads(done.stdout)["endpoints"] == [sim_daemon.endpoint]  # not 7447 too
+    text = " ".join(run_armd("--help").stdout.split())
+    assert "replaces the default tcp/127.0.0.1:7447" in text
+    assert "echo" in text and "list" in text and "info" in text
