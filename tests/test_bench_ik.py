@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from armd.bench.ik import FkCheck, make_problems
-from armd.kinematics import MODES, Kinematics
+from armd.kinematics import MODES, IkTarget, Kinematics
 from armd.robot import load_robot
 from tests.conftest import REPO, armd_command
 
@@ -24,7 +24,7 @@ def _table(stdout: str) -> list[tuple[str, str, str, str, int]]:
     """(robot, solver, mode, seed, n) of each table row."""
     rows = [line.split() for line in stdout.splitlines()]
     return [(r[0], r[1], r[2], r[3], int(r[4])) for r in rows
-            if len(r) == 10 and r[1] in ("armd", "ikpy", "scipy") and r[4].isdigit()]
+            if len(r) == 12 and r[1] in ("armd", "ikpy", "scipy") and r[4].isdigit()]
 
 
 def test_bench_ik_prints_its_table() -> None:
@@ -70,3 +70,33 @@ def test_fk_check_accepts_the_sampled_configuration_and_rejects_a_nudge() -> Non
         nudged = np.clip(q + 1e-3, robot.lower, robot.upper)
         assert not check.passes(nudged, problems.target(i, "pose"))
         assert not check.passes(robot.upper + 1e-6, problems.target(i, "position"))
+        assert check.passes_trac(q, problems.target(i, "pose"))
+        assert not check.passes_trac(nudged, problems.target(i, "pose"))
+
+
+def test_trac_criterion_is_per_component() -> None:
+    kinematics = Kinematics(load_robot("desk6"))
+    problems = make_problems(kinematics, 1, seed=4)
+    check = FkCheck(kinematics)
+    target = problems.target(0, "pose")
+    q = problems.q[0]
+    # 0.9e-5 m along each of x, y, z: norm 1.6e-5 m fails the norm check, passes TRAC-IK's
+    moved = IkTarget(target.p + 0.9e-5, target.rotation, "pose")
+    assert check.passes_trac(q, moved) and not check.passes(q, moved)
+    assert not check.passes_trac(q, IkTarget(target.p + np.array([0, 0, 2e-5]), target.rotation,
+                                             "pose"))
+
+
+def test_bench_runs_a_robot_toml_path_from_mid_with_a_budget() -> None:
+    result = _bench("--robot", str(REPO / "robots" / "so101" / "robot.toml"), "--samples", "10",
+                    "--modes", "pose", "--seeds", "mid", "--time-budget", "0.005",
+                    "--baselines", "none")
+    assert result.returncode == 0, result.stderr
+    assert [row[:4] for row in _table(result.stdout)] == [("so101", "armd", "pose", "mid")]
+    assert "armd time budget 0.005 s" in result.stdout
+    assert "trac = TRAC-IK's criterion" in result.stdout
+
+
+def test_a_bad_time_budget_is_refused() -> None:
+    result = _bench("--time-budget", "0", "--samples", "1")
+    assert result.returncode != 0 and "not a time > 0" in result.stderr

@@ -138,3 +138,40 @@ def test_so101_axis_goals_keep_the_gripper_and_are_solved() -> None:
         assert result.q[5] == seed[5]  # the gripper moves no tool frame: kept from the seed
         solved += result.success
     assert solved >= 147
+
+
+def test_default_tolerances_meet_the_trac_ik_criterion() -> None:
+    # norms within 1e-5 bound each of x, y, z [m] and roll, pitch, yaw [rad] by 1e-5
+    assert IkOptions().position_tolerance <= 1e-5
+    assert IkOptions().orientation_tolerance <= 1e-5
+
+
+def test_the_budget_holds_inside_an_attempt(monkeypatch: pytest.MonkeyPatch) -> None:
+    import time
+
+    import armd.kinematics.ik as ik
+
+    monkeypatch.setattr(ik, "STALL_WINDOW", 10**9)  # no early end: only the budget stops it
+    solver = IkSolver(Kinematics(ROBOT), options=IkOptions(max_iterations=10**7))
+    target = IkTarget(np.array([2.0, 0.0, 0.3]), np.eye(3), "pose")  # out of reach
+    solver.solve(target, np.array(ROBOT.home), IkOptions(time_budget=0.001))  # warm
+    for budget in (0.001, 0.005):
+        start = time.perf_counter()
+        result = solver.solve(target, np.array(ROBOT.home),
+                              IkOptions(max_iterations=10**7, time_budget=budget))
+        elapsed = time.perf_counter() - start
+        assert not result.success and result.attempts >= 1
+        assert elapsed <= budget + 0.001, elapsed
+
+
+def test_options_of_one_solve_replace_the_solver_s() -> None:
+    rng = np.random.default_rng(11)
+    goal_q = random_q(rng)
+    p, rotation = KIN.placement(goal_q, KIN.tool_id)
+    loose = IkOptions(position_tolerance=1e-2, orientation_tolerance=1e-1)
+    result = SOLVER.solve(IkTarget(p, rotation, "axis"), random_q(rng), loose)
+    assert result.success and result.position_error <= 1e-2
+    assert result.orientation_error <= 1e-1
+    strict = SOLVER.solve(IkTarget(p, rotation, "axis"), random_q(rng))
+    assert strict.success and strict.position_error <= OPTS.position_tolerance
+    assert SOLVER.options == OPTS  # the solver's own options are kept

@@ -2,12 +2,17 @@
 
 For each robot, :func:`make_problems` draws configurations uniformly inside the
 joint limits (seeded) and takes their FK as targets, so every target is
-reachable by construction.  Each target is solved from the home pose and from
-a random seed, in every mode asked for.  A solve counts as a success only when
-this module re-checks it with its own FK (:class:`FkCheck`): position error
-<= 1e-5 m, orientation error <= 1e-4 rad (pose: norm of ``log3(R* Rᵀ)``; axis:
-angle between the tool z axes), and the joints within their limits.  The
-solver's own success flag is not trusted; a disagreement is counted and shown.
+reachable by construction.  Each target is solved from the seeds asked for
+(the home pose, the middle of the joint limits, a random configuration), in
+every mode asked for, with armd's default time budget or ``--time-budget``.  A
+solve counts as a success only when this module re-checks it with its own FK
+(:class:`FkCheck`): position error <= 1e-5 m, orientation error <= 1e-5 rad
+(norms; pose: norm of ``log3(R* Rᵀ)``; axis: angle between the tool z axes), and
+the joints within their limits.  The ``trac`` column applies the TRAC-IK
+benchmark's criterion instead: each component of the position error (x, y, z)
+and of the rotation vector still to go (roll, pitch, yaw; world frame) within
+1e-5.  A norm within 1e-5 bounds every component, so ``trac`` >= ``success``.
+The solver's own success flag is not trusted; a disagreement is counted and shown.
 
 Baselines solve a subset of the same targets in 6-D pose mode from the same
 seeds, judged by the same check:
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import platform
 import sys
@@ -49,7 +55,7 @@ import pinocchio as pin
 from armd.bench.process import positive_int
 from armd.errors import ArmdError
 from armd.kinematics import MODES, IkSolver, IkTarget, Kinematics
-from armd.kinematics.ik import Mode
+from armd.kinematics.ik import IkOptions, Mode
 from armd.robot import FloatArray, Robot, load_robot
 
 __all__ = [
@@ -62,7 +68,9 @@ BoolArray = npt.NDArray[np.bool_]
 #: Position tolerance of the success check [m].
 POSITION_TOLERANCE = 1e-5
 #: Orientation (pose) or tool-axis (axis) tolerance of the success check [rad].
-ROTATION_TOLERANCE = 1e-4
+ROTATION_TOLERANCE = 1e-5
+#: TRAC-IK's per-component bound on x, y, z [m] and roll, pitch, yaw [rad].
+TRAC_TOLERANCE = 1e-5
 #: Largest FK difference accepted between the ikpy chain and armd [m, and rotation entries].
 CHAIN_TOLERANCE = 1e-9
 #: Configurations on which the ikpy chain's FK is compared with armd's.
@@ -77,13 +85,19 @@ PROBLEM_STREAM = 0x1CB
 WARMUP_SOLVES = 20
 #: Baselines that can be run; ``none`` on the command line runs neither.
 BASELINES = ("ikpy", "scipy")
-#: Seed kinds: the home pose, or a random configuration within the limits.
-SEED_KINDS = ("home", "random")
+#: Seed kinds: the home pose, the middle of the joint limits, or a random
+#: configuration within the limits.
+SEED_KINDS = ("home", "mid", "random")
+#: Seed kinds run when none are named.
+DEFAULT_SEEDS = ("home", "random")
 
 #: Goals of issue 3: (robot, mode) -> thresholds.
 GOALS: dict[tuple[str, Mode], dict[str, float]] = {
     ("desk6", "pose"): {"success": 0.995, "median_ms": 0.3, "p99_ms": 3.0},
     ("so101", "axis"): {"success": 0.99},
+    # issue 12: from the mid-limits seed with a 5 ms budget (TRAC-IK's benchmark)
+    ("ur5", "pose"): {"success": 0.999, "mean_ms": 0.4},
+    ("panda", "pose"): {"success": 0.999, "mean_ms": 0.4},
 }
 
 
@@ -98,6 +112,8 @@ class IkBenchOptions:
         seed: seed of the targets, the random seeds and armd's restarts.
         baselines: baselines to run, a subset of :data:`BASELINES`.
         baseline_samples: targets (the first of the set) the baselines solve.
+        seed_kinds: seeds each target is solved from (:data:`SEED_KINDS`).
+        time_budget: armd's time budget per solve [s], or None for its default.
     """
 
     robots: tuple[str, ...] = ("desk6",)
@@ -106,6 +122,8 @@ class IkBenchOptions:
     seed: int = 0
     baselines: tuple[str, ...] = BASELINES
     baseline_samples: int = 1000
+    seed_kinds: tuple[str, ...] = DEFAULT_SEEDS
+    time_budget: float | None = None
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> IkBenchOptions:
@@ -113,18 +131,26 @@ class IkBenchOptions:
         baselines = tuple(dict.fromkeys(b for b in ns.baselines if b != "none"))
         return cls(robots=tuple(ns.robots), samples=ns.samples,
                    modes=tuple(dict.fromkeys(ns.modes)), seed=ns.seed, baselines=baselines,
-                   baseline_samples=min(ns.baseline_samples, ns.samples))
+                   baseline_samples=min(ns.baseline_samples, ns.samples),
+                   seed_kinds=tuple(dict.fromkeys(ns.seeds)), time_budget=ns.time_budget)
 
 
 def add_ik_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``armd bench ik`` flags to ``parser``."""
-    parser.add_argument("--robots", nargs="+", default=["desk6"], metavar="ROBOT",
-                        help="robot names under robots/ or robot.toml paths (default desk6)")
+    parser.add_argument("--robots", "--robot", nargs="+", default=["desk6"], metavar="ROBOT",
+                        help="robot names under robots/, or paths of any robot.toml (or its "
+                        "folder) (default desk6)")
     parser.add_argument("--samples", type=positive_int, default=10_000, metavar="N",
                         help="random targets per robot, each solved from home and from a "
                         "random seed (default 10000)")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES),
                         help="armd IK modes to run (default: all)")
+    parser.add_argument("--seeds", nargs="+", choices=SEED_KINDS, default=list(DEFAULT_SEEDS),
+                        help="seeds each target is solved from: home, mid (the middle of the "
+                        "joint limits, TRAC-IK's), random (default: home random)")
+    parser.add_argument("--time-budget", type=_budget, default=None, metavar="S",
+                        help="armd's time budget per solve [s] (default: armd's, "
+                        f"{IkOptions().time_budget:g} s)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the targets, random seeds and restarts (default 0)")
     parser.add_argument("--baselines", nargs="+", choices=[*BASELINES, "none"],
@@ -134,6 +160,14 @@ def add_ik_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline-samples", type=positive_int, default=1000, metavar="N",
                         help="targets the (slow) baselines solve, the first N of the set "
                         "(default 1000)")
+
+
+def _budget(text: str) -> float:
+    """A time budget [s] from the command line: finite and > 0."""
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a time > 0 [s]")
+    return value
 
 
 # -- problems and the success check ----------------------------------------------
@@ -171,10 +205,11 @@ def make_problems(kinematics: Kinematics, samples: int, seed: int) -> Problems:
     q = rng.uniform(robot.lower, robot.upper, size=(samples, robot.dof))
     random_seeds = rng.uniform(robot.lower, robot.upper, size=(samples, robot.dof))
     home = np.tile(np.asarray(robot.home, dtype=float), (samples, 1))
+    mid = np.tile((np.asarray(robot.lower) + np.asarray(robot.upper)) / 2, (samples, 1))
     placements = [kinematics.placement(qi, kinematics.tool_id) for qi in q]
     p = np.array([pl[0] for pl in placements])
     rotation = np.array([pl[1] for pl in placements])
-    return Problems(q, p, rotation, {"home": home, "random": random_seeds})
+    return Problems(q, p, rotation, {"home": home, "mid": mid, "random": random_seeds})
 
 
 class FkCheck:
@@ -204,14 +239,43 @@ class FkCheck:
             return position_error, float(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b))
         return position_error, float(np.linalg.norm(pin.log3(target.rotation @ rotation.T)))
 
+    def within_limits(self, q: FloatArray) -> bool:
+        """Whether ``q`` [rad] is finite and within the joint limits."""
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(np.isfinite(q)) and np.all(q >= self.lower)
+                    and np.all(q <= self.upper))
+
     def passes(self, q: FloatArray, target: IkTarget) -> bool:
         """Whether ``q`` [rad] reaches ``target`` within the tolerances and the limits."""
-        q = np.asarray(q, dtype=float)
-        if not (np.all(np.isfinite(q)) and np.all(q >= self.lower) and np.all(q <= self.upper)):
+        if not self.within_limits(q):
             return False
         position_error, rotation_error = self.errors(q, target)
         return (position_error <= self.position_tolerance
                 and rotation_error <= self.rotation_tolerance)
+
+    def components(self, q: FloatArray, target: IkTarget) -> FloatArray:
+        """|dx|, |dy|, |dz| [m] and |droll|, |dpitch|, |dyaw| [rad] of ``q``'s error.
+
+        The rotation components are those of the world-frame rotation vector
+        still to go (pose), of the shortest rotation between the tool z axes
+        (axis), or zero (position).
+        """
+        p, rotation = self.kinematics.placement(np.asarray(q, dtype=float),
+                                                self.kinematics.tool_id)
+        turn = np.zeros(3)
+        if target.mode == "pose" and target.rotation is not None:
+            turn = pin.log3(target.rotation @ rotation.T)
+        elif target.mode == "axis" and target.rotation is not None:
+            a, b = rotation[:, 2], target.rotation[:, 2]
+            cross = np.cross(a, b)
+            sin = float(np.linalg.norm(cross))
+            turn = cross * (math.atan2(sin, float(a @ b)) / sin) if sin > 1e-15 else turn
+        return np.abs(np.concatenate((p - target.p, turn)))
+
+    def passes_trac(self, q: FloatArray, target: IkTarget) -> bool:
+        """TRAC-IK's criterion: every error component <= 1e-5, and ``q`` within the limits."""
+        return self.within_limits(q) and bool(np.all(self.components(q, target)
+                                                     <= TRAC_TOLERANCE))
 
 
 # -- results ---------------------------------------------------------------------
@@ -227,6 +291,7 @@ class BenchRow(NamedTuple):
         seed: seed kind (:data:`SEED_KINDS`).
         times: wall time of each solve [s].
         success: each solve's verdict by :class:`FkCheck`.
+        trac: each solve's verdict by TRAC-IK's criterion (:meth:`FkCheck.passes_trac`).
         attempts: LM attempts per solve (armd only, else empty).
         failures: armd's reasons for the failed solves, by kind; a solve armd
             called a success that the check rejected counts as ``false success``.
@@ -238,6 +303,7 @@ class BenchRow(NamedTuple):
     seed: str
     times: FloatArray
     success: BoolArray
+    trac: BoolArray
     attempts: FloatArray
     failures: dict[str, int]
 
@@ -251,6 +317,16 @@ class BenchRow(NamedTuple):
         """Fraction of solves that passed the check, 0..1."""
         return float(np.mean(self.success)) if self.samples else 0.0
 
+    @property
+    def trac_rate(self) -> float:
+        """Fraction of solves that passed TRAC-IK's criterion, 0..1."""
+        return float(np.mean(self.trac)) if self.samples else 0.0
+
+    @property
+    def mean_ms(self) -> float:
+        """Mean solve time [ms]."""
+        return float(np.mean(self.times) * 1e3) if self.samples else 0.0
+
     def percentile_ms(self, q: float, first: int | None = None) -> float:
         """Percentile ``q`` of the solve time [ms], over the first ``first`` solves if given."""
         return float(np.percentile(self.times[:first], q) * 1e3) if self.samples else 0.0
@@ -260,12 +336,16 @@ class BenchRow(NamedTuple):
 
 
 def run_armd(robot: Robot, problems: Problems, check: FkCheck, mode: Mode, seed_kind: str,
-             seed: int) -> BenchRow:
-    """Solve every target in ``mode`` from the ``seed_kind`` seeds with armd's IkSolver."""
-    solver = IkSolver(Kinematics(robot), seed=seed)
+             seed: int, time_budget: float | None = None) -> BenchRow:
+    """Solve every target in ``mode`` from the ``seed_kind`` seeds with armd's IkSolver.
+
+    ``time_budget`` [s] replaces the solver's default budget when given.
+    """
+    options = IkOptions() if time_budget is None else IkOptions(time_budget=time_budget)
+    solver = IkSolver(Kinematics(robot), options=options, seed=seed)
     n = len(problems.p)
     times, attempts = np.empty(n), np.empty(n)
-    success = np.zeros(n, dtype=bool)
+    success, trac = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
     failures: Counter[str] = Counter()
     seeds = problems.seeds[seed_kind]
     for i in range(n):
@@ -275,9 +355,10 @@ def run_armd(robot: Robot, problems: Problems, check: FkCheck, mode: Mode, seed_
         times[i] = time.perf_counter() - start
         attempts[i] = result.attempts
         success[i] = check.passes(result.q, target)
+        trac[i] = check.passes_trac(result.q, target)
         if not success[i]:
             failures["false success" if result.success else result.reason.split(":")[0]] += 1
-    return BenchRow(robot.name, "armd", mode, seed_kind, times, success, attempts,
+    return BenchRow(robot.name, "armd", mode, seed_kind, times, success, trac, attempts,
                     dict(failures))
 
 
@@ -302,7 +383,7 @@ def run_baseline(robot: Robot, problems: Problems, check: FkCheck, name: str, so
                  seed_kind: str, samples: int) -> BenchRow:
     """Solve the first ``samples`` targets in pose mode with a baseline's ``solve``."""
     times = np.empty(samples)
-    success = np.zeros(samples, dtype=bool)
+    success, trac = np.zeros(samples, dtype=bool), np.zeros(samples, dtype=bool)
     seeds = problems.seeds[seed_kind]
     for i in range(samples):
         target = problems.target(i, "pose")
@@ -310,7 +391,8 @@ def run_baseline(robot: Robot, problems: Problems, check: FkCheck, name: str, so
         q = solve(target, seeds[i])
         times[i] = time.perf_counter() - start
         success[i] = check.passes(q, target)
-    return BenchRow(robot.name, name, "pose", seed_kind, times, success, np.empty(0), {})
+        trac[i] = check.passes_trac(q, target)
+    return BenchRow(robot.name, name, "pose", seed_kind, times, success, trac, np.empty(0), {})
 
 
 def make_baseline(name: str, kinematics: Kinematics) -> SolveFn:
@@ -534,9 +616,10 @@ def _run_robot(robot: Robot, options: IkBenchOptions) -> tuple[list[BenchRow], l
     _warm_up(robot, problems)
     rows = []
     for mode in options.modes:
-        for seed_kind in SEED_KINDS:
+        for seed_kind in options.seed_kinds:
             _progress(f"  {robot.name} armd {mode} from {seed_kind}: {options.samples} solves ...")
-            rows.append(run_armd(robot, problems, check, mode, seed_kind, options.seed))
+            rows.append(run_armd(robot, problems, check, mode, seed_kind, options.seed,
+                                 options.time_budget))
     notes = []
     for name in options.baselines:
         try:
@@ -544,7 +627,7 @@ def _run_robot(robot: Robot, options: IkBenchOptions) -> tuple[list[BenchRow], l
         except BaselineUnavailable as exc:
             notes.append(f"{name} baseline skipped on {robot.name}: {exc}")
             continue
-        for seed_kind in SEED_KINDS:
+        for seed_kind in options.seed_kinds:
             _progress(f"  {robot.name} {name} pose from {seed_kind}: "
                       f"{options.baseline_samples} solves ...")
             rows.append(run_baseline(robot, problems, check, name, solve, seed_kind,
@@ -558,15 +641,18 @@ def _progress(line: str) -> None:
 
 def _environment(options: IkBenchOptions) -> str:
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    budget = f"{options.time_budget or IkOptions().time_budget:g} s"
     baselines = (f"baselines {', '.join(options.baselines)} on the first "
                  f"{options.baseline_samples} targets (pose mode)" if options.baselines
                  else "no baselines")
     return (f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}\n"
             f"armd bench ik: robots {', '.join(options.robots)}; {options.samples} random "
             f"reachable targets per robot (seed {options.seed}), modes {', '.join(options.modes)}, "
-            f"each from home and from a random seed; {baselines}\n"
+            f"each from {', '.join(options.seed_kinds)}; armd time budget {budget}; {baselines}\n"
             f"success = own FK check: position <= {POSITION_TOLERANCE:g} m, orientation/axis <= "
-            f"{ROTATION_TOLERANCE:g} rad, q within limits; scipy = SLSQP, numerical gradient, "
+            f"{ROTATION_TOLERANCE:g} rad (norms), q within limits; trac = TRAC-IK's criterion, "
+            f"|dx|,|dy|,|dz| <= {TRAC_TOLERANCE:g} m and |droll|,|dpitch|,|dyaw| <= "
+            f"{TRAC_TOLERANCE:g} rad, q within limits; scipy = SLSQP, numerical gradient, "
             f"ftol {SLSQP_FTOL:g}; ikpy = its defaults")
 
 
@@ -576,8 +662,9 @@ def _environment(options: IkBenchOptions) -> str:
 def format_report(rows: Sequence[BenchRow], notes: Sequence[str] = ()) -> str:
     """Format the table, the baseline comparisons, armd's failure reasons and the goals."""
     header = (f"{'robot':<8}{'solver':<7}{'mode':<9}{'seed':<7}{'n':>6}{'success':>9}"
-              f"{'median':>8}{'p90':>8}{'p99':>8}{'attempts':>9}")
-    units = f"{'':<37}{'[%]':>9}{'[ms]':>8}{'[ms]':>8}{'[ms]':>8}{'mean':>9}"
+              f"{'trac':>8}{'mean':>8}{'median':>8}{'p90':>8}{'p99':>8}{'attempts':>9}")
+    units = (f"{'':<37}{'[%]':>9}{'[%]':>8}{'[ms]':>8}{'[ms]':>8}{'[ms]':>8}{'[ms]':>8}"
+             f"{'mean':>9}")
     lines = ["", header, units, "-" * len(header)]
     lines += [_format_row(r) for r in rows]
     lines += ["", *notes] if notes else []
@@ -590,7 +677,8 @@ def format_report(rows: Sequence[BenchRow], notes: Sequence[str] = ()) -> str:
 def _format_row(r: BenchRow) -> str:
     attempts = f"{np.mean(r.attempts):9.2f}" if len(r.attempts) else f"{'-':>9}"
     return (f"{r.robot:<8}{r.solver:<7}{r.mode:<9}{r.seed:<7}{r.samples:>6}"
-            f"{r.success_rate * 100:>9.2f}{r.percentile_ms(50):>8.3f}{r.percentile_ms(90):>8.3f}"
+            f"{r.success_rate * 100:>9.2f}{r.trac_rate * 100:>8.2f}{r.mean_ms:>8.3f}"
+            f"{r.percentile_ms(50):>8.3f}{r.percentile_ms(90):>8.3f}"
             f"{r.percentile_ms(99):>8.3f}{attempts}")
 
 
@@ -633,6 +721,11 @@ def _verdicts(rows: Sequence[BenchRow]) -> list[str]:
         where = f"{r.robot} {r.mode} from {r.seed}:"
         checks = [(f"{where} success {r.success_rate:.2%} >= {goal['success']:.1%}",
                    r.success_rate >= goal["success"])]
+        if "mean_ms" in goal:
+            checks += [(f"{where} trac {r.trac_rate:.2%} >= {goal['success']:.1%}",
+                        r.trac_rate >= goal["success"]),
+                       (f"{where} mean {r.mean_ms:.3f} ms < {goal['mean_ms']:g} ms",
+                        r.mean_ms < goal["mean_ms"])]
         if "median_ms" in goal:
             median, p99 = r.percentile_ms(50), r.percentile_ms(99)
             checks += [(f"{where} median {median:.3f} ms <= {goal['median_ms']:g} ms",
@@ -641,5 +734,6 @@ def _verdicts(rows: Sequence[BenchRow]) -> list[str]:
                         p99 <= goal["p99_ms"])]
         lines += [f"{'PASS' if ok else 'MISS'}  {text}" for text, ok in checks]
     if not lines:
-        lines.append("goals: n/a (they are set for desk6 in pose mode and so101 in axis mode)")
+        lines.append("goals: n/a (they are set for desk6 and ur5/panda in pose mode, so101 in "
+                     "axis mode)")
     return [*lines, "(informational: timing on shared VMs is noisy; the exit code is 0 regardless)"]

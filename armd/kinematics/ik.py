@@ -69,11 +69,17 @@ MODES: tuple[Mode, ...] = ("pose", "axis", "position")
 class IkOptions:
     """Tolerances and budgets of a solve.
 
+    The tolerances bound the norms of the position error and of the rotation
+    vector still to go, so the defaults meet the TRAC-IK benchmark's criterion
+    (each of x, y, z within 1e-5 m and each of roll, pitch, yaw within 1e-5 rad).
+
     Attributes:
-        position_tolerance: accepted position error [m].
-        orientation_tolerance: accepted orientation (or axis) error [rad].
+        position_tolerance: accepted position error (norm) [m].
+        orientation_tolerance: accepted orientation (or axis) error (norm) [rad].
         max_iterations: LM iterations per attempt.
-        time_budget: wall time for all attempts of one solve [s].
+        time_budget: wall time of one solve, all attempts together [s].  It is
+            checked at every LM iteration, so a solve returns within it plus
+            about one iteration (tens of microseconds).
         max_restarts: random restarts after the seed attempt.
         damping: λ0, the error-proportional damping [-].
         min_damping: λ_min, the floor that keeps steps finite at singularities.
@@ -81,7 +87,7 @@ class IkOptions:
     """
 
     position_tolerance: float = 1e-5
-    orientation_tolerance: float = 1e-4
+    orientation_tolerance: float = 1e-5
     max_iterations: int = 60
     time_budget: float = 0.02
     max_restarts: int = 50
@@ -256,6 +262,8 @@ class IkSolver:
         self.kinematics = kinematics
         self.frame_id = kinematics.tool_id if frame is None else kinematics.frame_id(frame)
         self.options = options or IkOptions()
+        self._opts = self.options  # those of the solve under way
+        self._deadline = math.inf  # of the solve under way [s, perf_counter]
         robot = kinematics.robot
         self.lower, self.upper = robot.lower, robot.upper
         # A stream of its own: default_rng(seed) would replay any caller's targets.
@@ -265,8 +273,13 @@ class IkSolver:
         self._wrist = SphericalWrist.detect(kinematics, self.frame_id, ~self._idle)
         self._diagonal = slice(None, None, len(self.lower) + 1)  # of a flattened dof x dof
 
-    def solve(self, target: IkTarget, seed_q: FloatArray) -> IkResult:
+    def solve(self, target: IkTarget, seed_q: FloatArray,
+              options: IkOptions | None = None) -> IkResult:
         """Solve from ``seed_q`` [rad], restarting from new seeds if needed.
+
+        ``options`` replace the solver's own for this solve (a request's
+        tolerances and time budget).  The budget is checked at every LM
+        iteration, so the solve returns within it plus about one iteration.
 
         Most failed attempts end with a joint pressed against a limit: the
         attempt went down the wrong branch.  With a spherical wrist and a full
@@ -278,8 +291,8 @@ class IkSolver:
         re-draws only those at a limit; the others draw every joint afresh.
         Joints that do not move the frame keep their seed values throughout.
         """
-        opts = self.options
-        deadline = time.perf_counter() + opts.time_budget
+        opts = self._opts = options or self.options
+        deadline = self._deadline = time.perf_counter() + opts.time_budget
         task = _Task(target)
         start = np.clip(np.asarray(seed_q, dtype=float), self.lower, self.upper)
         wrist = self._wrist if task.full_pose else None
@@ -341,7 +354,7 @@ class IkSolver:
             iterations += polished[3]
             if attempt is None or _cost(polished) < _cost(attempt):
                 attempt = polished
-            if self._converged(polished):
+            if self._converged(polished) or time.perf_counter() >= self._deadline:
                 break
         if attempt is None:  # out of reach within the limits
             p, rotation = self.kinematics.placement(start, self.frame_id)
@@ -357,7 +370,7 @@ class IkSolver:
         """
         wrist = self._wrist
         assert wrist is not None and task.rotation is not None
-        opts = self.options
+        opts = self._opts
         center = _Center(wrist, wrist.center(task.p, task.rotation))
         q, error, _, iterations = self._attempt(
             center, q, position_tolerance=CENTER_TOLERANCE * opts.position_tolerance)
@@ -381,7 +394,7 @@ class IkSolver:
                 iterations += polished[3]
                 if attempt is None or _cost(polished) < _cost(attempt):
                     attempt = polished
-                if self._converged(polished):
+                if self._converged(polished) or time.perf_counter() >= self._deadline:
                     break
         if attempt is None:
             p, rotation = self.kinematics.placement(q, self.frame_id)
@@ -406,7 +419,8 @@ class IkSolver:
         joint onto it, and the other joints are solved again for the error
         that remains, instead of losing that part of the step to clipping.
         """
-        opts = self.options
+        opts = self._opts
+        deadline = self._deadline
         kinematics, frame_id = self.kinematics, self.frame_id
         lower, upper = self.lower, self.upper
         if position_tolerance is None:
@@ -422,6 +436,8 @@ class IkSolver:
             p, rotation, jac = kinematics.placement_and_jacobian(q, frame_id)
             e, jac, position_error, orientation_error = task.rows(p, rotation, jac)
             if position_error <= position_tolerance and orientation_error <= orientation_tolerance:
+                return q, position_error, orientation_error, iteration
+            if time.perf_counter() >= deadline:  # the budget holds inside an attempt too
                 return q, position_error, orientation_error, iteration
             cost = position_error + 0.1 * orientation_error
             if cost < (1.0 - STALL_PROGRESS) * best:
@@ -462,8 +478,8 @@ class IkSolver:
     # -- outcomes ----------------------------------------------------------------
 
     def _converged(self, attempt: tuple[FloatArray, float, float, int]) -> bool:
-        return (attempt[1] <= self.options.position_tolerance
-                and attempt[2] <= self.options.orientation_tolerance)
+        return (attempt[1] <= self._opts.position_tolerance
+                and attempt[2] <= self._opts.orientation_tolerance)
 
     def _result(
         self, target: IkTarget, attempt: tuple[FloatArray, float, float, int],
