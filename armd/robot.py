@@ -1,10 +1,16 @@
 """Robot definitions: ``robots/<name>/robot.toml`` plus one model file.
 
-The model file (MJCF) is the single source of kinematics and position limits
-for both MuJoCo and Pinocchio; ``robot.toml`` adds what a model cannot say:
-velocity, acceleration and jerk limits, the home pose, the tool frame and the
-loop rate.  Everything is checked on load so a typo fails at start-up with a
+The model file (MJCF or URDF) is the single source of kinematics and position
+limits for both MuJoCo and Pinocchio; ``robot.toml`` adds what a model cannot
+say: velocity, acceleration and jerk limits, the home pose, the tool frame and
+the loop rate.  Everything is checked on load so a typo fails at start-up with a
 message naming the key, not mid-motion.
+
+Every moving joint of the model must be listed in ``[[joints]]`` (one left out
+would hang frozen at 0), except a joint that mimics another: it follows its
+leader.  A URDF has no actuators: the simulation gives each joint the servo of
+the ``[servo]`` table, or without one a servo as strong as the joint's URDF
+effort limit (:meth:`Servo.for_effort`).
 """
 
 from __future__ import annotations
@@ -118,6 +124,19 @@ class Servo:
     damping: float = 0.4
     armature: float = 0.005
 
+    @classmethod
+    def for_effort(cls, effort: float) -> Servo:
+        """A servo as strong as a joint's effort limit, its other terms scaled with it.
+
+        Full torque at 20 mrad of error (``kp``), and damping, rotor inertia and
+        position-loop damping in the SO-101's proportions (no-load speed 7.2 rad/s).
+
+        Args:
+            effort: the joint's effort limit [N.m] (a prismatic joint's [N]).
+        """
+        return cls(kp=effort / 0.02, kv=effort * 0.17, torque=effort, damping=effort * 0.14,
+                   armature=effort * 0.0017)
+
 
 #: What the arm does when the client holding control vanishes, and on SIGTERM.
 LOSS_POLICIES = ("hold", "decelerate", "park")
@@ -211,7 +230,10 @@ class Robot:
             moving before the motion is aborted [rad].
         workspace: where Cartesian goals may take the tool.
         cartesian: limits of straight-line moves.
-        servo: the simulated servo for URDF models.
+        servo: the simulated servo for URDF models (the ``[servo]`` table).
+        servos: the simulated servo of each joint, in joint order: ``servo``
+            for every joint when ``robot.toml`` has a ``[servo]`` table, else
+            derived from the URDF's effort limits (:meth:`Servo.for_effort`).
         gripper: the gripper, if the robot has one.
         bus: its servo bus map, if it can run on real servos.
         policies: what it does when its controller goes away.
@@ -232,6 +254,7 @@ class Robot:
     workspace: Workspace = Workspace()
     cartesian: CartesianLimits = CartesianLimits()
     servo: Servo = Servo()
+    servos: tuple[Servo, ...] = ()
     gripper: Gripper | None = None
     bus: Bus | None = None
     policies: Policies = Policies()
@@ -242,6 +265,10 @@ class Robot:
     def dof(self) -> int:
         """Number of actuated joints."""
         return len(self.joints)
+
+    def servo_of(self, index: int) -> Servo:
+        """The simulated servo of joint ``index`` (in joint order)."""
+        return self.servos[index] if self.servos else self.servo
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -334,14 +361,16 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
     model_path = root / _get(raw, "model", str, where)
     if not model_path.is_file():
         raise ConfigError(f"{where}: model file {str(model_path)!r} does not exist")
-    limits = _model_position_limits(model_path)
+    facts = _read_model(model_path)
     joint_tables = _get(raw, "joints", list, where)
-    joints = tuple(_parse_joint(t, i, limits, where) for i, t in enumerate(joint_tables))
+    joints = tuple(_parse_joint(t, i, facts.limits, where) for i, t in enumerate(joint_tables))
     if not joints:
         raise ConfigError(f"{where}: 'joints' is empty")
     names = [j.name for j in joints]
     if len(set(names)) != len(names):
         raise ConfigError(f"{where}: joint names repeat: {names}")
+    _check_all_joints_listed(names, facts, where)
+    servo, servos = _parse_servos(raw, names, facts, model_path, where)
     robot = Robot(
         name=_get(raw, "name", str, where),
         root=root,
@@ -355,7 +384,8 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         following_tolerance=_positive(raw, "following_tolerance", where, default=0.2),
         workspace=_parse_workspace(raw.get("workspace", {}), where),
         cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
-        servo=_parse_table(raw.get("servo", {}), Servo(), f"{where}: [servo]"),
+        servo=servo,
+        servos=servos,
         package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
         gripper=_parse_gripper(raw.get("gripper"), joints, where),
         bus=_parse_bus(raw.get("bus"), len(joints), where),
@@ -364,6 +394,30 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
     )
     _check_home(robot, where)
     return robot
+
+
+def _check_all_joints_listed(names: list[str], facts: _ModelFacts, where: str) -> None:
+    """Refuse a robot.toml that leaves joints of the model out (they would hang frozen at 0)."""
+    left_out = [j for j in facts.moving if j not in names and j not in facts.mimic]
+    if left_out:
+        raise ConfigError(
+            f"{where}: the model moves joints that [[joints]] does not list: "
+            f"{', '.join(left_out)}; list each (joints that <mimic> another follow it "
+            f"and need no entry)")
+
+
+def _parse_servos(raw: dict[str, Any], names: list[str], facts: _ModelFacts, model_path: Path,
+                  where: str) -> tuple[Servo, tuple[Servo, ...]]:
+    """The ``[servo]`` table for every joint, else (URDF) servos as strong as its effort limits."""
+    if "servo" in raw or model_path.suffix.lower() != ".urdf":
+        servo: Servo = _parse_table(raw.get("servo", {}), Servo(), f"{where}: [servo]")
+        return servo, ()
+    weak = [name for name in names if facts.efforts.get(name, 0.0) <= 0]
+    if weak:
+        raise ConfigError(
+            f"{where}: no [servo] table, and the URDF gives no effort limit (<limit effort=...>) "
+            f"for {', '.join(weak)}: add a [servo] table (kp, kv, torque, damping, armature)")
+    return Servo(), tuple(Servo.for_effort(facts.efforts[name]) for name in names)
 
 
 def _parse_joint(
@@ -525,27 +579,69 @@ def _check_home(robot: Robot, where: str) -> None:
             )
 
 
-def _model_position_limits(model_path: Path) -> dict[str, tuple[float, float]]:
-    """Position limits of the model's 1-DoF joints [rad], by name (MJCF or URDF)."""
+@dataclass(frozen=True)
+class _ModelFacts:
+    """What ``robot.toml`` is checked against, read from the model file.
+
+    Attributes:
+        limits: position limits of the limited 1-DoF joints [rad or m], by name.
+        efforts: effort limits of the 1-DoF joints [N.m or N], by name (0 if none).
+        moving: names of the 1-DoF joints, in model order.
+        mimic: joints that follow another (URDF ``<mimic>``, MJCF joint
+            equality), each to the joint it follows.
+    """
+
+    limits: dict[str, tuple[float, float]]
+    efforts: dict[str, float]
+    moving: tuple[str, ...]
+    mimic: dict[str, str]
+
+
+def _read_model(model_path: Path) -> _ModelFacts:
+    """The joints of the model file (MJCF or URDF), read with Pinocchio."""
     import pinocchio as pin  # deferred: only robot loading needs it here
 
+    urdf = model_path.suffix.lower() == ".urdf"
     try:
-        if model_path.suffix.lower() == ".urdf":
+        if urdf:
             model = pin.buildModelFromUrdf(str(model_path))
         else:
             model = pin.buildModelFromMJCF(str(model_path))
     except (RuntimeError, ValueError) as exc:
         raise ConfigError(f"{model_path}: Pinocchio cannot load it: {exc}") from exc
     limits: dict[str, tuple[float, float]] = {}
+    efforts: dict[str, float] = {}
+    moving: list[str] = []
     for joint_id in range(1, model.njoints):
-        joint = model.joints[joint_id]
+        joint, name = model.joints[joint_id], str(model.names[joint_id])
+        if joint.nv != 1:
+            continue
+        moving.append(name)
+        effort = float(model.effortLimit[joint.idx_v])
+        efforts[name] = effort if math.isfinite(effort) and effort > 0 else 0.0
         if joint.nq != 1:
             continue
         low = float(model.lowerPositionLimit[joint.idx_q])
         high = float(model.upperPositionLimit[joint.idx_q])
         if math.isfinite(low) and math.isfinite(high) and low < high:
-            limits[model.names[joint_id]] = (low, high)
-    return limits
+            limits[name] = (low, high)
+    return _ModelFacts(limits, efforts, tuple(moving), _mimic_joints(model_path, urdf))
+
+
+def _mimic_joints(model_path: Path, urdf: bool) -> dict[str, str]:
+    """Joints that follow another: URDF ``<mimic joint=...>``, MJCF ``<equality><joint>``."""
+    import xml.etree.ElementTree as ET  # deferred: only robot loading needs it
+
+    try:
+        root = ET.parse(model_path).getroot()
+    except ET.ParseError as exc:
+        raise ConfigError(f"{model_path}: not valid XML: {exc}") from exc
+    if urdf:
+        return {joint.get("name", ""): mimic.get("joint", "")
+                for joint in root.iter("joint") if (mimic := joint.find("mimic")) is not None}
+    return {eq.get("joint1", ""): eq.get("joint2", "")
+            for equality in root.iter("equality") for eq in equality.iter("joint")
+            if eq.get("joint2")}
 
 
 def _get(table: dict[str, Any], key: str, kind: type, where: str) -> Any:

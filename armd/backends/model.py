@@ -4,7 +4,8 @@ A URDF has no actuators, and ROS users' URDFs name meshes as
 ``package://<pkg>/...`` and keep fixed links MuJoCo would merge away.  So a
 URDF is read into an ``MjSpec`` with static bodies kept and visual geometry
 loaded, ``package://`` paths resolved against the folders given, a position
-actuator (servo) added per joint from ``robot.toml``'s ``[servo]`` table, a
+actuator (servo) added per joint (``Robot.servo_of``: ``[servo]``, else from the
+URDF's effort limits), a
 site for the tool frame and a floor; then compiled.  COLLADA (``.dae``) meshes,
 which MuJoCo cannot decode, are converted on the way (:mod:`armd.backends.meshes`).
 """
@@ -66,8 +67,8 @@ def _compile_urdf(robot: Robot) -> mujoco.MjModel:
     spec = mujoco.MjSpec.from_string(text)
     spec.meshdir = str(robot.model_path.parent)
     load_foreign_meshes(spec, robot.model_path.parent)
-    servo = robot.servo
-    for name in robot.joint_names:
+    for index, name in enumerate(robot.joint_names):
+        servo = robot.servo_of(index)
         joint = spec.joint(name)
         if joint is None:
             raise ConfigError(f"joint {name!r} of robot.toml is not in {robot.model_path}")

@@ -1,0 +1,113 @@
+"""A user's URDF as it comes: servos from its effort limits, all joints listed, mimic joints."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from armd.backends.sim import SimBackend
+from armd.errors import ConfigError
+from armd.robot import Robot, load_robot
+
+#: A two-link arm with UR5-like masses: 0.4 m links of 8 and 3 kg hang ~40 N.m on the shoulder.
+LINK = """
+  <link name="{name}">
+    <inertial><origin xyz="0 0 0.2"/><mass value="{mass}"/>
+      <inertia ixx="0.1" iyy="0.1" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>"""
+JOINT = """
+  <joint name="{name}" type="{kind}">
+    <parent link="{parent}"/><child link="{child}"/><origin xyz="0 0 {z}"/><axis xyz="{axis}"/>
+    <limit lower="{lower}" upper="{upper}" effort="{effort}" velocity="3"/>{extra}
+  </joint>"""
+
+
+def arm_urdf(effort: float = 150.0) -> str:
+    """Shoulder and elbow hinges, a tool link, and two fingers (the second mimics the first)."""
+    links = "".join(LINK.format(name=n, mass=m) for n, m in
+                    (("base", 4.0), ("upper", 8.0), ("fore", 3.0), ("tool", 0.5), ("finger_a", 0.1),
+                     ("finger_b", 0.1)))
+    joints = [
+        ("shoulder", "revolute", "base", "upper", 0.1, "0 1 0", -3, 3, effort, ""),
+        ("elbow", "revolute", "upper", "fore", 0.4, "0 1 0", -3, 3, effort, ""),
+        ("wrist", "fixed", "fore", "tool", 0.4, "0 0 1", 0, 0, 0, ""),
+        ("finger_a", "prismatic", "tool", "finger_a", 0.0, "1 0 0", 0, 0.04, 20, ""),
+        ("finger_b", "prismatic", "tool", "finger_b", 0.0, "-1 0 0", 0, 0.04, 20,
+         '\n    <mimic joint="finger_a"/>'),
+    ]
+    text = "".join(JOINT.format(name=n, kind=k, parent=p, child=c, z=z, axis=a, lower=lo,
+                                upper=hi, effort=e, extra=x)
+                   for n, k, p, c, z, a, lo, hi, e, x in joints)
+    return f'<?xml version="1.0"?>\n<robot name="arm">{links}{text}\n</robot>\n'
+
+
+def joint_table(name: str) -> str:
+    return f'[[joints]]\nname = "{name}"\nvelocity = 2.0\nacceleration = 8.0\njerk = 80.0\n'
+
+
+def write_robot(tmp_path: Path, urdf: str, joints: tuple[str, ...] = ("shoulder", "elbow",
+                "finger_a"), extra: str = "", home: str = "[1.2, -0.6, 0.02]") -> Path:
+    """A robot.toml without [servo] beside the URDF, as a user writes one."""
+    (tmp_path / "arm.urdf").write_text(urdf)
+    toml = (f'name = "arm"\nmodel = "arm.urdf"\ntool_frame = "tool"\nrate = 250.0\n'
+            f"home = {home}\n{extra}\n" + "".join(joint_table(j) for j in joints))
+    (tmp_path / "robot.toml").write_text(toml)
+    return tmp_path / "robot.toml"
+
+
+def hold(robot: Robot, seconds: float = 3.0) -> np.ndarray:
+    """The simulated joints after ``seconds`` of holding home [rad]."""
+    async def run() -> np.ndarray:
+        sim = SimBackend(robot)
+        state = await sim.connect()
+        for k in range(int(seconds / 0.004)):
+            state = await sim.read(0.004 * k)
+        return state.q
+
+    return asyncio.run(run())
+
+
+def test_without_a_servo_table_the_servos_are_as_strong_as_the_urdf_says(tmp_path: Path) -> None:
+    robot = load_robot(str(write_robot(tmp_path, arm_urdf(effort=150.0))))
+    assert [robot.servo_of(i).torque for i in range(robot.dof)] == [150.0, 150.0, 20.0]
+    q = hold(robot)  # shoulder 1.2 rad from upright: the links hang far out
+    assert np.max(np.abs(q - np.array(robot.home))) < robot.goal_tolerance / 2
+
+
+def test_a_servo_table_still_sets_every_servo(tmp_path: Path) -> None:
+    weak = "[servo]\ntorque = 2.9\n"
+    robot = load_robot(str(write_robot(tmp_path, arm_urdf(effort=150.0), extra=weak)))
+    assert all(robot.servo_of(i).torque == 2.9 for i in range(robot.dof))
+    assert abs(hold(robot, 1.0)[0] - robot.home[0]) > 0.5  # too weak: the arm falls
+
+
+def test_a_urdf_without_effort_limits_needs_a_servo_table(tmp_path: Path) -> None:
+    path = write_robot(tmp_path, arm_urdf(effort=0.0))
+    with pytest.raises(ConfigError, match=r"no effort limit .* for shoulder, elbow: add a \[servo"):
+        load_robot(str(path))
+
+
+def test_a_robot_toml_that_leaves_moving_joints_out_is_refused(tmp_path: Path) -> None:
+    path = write_robot(tmp_path, arm_urdf(), joints=("shoulder",), home="[0.0]")
+    with pytest.raises(ConfigError, match=r"does not list: elbow, finger_a;"):
+        load_robot(str(path))
+
+
+def test_a_mimic_joint_needs_no_entry_and_follows_its_leader(tmp_path: Path) -> None:
+    robot = load_robot(str(write_robot(tmp_path, arm_urdf())))
+    assert "finger_b" not in robot.joint_names
+
+    async def run() -> tuple[float, float]:
+        sim = SimBackend(robot)
+        await sim.connect()
+        for k in range(250):
+            await sim.read(0.004 * k)
+        data, model = sim.data, sim.model
+        return (float(data.qpos[model.joint("finger_a").qposadr[0]]),
+                float(data.qpos[model.joint("finger_b").qposadr[0]]))
+
+    leader, follower = asyncio.run(run())
+    assert leader == pytest.approx(0.02, abs=1e-3) and follower == pytest.approx(leader, abs=1e-3)
