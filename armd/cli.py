@@ -19,10 +19,11 @@ top (``logging``, ``tomllib``, ``asyncio`` and the rest come later).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -113,17 +114,40 @@ def _run_daemon(args: list[str], early: _EarlySignals) -> int:
     """Run the daemon, unless a stop signal came first; its exit code."""
     if early.requested():  # before the heavy imports
         return _stopped_before_start(early)
-    options = daemon_options(args)  # imports armd.daemon: numpy, Pinocchio, MuJoCo, zenoh
-    if early.requested():
-        return _stopped_before_start(early)
-    import asyncio
+    with _naming_the_config_file(args):
+        options = daemon_options(args)  # imports armd.daemon: numpy, Pinocchio, MuJoCo, zenoh
+        if early.requested():
+            return _stopped_before_start(early)
+        import asyncio
 
-    from armd.daemon import run_daemon
+        from armd.daemon import run_daemon
 
+        try:
+            return asyncio.run(run_daemon(options, stop_requested=early.requested))
+        finally:
+            early.install()  # asyncio restored SIG_DFL when its loop closed
+
+
+@contextlib.contextmanager
+def _naming_the_config_file(args: Sequence[str]) -> Iterator[None]:
+    """Reword a start-up error about an option the config file set: name the file and key.
+
+    ``--rate 20000 Hz is outside ...`` becomes ``/etc/armd/so101.toml: rate = 20000 Hz
+    is outside ...`` when the rate came from ``--config /etc/armd/so101.toml``.
+    """
     try:
-        return asyncio.run(run_daemon(options, stop_requested=early.requested))
-    finally:
-        early.install()  # asyncio restored SIG_DFL when its loop closed
+        yield
+    except ConfigError as exc:
+        first, _ = daemon_parser().parse_known_args(args)
+        if first.config is None:
+            raise
+        message = str(exc)
+        for key in CONFIG_KEYS:
+            flag = "--" + key.replace("_", "-")
+            given = any(a == flag or a.startswith(flag + "=") for a in args)
+            if not given and message.startswith(flag + " "):
+                raise ConfigError(f"{first.config}: {key} = {message[len(flag) + 1:]}") from exc
+        raise
 
 
 def _stopped_before_start(early: _EarlySignals) -> int:
@@ -152,16 +176,17 @@ def daemon_options(args: Sequence[str]) -> DaemonOptions:
     ns = parser.parse_args(args)
     listen = ns.listen if ns.listen is not None else lists.get("listen")
     connect = ns.connect if ns.connect is not None else lists.get("connect", [])
-    return DaemonOptions(
-        robot=ns.robot, backend=ns.backend, port=ns.port, calibration=ns.calibration,
-        rate=ns.rate, name=ns.name,
-        listen=tuple(listen) if listen else None, connect=tuple(connect),
-        zenoh_config=Path(ns.zenoh_config) if ns.zenoh_config is not None else None,
-        state_decimation=ns.state_decimation,
-        viewer=ns.viewer, initial_q=tuple(ns.initial_q) if ns.initial_q else None,
-        clock=ns.clock, spin=ns.spin_us * 1e-6,
-        realtime=RealtimeOptions(ns.sched_fifo, ns.mlockall, ns.gc_freeze),
-    )
+    with _naming_the_config_file(args):  # a RealtimeOptions value the file set
+        return DaemonOptions(
+            robot=ns.robot, backend=ns.backend, port=ns.port, calibration=ns.calibration,
+            rate=ns.rate, name=ns.name,
+            listen=tuple(listen) if listen else None, connect=tuple(connect),
+            zenoh_config=Path(ns.zenoh_config) if ns.zenoh_config is not None else None,
+            state_decimation=ns.state_decimation,
+            viewer=ns.viewer, initial_q=tuple(ns.initial_q) if ns.initial_q else None,
+            clock=ns.clock, spin=ns.spin_us * 1e-6,
+            realtime=RealtimeOptions(ns.sched_fifo, ns.mlockall, ns.gc_freeze),
+        )
 
 
 #: ``--config`` keys -> the kind of value each takes.
@@ -246,7 +271,7 @@ def _resolve(path: Path, key: str, value: str) -> str:
 
 
 def daemon_parser() -> argparse.ArgumentParser:
-    """The daemon's command line (the contract of DESIGN.md, plus a few extras)."""
+    """The daemon's command line (see ``armd --help`` and docs/api.md)."""
     from armd.backends import BACKENDS  # numpy: not before main() caught the signals
 
     p = argparse.ArgumentParser(

@@ -306,7 +306,7 @@ def test_flags_override_the_config(tmp_path: Path) -> None:
     ("listen = [1]\n", "listen must be a list of strings"),
     ("mlockall = 1\n", "mlockall must be true or false"),
     ("backend = 'lego'\n", "backend 'lego' is not one of sim"),
-    ("sched_fifo = 100\n", "--sched-fifo 100 is outside 1..99"),
+    ("sched_fifo = 100\n", "bad.toml: sched_fifo = 100 is outside 1..99"),
     ("rate = \n", "not valid TOML"),
 ])
 def test_bad_config_is_refused(tmp_path: Path, text: str, message: str) -> None:
@@ -326,6 +326,14 @@ def test_config_errors_exit_2(tmp_path: Path) -> None:
     missing = subprocess.run(armd_command("--config", str(tmp_path / "none.toml")), cwd=REPO,
                              text=True, capture_output=True, timeout=60)
     assert missing.returncode == 2 and "No such file" in missing.stderr
+    config.write_text("rate = 20000.0\n")  # checked once the robot is known: still the file's
+    fast = subprocess.run(armd_command("--config", str(config)), cwd=REPO, text=True,
+                          capture_output=True, timeout=60)
+    assert fast.returncode == 2
+    assert f"{config}: rate = 20000 Hz is outside (0, 5000] Hz" in fast.stderr, fast.stderr
+    flag = subprocess.run(armd_command("--config", str(config), "--rate", "9000"), cwd=REPO,
+                          text=True, capture_output=True, timeout=60)
+    assert "--rate 9000 Hz is outside" in flag.stderr  # the flag's value: the flag is named
 
 
 def test_example_config_is_valid() -> None:
