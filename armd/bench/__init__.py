@@ -1,8 +1,8 @@
 """Benchmarks: ``armd bench <name>``, distributions printed, never asserted.
 
 Speed on these shared, noisy machines is judged by a distribution and a ratio
-against a baseline run in the same process (DESIGN.md, testing rules), so each
-benchmark prints both and exits 0 whatever the numbers say.
+against a baseline run in the same process, so each benchmark prints both and
+exits 0 whatever the numbers say.
 """
 
 from __future__ import annotations
