@@ -6,6 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from armd.client import Arm
 from armd.kinematics import Kinematics
 from armd.kinematics.ik import IkOptions, IkSolver, IkTarget
 from armd.robot import load_robot
@@ -175,3 +176,71 @@ def test_options_of_one_solve_replace_the_solver_s() -> None:
     strict = SOLVER.solve(IkTarget(p, rotation, "axis"), random_q(rng))
     assert strict.success and strict.position_error <= OPTS.position_tolerance
     assert SOLVER.options == OPTS  # the solver's own options are kept
+
+
+BAD_LIMITS = [
+    ({"time_budget": 0}, "out_of_range", "time_budget must be > 0 and at most 0.1"),
+    ({"time_budget": 5.0}, "out_of_range", "time_budget must be > 0 and at most 0.1"),
+    ({"time_budget": float("inf")}, "invalid", "time_budget must be finite"),
+    ({"time_budget": "fast"}, "invalid", "time_budget must be a number"),
+    ({"tolerance": 1e-5}, "invalid", "tolerance must be a map"),
+    ({"tolerance": {"pos": 1e-5}}, "invalid", "tolerance; fields: orientation, position"),
+    ({"tolerance": {"position": -1e-5}}, "out_of_range", "tolerance.position must be > 0"),
+    ({"tolerance": {"orientation": 1.0}}, "out_of_range",
+     "tolerance.orientation must be > 0 and at most 0.1"),
+    ({"tolerance": {"orientation": float("nan")}}, "invalid", "tolerance.orientation must be"),
+]
+
+
+@pytest.mark.parametrize(("fields", "code", "text"), BAD_LIMITS)
+def test_bad_tolerances_and_budgets_are_refused_naming_the_field(
+        fields: dict[str, object], code: str, text: str) -> None:
+    from armd.api.validate import parse_ik
+    from armd.errors import RequestError
+
+    for message, where in (({"p": [0.2, 0, 0.2], **fields}, ""),
+                           ({"targets": [{"p": [0.2, 0, 0.2], **fields}]}, "targets[0].")):
+        with pytest.raises(RequestError) as caught:
+            parse_ik(message, ROBOT, ["tool"], tuple(ROBOT.home))
+        assert caught.value.to_wire()["error"] == code
+        assert where + text in caught.value.to_wire()["message"]
+
+
+def test_ik_requests_carry_tolerances_and_budgets_single_and_batch() -> None:
+    from armd.api.validate import parse_ik
+
+    [one], _, _ = parse_ik({"p": [0.2, 0, 0.2], "tolerance": {"position": 1e-6},
+                            "time_budget": 0.005}, ROBOT, ["tool"], tuple(ROBOT.home))
+    assert (one.position_tolerance, one.orientation_tolerance, one.time_budget) == (
+        1e-6, None, 0.005)
+    options = one.options(OPTS)
+    assert options.position_tolerance == 1e-6 and options.time_budget == 0.005
+    assert options.orientation_tolerance == OPTS.orientation_tolerance
+    batch, _, _ = parse_ik({"targets": [{"p": [0.2, 0, 0.2]},
+                                        {"p": [0.2, 0, 0.2], "time_budget": 0.01}],
+                            "tolerance": {"orientation": 1e-3}, "time_budget": 0.002},
+                           ROBOT, ["tool"], tuple(ROBOT.home))
+    assert [(q.orientation_tolerance, q.time_budget) for q in batch] == [(1e-3, 0.002),
+                                                                          (1e-3, 0.01)]
+    plain, _, _ = parse_ik({"p": [0.2, 0, 0.2]}, ROBOT, ["tool"], tuple(ROBOT.home))
+    assert plain[0].options(OPTS) is OPTS
+
+
+def test_an_ik_request_s_budget_holds_in_the_daemon(arm: Arm) -> None:
+    import time
+
+    import msgpack
+
+    from tests.test_kinematics_api import raw
+
+    payload = msgpack.packb({"p": [2.0, 0.0, 0.3], "quat_xyzw": [0, 0, 0, 1],
+                             "tolerance": {"position": 1e-6, "orientation": 1e-6},
+                             "time_budget": 0.005})
+    raw(arm, "armd/desk6/ik", payload)  # warm
+    start = time.perf_counter()
+    answer = raw(arm, "armd/desk6/ik", payload)["ok"]
+    assert time.perf_counter() - start < 0.5  # the round trip; the solve itself is below
+    assert not answer["success"] and answer["reason"].startswith("outside the workspace")
+    batch = raw(arm, "armd/desk6/ik", msgpack.packb({
+        "targets": [{"p": [0.3, 0.0, 0.3]}], "tolerance": {"position": 5e-3}}))["ok"]
+    assert batch["results"][0]["success"]

@@ -323,9 +323,12 @@ def parse_ik(message: dict[str, Any], robot: Robot, frames: list[str],
              current_q: tuple[float, ...]) -> tuple[list[IkQuery], str | None, bool]:
     """Validate an ik query: one target at the top level, or ``{"targets": [...]}``.
 
-    A target is ``{"p", "quat_xyzw"?, "mode"?, "seed"?, "weights"?}``; in a batch,
-    ``mode``, ``seed`` and ``weights`` at the top level are defaults for every target.
-    The seed defaults to the arm's commanded pose.
+    A target is ``{"p", "quat_xyzw"?, "mode"?, "seed"?, "weights"?, "tolerance"?,
+    "time_budget"?}``; in a batch, ``mode``, ``seed``, ``weights``, ``tolerance`` and
+    ``time_budget`` at the top level are defaults for every target.  The seed
+    defaults to the arm's commanded pose.  ``tolerance`` is ``{"position"?: m,
+    "orientation"?: rad}`` within (0, :data:`MAX_IK_TOLERANCE`]; ``time_budget`` [s]
+    is within (0, :data:`MAX_IK_TIME_BUDGET`].
 
     Returns:
         (queries, frame or None for the tool, whether it was a batch).
@@ -333,12 +336,14 @@ def parse_ik(message: dict[str, Any], robot: Robot, frames: list[str],
     Raises:
         RequestError: ``invalid``, ``unknown_type`` or ``out_of_range``.
     """
-    target_fields = {"p", "quat_xyzw", "mode", "seed", "weights"}
+    target_fields = {"p", "quat_xyzw", "mode", "seed", "weights", "tolerance", "time_budget"}
     frame = _frame(message, frames)
     if "targets" not in message:
         _only_fields(message, "ik", target_fields | {"frame"}, what="query")
-        return [_ik_target(message, {}, robot, current_q, "")], frame, False
-    _only_fields(message, "ik", {"targets", "frame", "mode", "seed", "weights"}, what="query")
+        return [_ik_limits(message, {}, _ik_target(message, {}, robot, current_q, ""), "")
+                ], frame, False
+    _only_fields(message, "ik", {"targets", "frame", "mode", "seed", "weights", "tolerance",
+                                 "time_budget"}, what="query")
     targets = message["targets"]
     if not isinstance(targets, list) or not targets:
         raise RequestError("invalid", "targets must be a non-empty list of target maps")
@@ -349,8 +354,48 @@ def parse_ik(message: dict[str, Any], robot: Robot, frames: list[str],
         if not isinstance(target, dict):
             raise RequestError("invalid", f"targets[{i}] must be a map with 'p'")
         _only_fields(target, "ik target", target_fields, what="map")
-        queries.append(_ik_target(target, message, robot, current_q, where))
+        query = _ik_target(target, message, robot, current_q, where)
+        queries.append(_ik_limits(target, message, query, where))
     return queries, frame, True
+
+
+#: Largest tolerance an ik request may ask for: position [m] and orientation [rad].
+MAX_IK_TOLERANCE = {"position": 0.01, "orientation": 0.1}
+#: Longest time budget an ik request may ask for [s] (two of the worker's slices).
+MAX_IK_TIME_BUDGET = 0.1
+
+
+def _ik_limits(target: dict[str, Any], defaults: dict[str, Any], query: IkQuery,
+               where: str) -> IkQuery:
+    """``query`` with the target's (or the batch's) ``tolerance`` and ``time_budget``."""
+    tolerance = target.get("tolerance", defaults.get("tolerance"))
+    budget = target.get("time_budget", defaults.get("time_budget"))
+    limits: dict[str, float | None] = dict.fromkeys(
+        ("position_tolerance", "orientation_tolerance", "time_budget"))
+    if tolerance is not None:
+        if not isinstance(tolerance, dict) or not tolerance:
+            raise RequestError("invalid", f"{where}tolerance must be a map "
+                               "{'position'?: m, 'orientation'?: rad}")
+        extra = sorted(set(tolerance) - set(MAX_IK_TOLERANCE), key=str)
+        if extra:
+            raise RequestError("invalid", f"unknown field {show(extra[0])} in "
+                               f"{where}tolerance; fields: orientation, position")
+        for name, value in tolerance.items():
+            limits[f"{name}_tolerance"] = _bounded(value, f"{where}tolerance.{name}",
+                                                   MAX_IK_TOLERANCE[name])
+    if budget is not None:
+        limits["time_budget"] = _bounded(budget, f"{where}time_budget", MAX_IK_TIME_BUDGET)
+    return query.limited(limits["position_tolerance"], limits["orientation_tolerance"],
+                         limits["time_budget"])
+
+
+def _bounded(value: Any, field: str, maximum: float) -> float:
+    """A finite number in (0, ``maximum``]; ``out_of_range`` naming ``field`` otherwise."""
+    number = finite_number(value, field)
+    if not 0 < number <= maximum:
+        raise RequestError("out_of_range", f"{field} must be > 0 and at most {maximum:g}, "
+                           f"got {number:g}")
+    return number
 
 
 def _ik_target(target: dict[str, Any], defaults: dict[str, Any], robot: Robot,

@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -60,6 +60,9 @@ class IkQuery:
         mode: ``pose``, ``axis`` or ``position``.
         seed: start of the search [rad].
         weights: per-row error weights (x, y, z, rx, ry, rz), or None.
+        position_tolerance: accepted position error [m], or None for the solver's.
+        orientation_tolerance: accepted orientation or axis error [rad], or None.
+        time_budget: wall time of the solve [s], or None for the solver's.
     """
 
     p: tuple[float, ...]
@@ -67,6 +70,32 @@ class IkQuery:
     mode: Mode
     seed: tuple[float, ...]
     weights: tuple[float, ...] | None = None
+    position_tolerance: float | None = None
+    orientation_tolerance: float | None = None
+    time_budget: float | None = None
+
+    def limited(self, position_tolerance: float | None = None,
+                orientation_tolerance: float | None = None,
+                time_budget: float | None = None) -> IkQuery:
+        """A copy with these tolerances [m], [rad] and time budget [s] (None: the solver's)."""
+        return replace(self, position_tolerance=position_tolerance,
+                       orientation_tolerance=orientation_tolerance, time_budget=time_budget)
+
+    def options(self, default: IkOptions) -> IkOptions:
+        """``default`` with this query's tolerances and time budget put in."""
+        if (self.position_tolerance is None and self.orientation_tolerance is None
+                and self.time_budget is None):
+            return default
+        return replace(
+            default,
+            position_tolerance=_given(self.position_tolerance, default.position_tolerance),
+            orientation_tolerance=_given(self.orientation_tolerance,
+                                         default.orientation_tolerance),
+            time_budget=_given(self.time_budget, default.time_budget))
+
+
+def _given(value: float | None, default: float) -> float:
+    return default if value is None else value
 
 
 class KinematicsService:
@@ -222,7 +251,7 @@ def solve_ik(queries: list[IkQuery], frame: str | None) -> list[dict[str, Any]]:
         rotation = None if query.quat_xyzw is None else _rotation(query.quat_xyzw)
         weights = None if query.weights is None else np.array(query.weights)
         target = IkTarget(np.array(query.p), rotation, query.mode, weights)
-        result = solver.solve(target, np.array(query.seed))
+        result = solver.solve(target, np.array(query.seed), query.options(solver.options))
         results.append({
             "q": result.q.tolist(), "success": result.success,
             "position_error": result.position_error,
