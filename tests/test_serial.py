@@ -165,6 +165,11 @@ def test_no_port_and_no_calibration_are_clear_errors(tmp_path: Path) -> None:
                              timeout=60)
         assert run.returncode == 2, run.stderr
         assert words in run.stderr
+    pwm = [*base, "--port", "/dev/null", "--calibration", str(tmp_path / "none.json")]
+    pwm[pwm.index("so101")] = "desk6"  # a PWM arm: armd calibrate cannot measure it
+    run = subprocess.run(pwm, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    assert "--calibration nominal" in run.stderr and "bus servos only" in run.stderr
 
 
 def test_a_bus_slower_than_the_loop_runs_every_other_tick_and_says_so(

@@ -65,7 +65,8 @@ def _serial_backend(robot: Robot, port: str | None, calibration: str | None,
         chosen = nominal(robot)
     else:
         path = calibrations.default_path(arm) if calibration is None else Path(calibration)
-        chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096, robot.name)
+        chosen = calibrations.load(path, TICKS_PER_TURN if pulses else 4096, robot.name,
+                                   "pwm" if pulses else "bus")
     return (PwmBackend if pulses else BusBackend)(robot, port, chosen)
 
 

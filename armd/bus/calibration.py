@@ -276,13 +276,25 @@ def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
-def load(path: Path, ticks_per_turn: int = 4096, robot: str = "so101") -> Calibration:
+#: How to get a calibration when there is none: for a bus that reads positions,
+#: and for a PWM controller (write-only hobby servos: ``armd calibrate`` cannot measure them).
+MAKE_ONE = {
+    "bus": "run `armd calibrate` or pass --calibration FILE (an armd or LeRobot JSON file)",
+    "pwm": ("pass --calibration nominal (1500 us at each joint's zero, 500-2500 us) or a "
+            "file you write with each joint's pulse at zero (the README's 'The real arm': its "
+            "ticks are us); `armd calibrate` measures bus servos only"),
+}
+
+
+def load(path: Path, ticks_per_turn: int = 4096, robot: str = "so101",
+         kind: str = "bus") -> Calibration:
     """Read an armd calibration, or import a LeRobot one (recognised by its fields).
 
     Args:
         path: the JSON file.
         ticks_per_turn: resolution assumed for a LeRobot file [ticks/rev].
         robot: the robot a LeRobot file is for (an armd file names its own).
+        kind: ``bus`` or ``pwm``: what a missing file's message advises (:data:`MAKE_ONE`).
 
     Raises:
         ConfigError: missing, unreadable, or wrong fields (the message names them).
@@ -290,8 +302,7 @@ def load(path: Path, ticks_per_turn: int = 4096, robot: str = "so101") -> Calibr
     try:
         message = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"no calibration at {path}: run `armd calibrate` or pass "
-                          f"--calibration FILE (an armd or LeRobot JSON file)") from None
+        raise ConfigError(f"no calibration at {path}: {MAKE_ONE[kind]}") from None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"cannot read the calibration {path}: {exc}") from exc
     if not isinstance(message, dict):
