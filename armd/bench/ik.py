@@ -30,7 +30,7 @@ seeds, judged by the same check:
 
 Times are wall time of one solve call (``time.perf_counter``) on shared,
 noisy machines: the table is informational and the command exits 0 whatever
-the numbers say (DESIGN.md, testing rules).
+the numbers say.
 """
 
 from __future__ import annotations
