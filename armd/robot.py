@@ -355,45 +355,104 @@ def load_robot(name_or_path: str) -> Robot:
     return _parse_robot(raw, toml_path)
 
 
+#: The keys robot.toml may have at its top level.
+TOP_LEVEL_KEYS = ("name", "model", "tool_frame", "rate", "home", "goal_tolerance", "settle_time",
+                  "following_tolerance", "package_dirs", "joints", "workspace", "cartesian",
+                  "servo", "gripper", "bus", "policies")
+
+
+class _Problems:
+    """Every problem of one robot.toml, so that a user sees them all at once."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+        self.messages: list[str] = []
+
+    def attempt(self, parse: Any, *args: Any, default: Any = None) -> Any:
+        """``parse(*args)``, or ``default`` with its ConfigError noted."""
+        try:
+            return parse(*args)
+        except ConfigError as exc:
+            self.messages.append(str(exc).removeprefix(f"{self.where}: "))
+            return default
+
+    def raise_any(self) -> None:
+        """Raise one ConfigError listing every problem noted, if any."""
+        if len(self.messages) == 1:
+            raise ConfigError(f"{self.where}: {self.messages[0]}")
+        if self.messages:
+            listed = "".join(f"\n  - {m}" for m in self.messages)
+            raise ConfigError(f"{self.where}: {len(self.messages)} problems:{listed}")
+
+
 def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
     where = str(toml_path)
     root = toml_path.parent
-    model_path = root / _get(raw, "model", str, where)
+    problems = _Problems(where)
+    unknown = sorted(set(raw) - set(TOP_LEVEL_KEYS))
+    if unknown:
+        problems.messages.append(f"unknown key(s) {', '.join(map(repr, unknown))}; "
+                                 f"keys: {', '.join(TOP_LEVEL_KEYS)}")
+    fields: dict[str, Any] = {
+        "name": problems.attempt(_get, raw, "name", str, where),
+        "tool_frame": problems.attempt(_get, raw, "tool_frame", str, where),
+        "rate": problems.attempt(_positive, raw, "rate", where),
+        "home": problems.attempt(_get_home, raw, where),
+        "goal_tolerance": problems.attempt(_positive, raw, "goal_tolerance", where, 0.02),
+        "settle_time": problems.attempt(_positive, raw, "settle_time", where, 1.0),
+        "following_tolerance": problems.attempt(_positive, raw, "following_tolerance", where,
+                                                0.2),
+        "workspace": problems.attempt(_parse_workspace, raw.get("workspace", {}), where),
+        "cartesian": problems.attempt(_parse_cartesian, raw.get("cartesian", {}), where),
+        "package_dirs": tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
+    }
+    model_path = problems.attempt(_get_model, raw, root, where)
+    facts = None if model_path is None else problems.attempt(_read_model, model_path)
+    joints = problems.attempt(_get_joints, raw, facts, problems, where) if facts else None
+    if joints and facts and model_path:
+        names = [j.name for j in joints]
+        problems.attempt(_check_all_joints_listed, names, facts, where)
+        fields["servo"], fields["servos"] = problems.attempt(
+            _parse_servos, raw, names, facts, model_path, where, default=(Servo(), ()))
+        fields["gripper"] = problems.attempt(_parse_gripper, raw.get("gripper"), joints, where)
+        fields["bus"] = problems.attempt(_parse_bus, raw.get("bus"), len(joints), where)
+        fields["policies"] = problems.attempt(_parse_policies, raw.get("policies", {}), joints,
+                                              where)
+    problems.raise_any()
+    assert joints is not None and model_path is not None  # else a problem was raised
+    robot = Robot(root=root, model_path=model_path, joints=joints, source=toml_path, **fields)
+    _check_home(robot, where)
+    return robot
+
+
+def _get_model(raw: dict[str, Any], root: Path, where: str) -> Path:
+    model_path: Path = root / _get(raw, "model", str, where)
     if not model_path.is_file():
         raise ConfigError(f"{where}: model file {str(model_path)!r} does not exist")
-    facts = _read_model(model_path)
-    joint_tables = _get(raw, "joints", list, where)
-    joints = tuple(_parse_joint(t, i, facts.limits, where) for i, t in enumerate(joint_tables))
-    if not joints:
+    return model_path
+
+
+def _get_home(raw: dict[str, Any], where: str) -> tuple[float, ...]:
+    home = _get(raw, "home", list, where)
+    if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in home):
+        raise ConfigError(f"{where}: 'home' must be numbers [rad], got {home!r}")
+    return tuple(float(x) for x in home)
+
+
+def _get_joints(raw: dict[str, Any], facts: _ModelFacts, problems: _Problems,
+                where: str) -> tuple[Joint, ...] | None:
+    """The [[joints]] tables, each checked; None (problems noted) if any is wrong."""
+    tables = _get(raw, "joints", list, where)
+    if not tables:
         raise ConfigError(f"{where}: 'joints' is empty")
+    joints = [problems.attempt(_parse_joint, t, i, facts.limits, where)
+              for i, t in enumerate(tables)]
+    if any(j is None for j in joints):
+        return None
     names = [j.name for j in joints]
     if len(set(names)) != len(names):
         raise ConfigError(f"{where}: joint names repeat: {names}")
-    _check_all_joints_listed(names, facts, where)
-    servo, servos = _parse_servos(raw, names, facts, model_path, where)
-    robot = Robot(
-        name=_get(raw, "name", str, where),
-        root=root,
-        model_path=model_path,
-        tool_frame=_get(raw, "tool_frame", str, where),
-        rate=_positive(raw, "rate", where),
-        home=tuple(float(x) for x in _get(raw, "home", list, where)),
-        joints=joints,
-        goal_tolerance=_positive(raw, "goal_tolerance", where, default=0.02),
-        settle_time=_positive(raw, "settle_time", where, default=1.0),
-        following_tolerance=_positive(raw, "following_tolerance", where, default=0.2),
-        workspace=_parse_workspace(raw.get("workspace", {}), where),
-        cartesian=_parse_cartesian(raw.get("cartesian", {}), where),
-        servo=servo,
-        servos=servos,
-        package_dirs=tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
-        gripper=_parse_gripper(raw.get("gripper"), joints, where),
-        bus=_parse_bus(raw.get("bus"), len(joints), where),
-        policies=_parse_policies(raw.get("policies", {}), joints, where),
-        source=toml_path,
-    )
-    _check_home(robot, where)
-    return robot
+    return tuple(joints)
 
 
 def _check_all_joints_listed(names: list[str], facts: _ModelFacts, where: str) -> None:
@@ -432,13 +491,17 @@ def _parse_joint(
             f"{here}: joint {name!r} is not a limited hinge joint of the model; "
             f"model joints: {sorted(limits)}"
         )
-    return Joint(
-        name=name,
-        position=limits[name],
-        velocity=_positive(table, "velocity", here),
-        acceleration=_positive(table, "acceleration", here),
-        jerk=_positive(table, "jerk", here),
-    )
+    problems = _Problems(where)
+    values = {key: problems.attempt(_positive, table, key, here)
+              for key in ("velocity", "acceleration", "jerk")}
+    unknown = sorted(set(table) - {"name", *values})
+    if unknown:
+        problems.messages.append(f"{here.removeprefix(where + ': ')}: unknown key(s) "
+                                 f"{', '.join(map(repr, unknown))}; keys: name, velocity, "
+                                 f"acceleration, jerk")
+    if problems.messages:
+        raise ConfigError(f"{where}: " + "; ".join(problems.messages))
+    return Joint(name=name, position=limits[name], **values)
 
 
 def _parse_workspace(table: Any, where: str) -> Workspace:

@@ -111,3 +111,21 @@ def test_a_mimic_joint_needs_no_entry_and_follows_its_leader(tmp_path: Path) -> 
 
     leader, follower = asyncio.run(run())
     assert leader == pytest.approx(0.02, abs=1e-3) and follower == pytest.approx(leader, abs=1e-3)
+
+
+def test_every_missing_or_wrong_key_is_reported_at_once(tmp_path: Path) -> None:
+    (tmp_path / "arm.urdf").write_text(arm_urdf())
+    toml = ('model = "arm.urdf"\nrate = -5\nhome = [0.0, 0.0, 0.0]\nspeed = 3\n'
+            '[cartesian]\nspeed = "fast"\n'
+            + joint_table("shoulder")
+            + '[[joints]]\nname = "elbow"\nvelocity = 0\nacceleration = 8.0\n'
+            + joint_table("finger_a"))
+    (tmp_path / "robot.toml").write_text(toml)
+    with pytest.raises(ConfigError) as caught:
+        load_robot(str(tmp_path / "robot.toml"))
+    message = str(caught.value)  # a joint's problems share one line: 6 in all
+    for expected in ("missing key 'name'", "missing key 'tool_frame'", "'rate' must be",
+                     "unknown key(s) 'speed'", "[cartesian]: 'speed' must be",
+                     "joints[1]: 'velocity' must be", "joints[1]: missing key 'jerk'"):
+        assert expected in message, (expected, message)
+    assert message.startswith(f"{tmp_path / 'robot.toml'}: 6 problems:")
