@@ -98,7 +98,7 @@ class TrackingMotion:
         self._offset: Motion | None = None  # the planned gap to the reference, closing
         self._demand = np.zeros_like(following.lower)  # the reference's recent peak demand
         self._unfollowable = -math.inf  # when the reference last asked beyond the limits [s]
-        self._share = np.ones_like(following.lower)  # of the limits, the offset's plan
+        self._share = np.ones_like(following.lower)  # of the limits, the last plan tried
         self.dt = dt
         self.dropped = 0  # targets refused: beyond max_step, late, repeated
         self._state = start
@@ -257,10 +257,11 @@ class TrackingMotion:
             return combined
         gap = Setpoint(coasting.q - reference.q, coasting.dq - reference.dq,
                        coasting.ddq - reference.ddq)
+        self._share = share  # tried with it: more room is judged against this
         offset = self._plan_offset(gap, share, t)
         if offset is None:
             return combined
-        self._offset, self._share = offset, share
+        self._offset = offset
         return _shifted(reference, offset.sample(t))
 
     def _room_left(self, reference: Reference, t: float) -> FloatArray:
