@@ -73,6 +73,7 @@ from typing import Any
 
 import numpy as np
 
+from armd.bench.process import Limits
 from armd.client import Arm, ArmState, Streamer
 from armd.errors import NotConnected
 from armd.robot import FloatArray
@@ -240,33 +241,6 @@ class Schedule:
             return chunk.first_step
         soonest = math.ceil((t + LEAD - self.origin) / self.dt - 1e-9)
         return max(chunk.first_step, soonest)
-
-
-@dataclass(frozen=True)
-class Limits:
-    """The joint limits from the daemon's ``info``.
-
-    Attributes:
-        lower, upper: position [rad]; velocity [rad/s]; acceleration [rad/s²]; jerk [rad/s³].
-    """
-
-    lower: FloatArray
-    upper: FloatArray
-    velocity: FloatArray
-    acceleration: FloatArray
-    jerk: FloatArray
-
-    @classmethod
-    def from_info(cls, info: dict[str, Any]) -> Limits:
-        """Read them from an ``info`` reply."""
-        joints = info["joints"]
-
-        def column(key: str) -> FloatArray:
-            return np.array([float(j[key]) for j in joints])
-
-        position = np.array([j["position"] for j in joints], dtype=float)
-        return cls(position[:, 0], position[:, 1], column("velocity"),
-                   column("acceleration"), column("jerk"))
 
 
 class Monitor:

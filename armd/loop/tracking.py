@@ -34,7 +34,6 @@ from __future__ import annotations
 import bisect
 import itertools
 from collections import deque
-from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -81,18 +80,9 @@ NOISE_MEMORY = 2.0
 _THIRD_DIFFERENCE_P75 = 1.15 * float(np.sqrt(20.0))
 
 
-class Reference(NamedTuple):
-    """The reference at one instant.
-
-    Attributes:
-        q: positions [rad].
-        dq: velocities [rad/s].
-        ddq: accelerations [rad/s^2].
-    """
-
-    q: FloatArray
-    dq: FloatArray
-    ddq: FloatArray
+#: The reference at one instant: positions [rad], velocities [rad/s] and
+#: accelerations [rad/s^2], the same triple as a commanded state.
+Reference = Setpoint
 
 
 class ArrivalClock:
@@ -489,7 +479,7 @@ class Tracker:
         self.lower = self.hard.lower + margin
         self.upper = self.hard.upper - margin
 
-    def step(self, state: Setpoint, reference: Setpoint | Reference) -> Setpoint:
+    def step(self, state: Setpoint, reference: Setpoint) -> Setpoint:
         """The commanded state one tick after ``state``, following ``reference``.
 
         Args:
@@ -502,7 +492,7 @@ class Tracker:
         jerk = _clip(self.wanted_jerk(state, reference), -self.limits.jerk, self.limits.jerk)
         return self.advance(state, self.guard(state, state.ddq + jerk * self.dt))
 
-    def wanted_jerk(self, state: Setpoint, reference: Setpoint | Reference) -> FloatArray:
+    def wanted_jerk(self, state: Setpoint, reference: Setpoint) -> FloatArray:
         """Feed-forward plus cascaded correction [rad/s^3], before the guard.
 
         The reference is taken back to this tick's time along its acceleration.
