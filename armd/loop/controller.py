@@ -78,6 +78,9 @@ BoolArray = np.typing.NDArray[np.bool_]
 
 #: Time the backend must work again after a failure before the fault clears [s].
 RECOVERY_HOLDOFF = 0.5
+#: Messages of one tracked stream a tick puts on its timeline at most (the newest):
+#: a burst after a stall fits, a flood cannot starve the loop [-].
+TRACKED_PER_TICK = 4
 #: After this long [s] of ticks the loop says whether it keeps its rate.
 RATE_CHECK = 2.0
 #: Share of the grid's ticks missed, and of the period a median tick may cost, beyond
@@ -1127,6 +1130,9 @@ def _superseding(request: _GoalRecord | StreamCommand,
     naming every joint.
     """
     if isinstance(request, StreamCommand):
+        own = [o for o in later if isinstance(o, StreamCommand) and o.key == request.key]
+        if request.tracked and len(own) >= TRACKED_PER_TICK:
+            return own[0]  # a flood: the newest few of a tick are enough
         for other in later:
             if isinstance(other, StreamCommand) and other.key == request.key and request.tracked:
                 continue  # a timeline needs every target of its stream
