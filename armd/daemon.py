@@ -1,9 +1,11 @@
 """Run one arm: robot + backend + control loop + zenoh API, until a signal.
 
-Start-up order matters: the backend is connected and the loop ticking before
-any key is declared, so a client that sees the liveliness token can use the
-arm at once.  Shutdown is the reverse: stop the arm (jerk-limited), release
-the backend, undeclare, close the session.
+Start-up order matters: the arm name is claimed on this machine first
+(:mod:`armd.claim`), so a second daemon for it never touches the bus; the
+backend is connected and the loop ticking before any key is declared, so
+a client that sees the liveliness token can use the arm at once.  Shutdown
+is the reverse: stop the arm (jerk-limited), release the backend, undeclare,
+close the session, release the name.
 
 Under systemd (``Type=notify``, see ``docs/service.md``) the daemon says
 ``READY=1`` once the keys are declared, ``STOPPING=1`` on SIGINT/SIGTERM, and
@@ -39,6 +41,7 @@ from armd.api.server import ApiServer, info_to_wire
 from armd.api.transport import DEFAULT_ENDPOINT, is_loopback, open_session, zenoh_config
 from armd.api.validate import joint_vector
 from armd.backends import make_backend
+from armd.claim import ArmNameClaim
 from armd.errors import ConfigError, RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
@@ -93,11 +96,14 @@ async def run_daemon(options: DaemonOptions,
     robot = load_robot(options.robot)
     keys = Keys(options.name or robot.name)
     rate = _check_options(options, robot)
+    claim = ArmNameClaim(keys.arm)  # before the backend: a second daemon never opens the bus
+    claim.answer_probes()
     kinematics = Kinematics(robot)
     backend = make_backend(options.backend, robot, options.initial_q, options.viewer,
                            options.port, options.calibration, keys.arm)
     session, listening = _open(options, keys)
     with contextlib.ExitStack() as stack:
+        stack.callback(claim.close)
         stack.callback(session.close)
         _refuse_duplicate(session, keys, expect_peers=bool(options.connect))
         info = info_to_wire(keys, robot, kinematics, backend.kind, rate,

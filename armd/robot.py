@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -362,27 +363,46 @@ TOP_LEVEL_KEYS = ("name", "model", "tool_frame", "rate", "home", "goal_tolerance
 
 
 class _Problems:
-    """Every problem of one robot.toml, so that a user sees them all at once."""
+    """Every problem of one robot.toml, so that a user sees them all at once.
+
+    A table's parser collects its own in one of these and raises them together
+    (:meth:`raise_any`); the parser of the file takes each over as one of its own.
+    """
 
     def __init__(self, where: str) -> None:
         self.where = where
         self.messages: list[str] = []
 
+    def note(self, message: str) -> None:
+        """Note one problem (``where``'s prefix, if given, is dropped)."""
+        self.messages.append(message.removeprefix(f"{self.where}: "))
+
     def attempt(self, parse: Any, *args: Any, default: Any = None) -> Any:
-        """``parse(*args)``, or ``default`` with its ConfigError noted."""
+        """``parse(*args)``, or ``default`` with its problem(s) noted."""
         try:
             return parse(*args)
+        except _ManyProblems as exc:
+            for message in exc.messages:
+                self.note(message)
         except ConfigError as exc:
-            self.messages.append(str(exc).removeprefix(f"{self.where}: "))
-            return default
+            self.note(str(exc))
+        return default
 
     def raise_any(self) -> None:
         """Raise one ConfigError listing every problem noted, if any."""
         if len(self.messages) == 1:
-            raise ConfigError(f"{self.where}: {self.messages[0]}")
+            raise _ManyProblems(f"{self.where}: {self.messages[0]}", self)
         if self.messages:
             listed = "".join(f"\n  - {m}" for m in self.messages)
-            raise ConfigError(f"{self.where}: {len(self.messages)} problems:{listed}")
+            raise _ManyProblems(f"{self.where}: {len(self.messages)} problems:{listed}", self)
+
+
+class _ManyProblems(ConfigError):
+    """The problems a :class:`_Problems` collected, raised as one ConfigError."""
+
+    def __init__(self, text: str, problems: _Problems) -> None:
+        super().__init__(text)
+        self.messages = [f"{problems.where}: {m}" for m in problems.messages]
 
 
 def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
@@ -494,13 +514,8 @@ def _parse_joint(
     problems = _Problems(where)
     values = {key: problems.attempt(_positive, table, key, here)
               for key in ("velocity", "acceleration", "jerk")}
-    unknown = sorted(set(table) - {"name", *values})
-    if unknown:
-        problems.messages.append(f"{here.removeprefix(where + ': ')}: unknown key(s) "
-                                 f"{', '.join(map(repr, unknown))}; keys: name, velocity, "
-                                 f"acceleration, jerk")
-    if problems.messages:
-        raise ConfigError(f"{where}: " + "; ".join(problems.messages))
+    _unknown_keys(table, ("name", *values), here, problems)
+    problems.raise_any()
     return Joint(name=name, position=limits[name], **values)
 
 
@@ -508,17 +523,18 @@ def _parse_workspace(table: Any, where: str) -> Workspace:
     here = f"{where}: [workspace]"
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
-    unknown = sorted(set(table) - {"box_min", "box_max", "floor"})
-    if unknown:
-        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: box_min, box_max, floor")
+    problems = _Problems(where)
+    _unknown_keys(table, ("box_min", "box_max", "floor"), here, problems)
     default = Workspace()
-    box_min = _xyz(table.get("box_min", default.box_min), f"{here} box_min")
-    box_max = _xyz(table.get("box_max", default.box_max), f"{here} box_max")
-    if any(low >= high for low, high in zip(box_min, box_max, strict=True)):
-        raise ConfigError(f"{here}: box_min {box_min} must be below box_max {box_max}")
+    box_min = problems.attempt(_xyz, table.get("box_min", default.box_min), f"{here} box_min")
+    box_max = problems.attempt(_xyz, table.get("box_max", default.box_max), f"{here} box_max")
+    if box_min and box_max and any(low >= high for low, high in zip(box_min, box_max,
+                                                                     strict=True)):
+        problems.note(f"{here}: box_min {box_min} must be below box_max {box_max}")
     floor = table.get("floor", default.floor)
-    if isinstance(floor, bool) or not isinstance(floor, int | float):
-        raise ConfigError(f"{here}: floor must be a number [m], got {floor!r}")
+    if not _is_number(floor):
+        problems.note(f"{here}: floor must be a number [m], got {floor!r}")
+    problems.raise_any()
     return Workspace(box_min, box_max, float(floor))
 
 
@@ -531,12 +547,14 @@ def _parse_gripper(table: Any, joints: tuple[Joint, ...], where: str) -> Gripper
     joint = next((j for j in joints if j.name == table["joint"]), None)
     if joint is None:
         raise ConfigError(f"{here}: joint {table['joint']!r} is not one of the robot's joints")
+    problems = _Problems(where)
     for key in ("open", "closed"):
         value = table[key]
         low, high = joint.position
-        if not isinstance(value, int | float) or not low <= value <= high:
-            raise ConfigError(f"{here}: {key} = {value!r} must be inside {joint.name}'s "
-                              f"limits {list(joint.position)} rad")
+        if not _is_number(value) or not low <= value <= high:
+            problems.note(f"{here}: {key} = {value!r} must be inside {joint.name}'s "
+                          f"limits {list(joint.position)} rad")
+    problems.raise_any()
     return Gripper(joint.name, float(table["open"]), float(table["closed"]))
 
 
@@ -549,34 +567,36 @@ def _parse_policies(table: Any, joints: tuple[Joint, ...], where: str) -> Polici
     here = f"{where}: [policies]"
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
-    known = set(Policies.__dataclass_fields__)
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
+    problems = _Problems(where)
+    _unknown_keys(table, sorted(Policies.__dataclass_fields__), here, problems)
     for name, allowed in (("on_client_loss", LOSS_POLICIES), ("on_shutdown", SHUTDOWN_POLICIES),
                           ("on_fault", FAULT_POLICIES)):
         if name in table and table[name] not in allowed:
-            raise ConfigError(f"{here}: {name} must be one of {', '.join(allowed)}, "
-                              f"got {table[name]!r}")
-    park = table.get("park")
-    if park is not None:
-        if not isinstance(park, list) or len(park) != len(joints) or not all(
-                isinstance(x, int | float) and not isinstance(x, bool) for x in park):
-            raise ConfigError(f"{here}: park must be {len(joints)} numbers [rad], got {park!r}")
-        for joint, q in zip(joints, park, strict=True):
-            if not joint.position[0] <= q <= joint.position[1]:
-                raise ConfigError(f"{here}: park of {joint.name} = {q} rad is outside "
-                                  f"[{joint.position[0]}, {joint.position[1]}] rad")
-        park = tuple(float(x) for x in park)
+            problems.note(f"{here}: {name} must be one of {', '.join(allowed)}, "
+                          f"got {table[name]!r}")
+    park = problems.attempt(_parse_park, table.get("park"), joints, here)
     speed = table.get("park_speed", 0.3)
-    if isinstance(speed, bool) or not isinstance(speed, int | float) or not 0 < speed <= 1:
-        raise ConfigError(f"{here}: park_speed must be in (0, 1], got {speed!r}")
+    if not _is_number(speed) or not 0 < speed <= 1:
+        problems.note(f"{here}: park_speed must be in (0, 1], got {speed!r}")
     torque_off = table.get("torque_off_when_parked", False)
     if not isinstance(torque_off, bool):
-        raise ConfigError(f"{here}: torque_off_when_parked must be true or false")
+        problems.note(f"{here}: torque_off_when_parked must be true or false")
+    problems.raise_any()
     return Policies(table.get("on_client_loss", "decelerate"),
                     table.get("on_shutdown", "decelerate"), table.get("on_fault", "hold"), park,
                     float(speed), torque_off)
+
+
+def _parse_park(park: Any, joints: tuple[Joint, ...], here: str) -> tuple[float, ...] | None:
+    if park is None:
+        return None
+    if not isinstance(park, list) or len(park) != len(joints) or not all(map(_is_number, park)):
+        raise ConfigError(f"{here}: park must be {len(joints)} numbers [rad], got {park!r}")
+    for joint, q in zip(joints, park, strict=True):
+        if not joint.position[0] <= q <= joint.position[1]:
+            raise ConfigError(f"{here}: park of {joint.name} = {q} rad is outside "
+                              f"[{joint.position[0]}, {joint.position[1]}] rad")
+    return tuple(float(x) for x in park)
 
 
 def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:
@@ -585,28 +605,28 @@ def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:
     here = f"{where}: [bus]"
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
-    known = set(Bus.__dataclass_fields__)
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(sorted(known))}")
-    protocol = table.get("protocol")
+    problems = _Problems(where)
+    _unknown_keys(table, sorted(Bus.__dataclass_fields__), here, problems)
+    protocol: Any = table.get("protocol")
     if protocol not in BUS_PROTOCOLS:
-        raise ConfigError(f"{here}: protocol must be one of {', '.join(BUS_PROTOCOLS)}, "
-                          f"got {protocol!r}")
-    ids = table.get("ids")
+        problems.note(f"{here}: protocol must be one of {', '.join(BUS_PROTOCOLS)}, "
+                      f"got {protocol!r}")
+    ids: Any = table.get("ids")
     if (not isinstance(ids, list) or len(ids) != dof
             or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= 253
                        for i in ids) or len(set(ids)) != len(ids)):
-        raise ConfigError(f"{here}: ids must be {dof} distinct servo ids 0..253 in joint "
-                          f"order, got {ids!r}")
+        problems.note(f"{here}: ids must be {dof} distinct servo ids 0..253 in joint "
+                      f"order, got {ids!r}")
     numbers: dict[str, Any] = {}
     for name, kind in (("baud", int), ("retries", int), ("health_every", int),
                        ("latency", float)):
         if name in table:
             value = table[name]
-            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
-                raise ConfigError(f"{here}: {name} must be a number >= 0, got {value!r}")
-            numbers[name] = kind(value)
+            if not _is_number(value) or value < 0:
+                problems.note(f"{here}: {name} must be a number >= 0, got {value!r}")
+            else:
+                numbers[name] = kind(value)
+    problems.raise_any()
     numbers.setdefault("baud", 115_200 if protocol == "pwm" else 1_000_000)
     return Bus(protocol=protocol, ids=tuple(ids), **numbers)
 
@@ -616,12 +636,26 @@ def _parse_table(table: Any, default: Any, here: str) -> Any:
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
     names = list(default.__dataclass_fields__)
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise ConfigError(f"{here}: unknown key {unknown[0]!r}; keys: {', '.join(names)}")
-    values = {name: _positive(table, name, here, default=getattr(default, name))
+    problems = _Problems(here)
+    _unknown_keys(table, names, here, problems)
+    values = {name: problems.attempt(_positive, table, name, here, getattr(default, name))
               for name in names}
+    problems.raise_any()
     return type(default)(**values)
+
+
+def _unknown_keys(table: dict[str, Any], keys: Sequence[str], here: str,
+                  problems: _Problems) -> None:
+    """Note the keys of ``table`` that are not ``keys``."""
+    unknown = sorted(set(table) - set(keys))
+    if unknown:
+        problems.note(f"{here}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                      f"keys: {', '.join(keys)}")
+
+
+def _is_number(value: Any) -> bool:
+    """An int or a float (a TOML boolean is not a number)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _xyz(value: Any, where: str) -> tuple[float, float, float]:

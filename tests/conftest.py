@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 import zenoh
 
+from armd.claim import ArmNameClaim
 from armd.client import Arm, ArmState
-from armd.errors import NotConnected
+from armd.errors import ConfigError, NotConnected
 from armd.robot import Robot
 
 REPO = Path(__file__).resolve().parent.parent
@@ -68,6 +69,15 @@ class Daemon:
 _STARTED: list[subprocess.Popen[str]] = []
 
 
+def _name_taken(name: str) -> bool:
+    """Whether a daemon on this machine holds arm name ``name``."""
+    try:
+        ArmNameClaim(name).close()
+    except ConfigError:
+        return True
+    return False
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _no_daemon_left_behind() -> Iterator[None]:
     yield
@@ -83,8 +93,17 @@ def armd_command(*args: str) -> list[str]:
 
 
 def start_daemon(*args: str, name: str = "desk6", port: int | None = None) -> Daemon:
-    """Start ``armd`` on a free loopback port and wait until it answers."""
-    endpoint = f"tcp/127.0.0.1:{port or free_port()}"
+    """Start ``armd`` on a free loopback port and wait until it answers.
+
+    armd refuses a second daemon for an arm name on one machine: when one
+    still runs under ``name`` (a module's shared daemon) and ``args`` set no
+    ``--name``, this one gets ``<name>-<port>``.
+    """
+    port = port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    if "--name" not in args and _name_taken(name):
+        name = f"{name}-{port}"
+        args = (*args, "--name", name)
     process = subprocess.Popen(
         armd_command("--listen", endpoint, *args), cwd=REPO, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
@@ -154,17 +173,19 @@ class Recorder:
             return [e["status"] for e in self.events if e["kind"] == "goal" and e["id"] == goal_id]
 
 
-def plain_session(endpoint: str, mode: str = "peer") -> zenoh.Session:
+def plain_session(endpoint: str, mode: str = "peer", listen: bool = False) -> zenoh.Session:
     """A bare zenoh session (no armd code) connected to ``endpoint``, scouting off.
 
     ``mode="client"`` makes the daemon route for it, so what it declares reaches
-    the daemon's other clients (an attacker's or impostor's session).
+    the daemon's other clients (an attacker's or impostor's session).  With
+    ``listen``, it listens on ``endpoint`` instead (a peer others connect to).
     """
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    side = "listen" if listen else "connect"
+    config.insert_json5(f"{side}/endpoints", json.dumps([endpoint]))
     return zenoh.open(config)
 
 

@@ -81,7 +81,7 @@ def test_the_lease_ends_when_its_owner_dies_and_the_loss_policy_runs(
     script = (
         "import time\n"
         "from armd.client import Arm\n"
-        f"arm = Arm('desk6', {daemon.endpoint!r}, client_id='doomed')\n"
+        f"arm = Arm({daemon.name!r}, {daemon.endpoint!r}, client_id='doomed')\n"
         "arm.take_control(name='a script that will crash')\n"
         f"arm.move_joints({AWAY.tolist()!r}, speed=0.3, wait=False)\n"
         "print('controlling', flush=True)\n"

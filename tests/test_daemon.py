@@ -17,7 +17,7 @@ import pytest
 from armd.client import Arm, ArmState
 from armd.errors import ArmdTimeout, GoalFailed, NotConnected, RequestError
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon, armd_command, free_port, start_daemon
+from tests.conftest import REPO, Daemon, armd_command, free_port, plain_session, start_daemon
 from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
@@ -269,14 +269,45 @@ def test_second_daemon_on_the_same_endpoint_fails_clearly(sim_daemon: Daemon) ->
     assert "already in use" in result.stderr and "another armd" in result.stderr
 
 
-def test_second_daemon_for_the_same_arm_fails_clearly(sim_daemon: Daemon) -> None:
+def test_second_daemon_for_the_same_arm_on_this_machine_fails_clearly(sim_daemon: Daemon) -> None:
+    # another port, no --connect: the two would never meet on zenoh, but they would
+    # share this machine (and its serial ports)
     result = subprocess.run(
-        armd_command("--backend", "mock", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                     "--connect", sim_daemon.endpoint),
+        armd_command("--backend", "mock", "--listen", f"tcp/127.0.0.1:{free_port()}"),
         capture_output=True, text=True, timeout=30,
     )
     assert result.returncode == 2
-    assert "already running" in result.stderr
+    assert (f"an armd for arm 'desk6' is already running on this machine "
+            f"(pid {sim_daemon.process.pid})") in result.stderr
+
+
+def test_an_arm_name_is_free_again_once_its_daemon_is_killed() -> None:
+    first = start_daemon("--backend", "mock", "--name", "reused", name="reused")
+    first.process.kill()  # no clean-up of any kind
+    first.process.wait()
+    second = start_daemon("--backend", "mock", "--name", "reused", name="reused")
+    assert second.stop()[0] == 0
+
+
+def test_second_daemon_for_an_arm_on_the_zenoh_network_fails_clearly() -> None:
+    # a daemon for arm 'remote' elsewhere on the network (another machine: here a bare
+    # zenoh session that answers info as that daemon would)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    elsewhere = plain_session(endpoint, listen=True)
+    info = msgpack.packb({"arm": "remote"})
+    queryable = elsewhere.declare_queryable(
+        "armd/remote/info", lambda query: query.reply(query.key_expr, info))
+    try:
+        result = subprocess.run(
+            armd_command("--backend", "mock", "--name", "remote", "--listen",
+                         f"tcp/127.0.0.1:{free_port()}", "--connect", endpoint),
+            capture_output=True, text=True, timeout=30,
+        )
+    finally:
+        queryable.undeclare()
+        elsewhere.close()
+    assert result.returncode == 2
+    assert "an armd for arm 'remote' is already running on this zenoh network" in result.stderr
 
 
 def test_stop_key_takes_any_payload(arm: Arm) -> None:
@@ -362,8 +393,8 @@ def test_listening_beyond_loopback_from_a_config_file_is_logged(tmp_path: Path) 
     port = free_port()
     config.write_text(f'{{mode: "peer", listen: {{endpoints: ["tcp/0.0.0.0:{port}"]}}, '
                       'scouting: {multicast: {enabled: false}, gossip: {enabled: false}}}')
-    process = subprocess.Popen([*armd_command("--zenoh-config", str(config))], cwd=REPO,
-                               text=True, stderr=subprocess.PIPE)
+    process = subprocess.Popen(armd_command("--zenoh-config", str(config), "--name", "open"),
+                               cwd=REPO, text=True, stderr=subprocess.PIPE)
     try:
         assert process.stderr is not None
         deadline = time.monotonic() + 30

@@ -67,6 +67,27 @@ def write(path: Path, text: str) -> Path:
 # -- the daemon ------------------------------------------------------------------------
 
 
+def test_right_after_the_quick_start(calibration_dir: Path) -> None:
+    """``armd`` (all defaults: desk6, sim), then ``armd doctor``: the daemon and no
+    calibration to make (only the listen port differs, to be free).
+
+    First in the file: before the module's shared desk6 daemon exists (armd runs
+    one daemon per arm name on a machine)."""
+    daemon = start_daemon()
+    try:
+        code, text = run("--json", "--connect", daemon.endpoint, "--timeout", "5")
+    finally:
+        daemon.stop()
+    results = {r["name"]: r for r in json.loads(text)["results"]}
+    assert results["robot"]["level"] == "OK" and "desk6" in results["robot"]["finding"]
+    assert results["daemon"]["level"] == "OK", results["daemon"]
+    assert "backend sim" in results["daemon"]["finding"]
+    calibration = results["calibration"]
+    assert calibration["level"] == "OK" and "backend sim" in calibration["finding"], calibration
+    failed = [r for r in results.values() if r["level"] == "FAIL"]
+    assert code == (1 if failed else 0) and "daemon" not in {r["name"] for r in failed}
+
+
 def test_daemon_answers(sim_daemon: Daemon) -> None:
     results = doctor.check_daemon(Context(robot="desk6", connect=sim_daemon.endpoint,
                                           timeout=5.0))
@@ -92,24 +113,6 @@ def test_defaults_are_the_daemons() -> None:
     defaults = daemon_parser().parse_args([])
     assert defaults.robot == doctor.DEFAULT_ROBOT
     assert doctor.parser().parse_args([]).connect == "tcp/127.0.0.1:7447"
-
-
-def test_right_after_the_quick_start(calibration_dir: Path) -> None:
-    """``armd`` (all defaults: desk6, sim), then ``armd doctor``: the daemon and no
-    calibration to make (only the listen port differs, to be free)."""
-    daemon = start_daemon()
-    try:
-        code, text = run("--json", "--connect", daemon.endpoint, "--timeout", "5")
-    finally:
-        daemon.stop()
-    results = {r["name"]: r for r in json.loads(text)["results"]}
-    assert results["robot"]["level"] == "OK" and "desk6" in results["robot"]["finding"]
-    assert results["daemon"]["level"] == "OK", results["daemon"]
-    assert "backend sim" in results["daemon"]["finding"]
-    calibration = results["calibration"]
-    assert calibration["level"] == "OK" and "backend sim" in calibration["finding"], calibration
-    failed = [r for r in results.values() if r["level"] == "FAIL"]
-    assert code == (1 if failed else 0) and "daemon" not in {r["name"] for r in failed}
 
 
 def test_a_mock_daemon_needs_no_calibration_but_a_named_port_checks_it(

@@ -448,7 +448,7 @@ def test_the_router_vanishing_mid_stream_stops_the_arm_and_service_resumes(
     client: Arm | None = None
     observer: Arm | None = None
     try:
-        client = Arm("desk6", router_endpoint, zenoh_config=config, timeout=5.0)
+        client = Arm(daemon.name, router_endpoint, zenoh_config=config, timeout=5.0)
         observer = daemon.arm()  # straight to the daemon: sees it while the router is gone
         recorder = Recorder(observer)
         stream = client.stream(timeout=0.3, stop_on_exit=False)
@@ -480,7 +480,7 @@ def test_the_router_vanishing_mid_stream_stops_the_arm_and_service_resumes(
 
         router = start_router(router_endpoint)  # same endpoint: both sides reconnect
         assert answers(client, 20.0), "the old client never got an answer again"
-        with Arm("desk6", router_endpoint, zenoh_config=config, timeout=10.0) as fresh:
+        with Arm(daemon.name, router_endpoint, zenoh_config=config, timeout=10.0) as fresh:
             goal = fresh.move_joints(ROBOT.home, speed=1.0)
             assert goal.status == "succeeded"
     finally:
@@ -502,7 +502,7 @@ def test_nothing_answers_while_the_router_is_down(tmp_path: Path) -> None:
     router = start_router(router_endpoint)
     daemon = start_daemon("--backend", "mock", "--connect", router_endpoint)
     try:
-        with Arm("desk6", router_endpoint, zenoh_config=config, timeout=5.0) as client:
+        with Arm(daemon.name, router_endpoint, zenoh_config=config, timeout=5.0) as client:
             router.kill()
             router.communicate()
             started = time.monotonic()

@@ -70,9 +70,19 @@ def connect(config: Path, timeout: float = 5.0) -> Arm:
 
 
 class Daemon:
-    """``armd --zenoh-config FILE --backend sim`` in a subprocess."""
+    """``armd --zenoh-config FILE --backend sim`` in a subprocess.
+
+    Each is arm desk6, and armd runs one daemon per arm name on a machine: a
+    new one stops the module's previous one (its tests, which come before in
+    the file, have run).
+    """
+
+    running: Daemon | None = None
 
     def __init__(self, config: Path, client_config: Path) -> None:
+        if Daemon.running is not None:
+            Daemon.running.stop()
+        Daemon.running = self
         self.process = subprocess.Popen(
             armd_command("--zenoh-config", str(config), "--backend", "sim"), cwd=REPO,
             text=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

@@ -153,7 +153,7 @@ def test_the_port_vanishing_and_returning(serial: SerialDaemon) -> None:
 
 def test_no_port_and_no_calibration_are_clear_errors(tmp_path: Path) -> None:
     base = [sys.executable, "-m", "armd.cli", "--robot", "so101", "--backend", "serial",
-            "--listen", f"tcp/127.0.0.1:{free_port()}"]
+            "--name", "no-port", "--listen", f"tcp/127.0.0.1:{free_port()}"]
     cases = [
         ([], "--backend serial needs --port"),
         (["--port", str(tmp_path / "nothing"), "--calibration", "nominal"], "cannot open"),

@@ -123,9 +123,29 @@ def test_every_missing_or_wrong_key_is_reported_at_once(tmp_path: Path) -> None:
     (tmp_path / "robot.toml").write_text(toml)
     with pytest.raises(ConfigError) as caught:
         load_robot(str(tmp_path / "robot.toml"))
-    message = str(caught.value)  # a joint's problems share one line: 6 in all
+    message = str(caught.value)
     for expected in ("missing key 'name'", "missing key 'tool_frame'", "'rate' must be",
                      "unknown key(s) 'speed'", "[cartesian]: 'speed' must be",
                      "joints[1]: 'velocity' must be", "joints[1]: missing key 'jerk'"):
         assert expected in message, (expected, message)
-    assert message.startswith(f"{tmp_path / 'robot.toml'}: 6 problems:")
+    assert message.startswith(f"{tmp_path / 'robot.toml'}: 7 problems:")
+
+
+def test_every_problem_inside_a_table_is_reported_at_once(tmp_path: Path) -> None:
+    tables = ('[workspace]\nbox_min = [0, 0]\nfloor = "low"\ncolour = 1\n'
+              '[cartesian]\nspeed = -1\njerk = "x"\n'
+              '[servo]\nkp = 0\ntorque = -2\n'
+              '[policies]\non_fault = "explode"\npark_speed = 2\n'
+              '[bus]\nprotocol = "can"\nids = [1, 1, 2]\nbaud = -9\n')
+    with pytest.raises(ConfigError) as caught:
+        load_robot(str(write_robot(tmp_path, arm_urdf(), extra=tables)))
+    message = str(caught.value)
+    expected = ["[workspace] box_min must be 3 numbers", "[workspace]: floor must be a number",
+                "[workspace]: unknown key(s) 'colour'", "[cartesian]: 'speed' must be",
+                "[cartesian]: 'jerk' must be", "[servo]: 'kp' must be", "[servo]: 'torque' must be",
+                "[policies]: on_fault must be one of", "[policies]: park_speed must be in",
+                "[bus]: protocol must be one of", "[bus]: ids must be 3 distinct",
+                "[bus]: baud must be a number >= 0"]
+    for text in expected:
+        assert text in message, (text, message)
+    assert message.startswith(f"{tmp_path / 'robot.toml'}: {len(expected)} problems:")

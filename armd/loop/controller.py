@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
@@ -1004,7 +1005,7 @@ class ControlLoop:
             gripper.apply(setpoint, t)
         return setpoint
 
-    def _arm_joints(self) -> FloatArray:
+    def _arm_joints(self) -> npt.NDArray[np.bool_]:
         """Mask of the joints the arm's motion drives (not a gripper on its own channel)."""
         mask = np.ones(self.robot.dof, dtype=bool)
         if self._gripper is not None and self._gripper.driving:
