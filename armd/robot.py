@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -424,7 +425,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
                                                 0.2),
         "workspace": problems.attempt(_parse_workspace, raw.get("workspace", {}), where),
         "cartesian": problems.attempt(_parse_cartesian, raw.get("cartesian", {}), where),
-        "package_dirs": tuple((root / d).resolve() for d in raw.get("package_dirs", [])),
+        "package_dirs": problems.attempt(_get_package_dirs, raw, root, where, default=()),
     }
     model_path = problems.attempt(_get_model, raw, root, where)
     facts = None if model_path is None else problems.attempt(_read_model, model_path)
@@ -446,10 +447,31 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
 
 
 def _get_model(raw: dict[str, Any], root: Path, where: str) -> Path:
-    model_path: Path = root / _get(raw, "model", str, where)
+    model_path = _path(_get(raw, "model", str, where), root, f"{where}: model")
     if not model_path.is_file():
         raise ConfigError(f"{where}: model file {str(model_path)!r} does not exist")
     return model_path
+
+
+def _get_package_dirs(raw: dict[str, Any], root: Path, where: str) -> tuple[Path, ...]:
+    folders = raw.get("package_dirs", [])
+    if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):
+        raise ConfigError(f"{where}: package_dirs must be a list of folders, got {folders!r}")
+    return tuple(_path(f, root, f"{where}: package_dirs").resolve() for f in folders)
+
+
+def _path(text: str, root: Path, what: str) -> Path:
+    """A path of robot.toml: relative to its folder, with ``~`` and ``$VARIABLE`` expanded."""
+    unset = sorted({m.group(1) or m.group(2) for m in _VARIABLE.finditer(text)}
+                   - set(os.environ))
+    if unset:
+        raise ConfigError(f"{what} {text!r} names environment variable(s) that are not set: "
+                          f"{', '.join(unset)}")
+    return root / Path(os.path.expandvars(text)).expanduser()
+
+
+#: ``$NAME`` or ``${NAME}`` in a path.
+_VARIABLE = re.compile(r"\$(?:([A-Za-z_][A-Za-z0-9_]*)|\{([A-Za-z_][A-Za-z0-9_]*)\})")
 
 
 def _get_home(raw: dict[str, Any], where: str) -> tuple[float, ...]:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from armd.bench.ik import FkCheck, make_problems
+from armd.bench.ik import BenchRow, FkCheck, format_report, make_problems
 from armd.kinematics import MODES, IkTarget, Kinematics
 from armd.robot import load_robot
 from tests.conftest import REPO, armd_command
@@ -95,8 +95,18 @@ def test_bench_runs_a_robot_toml_path_from_mid_with_a_budget() -> None:
     assert [row[:4] for row in _table(result.stdout)] == [("so101", "armd", "pose", "mid")]
     assert "armd time budget 0.005 s" in result.stdout
     assert "trac = TRAC-IK's criterion" in result.stdout
+    assert "armd budget so101 pose from mid: " in result.stdout
 
 
 def test_a_bad_time_budget_is_refused() -> None:
     result = _bench("--time-budget", "0", "--samples", "1")
     assert result.returncode != 0 and "not a time > 0" in result.stderr
+
+
+def test_the_report_counts_solves_that_overran_their_budget() -> None:
+    times = np.array([0.001, 0.0052, 0.0071])
+    row = BenchRow("ur5", "armd", "pose", "mid", times, np.array([True, False, False]),
+                   np.array([True, False, False]), np.ones(3), {}, budget=0.005)
+    report = format_report([row])
+    assert ("armd budget ur5 pose from mid: 2 solves used all 5 ms, returning after it by p50 "
+            "1.150 / max 2.100 ms; 1 of 3 returned more than 1 ms after it (7.1 ms)") in report

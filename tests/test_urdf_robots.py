@@ -10,6 +10,8 @@ import pytest
 
 from armd.backends.sim import SimBackend
 from armd.errors import ConfigError
+from armd.kinematics import Kinematics
+from armd.kinematics.ik import IkOptions, IkSolver, IkTarget
 from armd.robot import Robot, load_robot
 
 #: A two-link arm with UR5-like masses: 0.4 m links of 8 and 3 kg hang ~40 N.m on the shoulder.
@@ -25,14 +27,17 @@ JOINT = """
   </joint>"""
 
 
-def arm_urdf(effort: float = 150.0) -> str:
-    """Shoulder and elbow hinges, a tool link, and two fingers (the second mimics the first)."""
+def arm_urdf(effort: float = 150.0, reach: float = 3.0) -> str:
+    """Shoulder and elbow hinges, a tool link, and two fingers (the second mimics the first).
+
+    The hinges turn within ±``reach`` [rad] (a UR arm's are ±2π).
+    """
     links = "".join(LINK.format(name=n, mass=m) for n, m in
                     (("base", 4.0), ("upper", 8.0), ("fore", 3.0), ("tool", 0.5), ("finger_a", 0.1),
                      ("finger_b", 0.1)))
     joints = [
-        ("shoulder", "revolute", "base", "upper", 0.1, "0 1 0", -3, 3, effort, ""),
-        ("elbow", "revolute", "upper", "fore", 0.4, "0 1 0", -3, 3, effort, ""),
+        ("shoulder", "revolute", "base", "upper", 0.1, "0 1 0", -reach, reach, effort, ""),
+        ("elbow", "revolute", "upper", "fore", 0.4, "0 1 0", -reach, reach, effort, ""),
         ("wrist", "fixed", "fore", "tool", 0.4, "0 0 1", 0, 0, 0, ""),
         ("finger_a", "prismatic", "tool", "finger_a", 0.0, "1 0 0", 0, 0.04, 20, ""),
         ("finger_b", "prismatic", "tool", "finger_b", 0.0, "-1 0 0", 0, 0.04, 20,
@@ -149,3 +154,77 @@ def test_every_problem_inside_a_table_is_reported_at_once(tmp_path: Path) -> Non
     for text in expected:
         assert text in message, (text, message)
     assert message.startswith(f"{tmp_path / 'robot.toml'}: {len(expected)} problems:")
+
+
+def test_ik_turns_a_full_turn_joint_round_instead_of_stopping_at_its_limit(
+        tmp_path: Path) -> None:
+    # ±2π hinges, as on a UR arm: from 6.0 rad, the target's shoulder angle is 0.5 rad,
+    # which is 0.78 rad further up (past the limit at 2π) or 5.5 rad down the range
+    robot = load_robot(str(write_robot(tmp_path, arm_urdf(reach=2 * np.pi),
+                                       home="[0.0, 0.0, 0.0]")))
+    kinematics = Kinematics(robot)
+    solver = IkSolver(Kinematics(robot), options=IkOptions(max_restarts=0))
+    wanted = np.array([0.5, 0.9, 0.0])
+    p, _ = kinematics.placement(wanted, kinematics.tool_id)
+    result = solver.solve(IkTarget(p, None, "position"), np.array([6.0, 0.9, 0.0]))
+    assert result.success and result.attempts == 1  # no restart needed
+    np.testing.assert_allclose(result.q, wanted, atol=1e-4)  # the pose's only angles in range
+
+
+def test_ik_answers_a_full_turn_joint_a_whole_turn_nearer_the_seed(tmp_path: Path) -> None:
+    robot = load_robot(str(write_robot(tmp_path, arm_urdf(reach=2 * np.pi),
+                                       home="[0.0, 0.0, 0.0]")))
+    kinematics = Kinematics(robot)
+    solver = IkSolver(Kinematics(robot))
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        wanted = rng.uniform(robot.lower, robot.upper)
+        seed = rng.uniform(robot.lower, robot.upper)
+        p, _ = kinematics.placement(wanted, kinematics.tool_id)
+        result = solver.solve(IkTarget(p, None, "position"), seed)
+        assert result.success
+        for turns in (-1, 1):  # the same pose a turn away, where in range, is no nearer
+            other = result.q[:2] + 2 * np.pi * turns
+            in_range = (other >= robot.lower[:2]) & (other <= robot.upper[:2])
+            nearer = np.abs(other - seed[:2]) < np.abs(result.q[:2] - seed[:2]) - 1e-9
+            assert not np.any(in_range & nearer), (result.q, seed)
+
+
+def test_a_model_path_may_name_environment_variables(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    models = tmp_path / "description"
+    models.mkdir()
+    (models / "arm.urdf").write_text(arm_urdf())
+    toml = write_robot(tmp_path, arm_urdf())
+    toml.write_text(toml.read_text().replace('model = "arm.urdf"',
+                                             'model = "${MY_MODELS}/arm.urdf"'))
+    monkeypatch.delenv("MY_MODELS", raising=False)
+    with pytest.raises(ConfigError, match=r"environment variable.* not set: MY_MODELS"):
+        load_robot(str(toml))
+    monkeypatch.setenv("MY_MODELS", str(models))
+    assert load_robot(str(toml)).model_path == models / "arm.urdf"
+
+
+def _example_robot_data() -> Path | None:
+    """example-robot-data's robots folder, if that (large, optional) package is installed."""
+    import sysconfig
+
+    folder = (Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share"
+              / "example-robot-data" / "robots")
+    return folder if folder.is_dir() else None
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_the_example_robots_load_and_solve(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    folder = _example_robot_data()
+    if folder is None:
+        pytest.skip("example-robot-data is not installed (pip install example-robot-data)")
+    monkeypatch.setenv("EXAMPLE_ROBOT_DATA", str(folder))
+    robot = load_robot(str(Path(__file__).parent.parent / "docs" / "robots" / name))
+    kinematics = Kinematics(robot)
+    solver = IkSolver(Kinematics(robot))
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        p, rotation = kinematics.placement(rng.uniform(robot.lower, robot.upper),
+                                           kinematics.tool_id)
+        assert solver.solve(IkTarget(p, rotation, "pose"), np.array(robot.home)).success

@@ -91,6 +91,8 @@ SEED_KINDS = ("home", "mid", "random")
 #: Seed kinds run when none are named.
 DEFAULT_SEEDS = ("home", "random")
 
+#: A solve must return within its time budget plus this [s] (issue 12).
+BUDGET_SLACK = 1e-3
 #: Goals of issue 3: (robot, mode) -> thresholds.
 GOALS: dict[tuple[str, Mode], dict[str, float]] = {
     ("desk6", "pose"): {"success": 0.995, "median_ms": 0.3, "p99_ms": 3.0},
@@ -295,6 +297,7 @@ class BenchRow(NamedTuple):
         attempts: LM attempts per solve (armd only, else empty).
         failures: armd's reasons for the failed solves, by kind; a solve armd
             called a success that the check rejected counts as ``false success``.
+        budget: armd's time budget per solve [s] (0 for a baseline).
     """
 
     robot: str
@@ -306,6 +309,7 @@ class BenchRow(NamedTuple):
     trac: BoolArray
     attempts: FloatArray
     failures: dict[str, int]
+    budget: float = 0.0
 
     @property
     def samples(self) -> int:
@@ -359,7 +363,7 @@ def run_armd(robot: Robot, problems: Problems, check: FkCheck, mode: Mode, seed_
         if not success[i]:
             failures["false success" if result.success else result.reason.split(":")[0]] += 1
     return BenchRow(robot.name, "armd", mode, seed_kind, times, success, trac, attempts,
-                    dict(failures))
+                    dict(failures), options.time_budget)
 
 
 def _warm_up(robot: Robot, problems: Problems) -> None:
@@ -670,6 +674,7 @@ def format_report(rows: Sequence[BenchRow], notes: Sequence[str] = ()) -> str:
     lines += ["", *notes] if notes else []
     lines += _comparisons(rows)
     lines += _failure_lines(rows)
+    lines += _budget_lines(rows)
     lines += ["", *_verdicts(rows)]
     return "\n".join(lines)
 
@@ -709,6 +714,28 @@ def _failure_lines(rows: Sequence[BenchRow]) -> list[str]:
             reasons = ", ".join(f"{k} {v}" for k, v in sorted(r.failures.items(),
                                                                key=lambda kv: -kv[1]))
             lines.append(f"armd failures {r.robot} {r.mode} from {r.seed}: {reasons}")
+    return ["", *lines] if lines else []
+
+
+def _budget_lines(rows: Sequence[BenchRow]) -> list[str]:
+    """How armd's solves kept their time budget: those that used it all, and any past it + 1 ms."""
+    lines = []
+    for r in rows:
+        if not r.budget:
+            continue
+        used = r.times >= r.budget
+        over = r.times - r.budget
+        late = np.flatnonzero(over > BUDGET_SLACK)
+        line = (f"armd budget {r.robot} {r.mode} from {r.seed}: {int(np.count_nonzero(used))} "
+                f"solves used all {r.budget * 1e3:g} ms")
+        if used.any():
+            line += (f", returning after it by p50 {np.median(over[used]) * 1e3:.3f} / max "
+                     f"{np.max(over[used]) * 1e3:.3f} ms")
+        line += (f"; {len(late)} of {r.samples} returned more than {BUDGET_SLACK * 1e3:g} ms "
+                 f"after it")
+        if len(late):
+            line += f" ({', '.join(f'{r.times[i] * 1e3:.1f}' for i in late[:5])} ms)"
+        lines.append(line)
     return ["", *lines] if lines else []
 
 

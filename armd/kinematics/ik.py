@@ -144,7 +144,7 @@ class _Task:
     """A target turned into the rows LM works on, with what can be computed once per solve."""
 
     __slots__ = ("counted", "full_pose", "mode", "p", "rotation", "row_weights", "target",
-                 "wanted_axis", "weights")
+                 "unweighted", "wanted_axis", "weights")
 
     def __init__(self, target: IkTarget) -> None:
         self.target = target
@@ -161,6 +161,8 @@ class _Task:
         # None: the default weights, whose rows need no scaling.
         self.row_weights = None if np.array_equal(self.weights, default) else self.weights
         self.full_pose = self.mode == "pose" and self.row_weights is None
+        #: The rows are the errors themselves: ‖e‖² = position² + orientation².
+        self.unweighted = self.row_weights is None
 
     def rows(self, p: FloatArray, rotation: FloatArray,
              jac: FloatArray) -> tuple[FloatArray, FloatArray, float, float]:
@@ -174,7 +176,9 @@ class _Task:
             if self.mode == "pose":
                 assert self.rotation is not None
                 eo = pin.log3(self.rotation @ rotation.T)
-                return np.concatenate((ep, eo)), jac, position_error, math.sqrt(eo @ eo)
+                ex, ey, ez = eo
+                return (np.concatenate((ep, eo)), jac, position_error,
+                        math.sqrt(ex * ex + ey * ey + ez * ez))
             if self.mode == "position":
                 return ep, jac[:3], position_error, 0.0
             assert self.wanted_axis is not None
@@ -227,6 +231,9 @@ class _Center:
 
     __slots__ = ("p", "wrist")
 
+    #: The rows are the errors themselves (see :class:`_Task`).
+    unweighted = True
+
     def __init__(self, wrist: SphericalWrist, p: FloatArray) -> None:
         self.wrist = wrist
         self.p = p
@@ -270,6 +277,7 @@ class IkSolver:
         self._rng = np.random.default_rng([seed, 0x1C])
         self._reach = self._estimate_reach()
         self._idle = self._joints_that_do_not_move_the_frame()
+        self._turns = self._full_turn_joints()
         self._wrist = SphericalWrist.detect(kinematics, self.frame_id, ~self._idle)
         self._diagonal = slice(None, None, len(self.lower) + 1)  # of a flattened dof x dof
 
@@ -321,8 +329,19 @@ class IkSolver:
             attempts += 1
             if _cost(last) < _cost(best):
                 best = last
-        return self._result(target, last if self._converged(last) else best, iterations,
-                            attempts)
+        found = last if self._converged(last) else best
+        return self._result(target, (self._nearest_turn(found[0], start), *found[1:]),
+                            iterations, attempts)
+
+    def _nearest_turn(self, q: FloatArray, start: FloatArray) -> FloatArray:
+        """``q`` with each full-turn joint a whole number of turns nearer ``start`` (same pose)."""
+        if not self._turns.any():
+            return q
+        fewest = np.ceil((self.lower - q) / TURN - 1e-12)  # whole turns that stay in range
+        most = np.floor((self.upper - q) / TURN + 1e-12)
+        turns = np.clip(np.round((start - q) / TURN), fewest, most) * self._turns
+        nearer: FloatArray = (q + TURN * turns).clip(self.lower, self.upper)
+        return nearer
 
     def _fresh(self, start: FloatArray) -> FloatArray:
         """A random configuration within the limits, idle joints as in ``start``."""
@@ -430,6 +449,8 @@ class IkSolver:
             max_iterations = opts.max_iterations
         damping, min_damping, max_step = opts.damping, opts.min_damping, opts.max_step
         diagonal = self._diagonal
+        unweighted = task.unweighted
+        count = np.count_nonzero  # far cheaper than ndarray.any() on a few elements
         best = math.inf
         since_best = 0
         for iteration in range(1, max_iterations + 1):
@@ -446,7 +467,9 @@ class IkSolver:
                 since_best += 1
                 if since_best >= STALL_WINDOW:  # a local minimum or a limit: restart sooner
                     return q, position_error, orientation_error, iteration
-            lam = damping * float(e @ e) + min_damping
+            squared = (position_error * position_error + orientation_error * orientation_error
+                       if unweighted else float(e @ e))
+            lam = damping * squared + min_damping
             jt = jac.T
             normal = jt @ jac
             normal.flat[diagonal] += lam
@@ -455,25 +478,42 @@ class IkSolver:
             if norm > max_step:  # a trust region: linearisation holds only so far
                 step *= max_step / norm
             moved = q + step
-            out = (moved < lower) | (moved > upper)
-            if out.any():
-                # Put the joints that crossed onto their limit, then solve the
-                # others for what is left of the error.
-                base = np.where(out, moved.clip(lower, upper), q)
-                free = jac * ~out
-                jt = free.T
-                normal = jt @ free
-                normal.flat[diagonal] += lam
-                step = _solve(normal, jt @ (e - jac @ (base - q)))
-                norm = math.sqrt(step @ step)
-                if norm > max_step:
-                    step *= max_step / norm
-                moved = (base + step).clip(lower, upper)
+            if count(moved < lower) or count(moved > upper):
+                moved, norm = self._limited_step(q, moved, e, jac, lam, norm)
             if not math.isfinite(norm):
                 break  # a NaN target or seed: report it as it is
             q = moved
         p, rotation = kinematics.placement(q, frame_id)
         return (q, *task.errors(p, rotation), max_iterations)
+
+    def _limited_step(self, q: FloatArray, moved: FloatArray, e: FloatArray, jac: FloatArray,
+                      lam: float, norm: float) -> tuple[FloatArray, float]:
+        """The step from ``q`` when ``moved`` crosses a limit: (where it lands, its norm [rad]).
+
+        A joint with a full turn of range or more goes round instead (a turn
+        changes no pose).  The others that crossed are put on their limit, and
+        the rest solved again for what is left of the error.
+        """
+        lower, upper, turns = self.lower, self.upper, self._turns
+        out = (moved < lower) | (moved > upper)
+        wrap = out & turns
+        if np.count_nonzero(wrap):
+            turned = (moved + np.where(moved > upper, -TURN, TURN)).clip(lower, upper)
+            moved = np.where(wrap, turned, moved)
+            out &= ~turns
+            if not np.count_nonzero(out):
+                return moved, norm
+        base = np.where(out, moved.clip(lower, upper), q)
+        free = jac * ~out
+        jt = free.T
+        normal = jt @ free
+        normal.flat[self._diagonal] += lam
+        step = _solve(normal, jt @ (e - jac @ (base - q)))
+        norm = math.sqrt(step @ step)
+        max_step = self._opts.max_step
+        if norm > max_step:
+            step *= max_step / norm
+        return (base + step).clip(lower, upper), norm
 
     # -- outcomes ----------------------------------------------------------------
 
@@ -526,6 +566,15 @@ class IkSolver:
         idle: npt.NDArray[np.bool_] = ~moved
         return idle
 
+    def _full_turn_joints(self) -> npt.NDArray[np.bool_]:
+        """Revolute joints whose range spans a full turn or more (a UR arm's ±2π)."""
+        model, robot = self.kinematics.model, self.kinematics.robot
+        revolute = np.array([
+            model.joints[model.getJointId(name)].shortname().removeprefix("JointModel")[:1] == "R"
+            for name in robot.joint_names])
+        turns: npt.NDArray[np.bool_] = revolute & (self.upper - self.lower >= TURN)
+        return turns
+
     def _estimate_reach(self) -> tuple[FloatArray, float]:
         """Center (the first joint) and radius of a sphere holding every tool position [m]."""
         rng = np.random.default_rng(12345)
@@ -563,6 +612,8 @@ def _weights(target: IkTarget) -> FloatArray:
     return np.ones(6)
 
 
+#: One full turn [rad].
+TURN = 2 * math.pi
 #: A restart places the wrist centre this much closer than the position tolerance [-].
 CENTER_TOLERANCE = 0.01
 #: LM iterations that finish a closed-form wrist solution.
@@ -571,7 +622,7 @@ POLISH_ITERATIONS = 10
 #: An attempt is abandoned when its error (position + 0.1 m/rad x orientation)
 #: has not fallen below this fraction of its best for :data:`STALL_WINDOW` iterations.
 STALL_PROGRESS = 0.05  # [-]
-STALL_WINDOW = 4
+STALL_WINDOW = 3
 
 
 def _cost(attempt: tuple[FloatArray, float, float, int]) -> float:

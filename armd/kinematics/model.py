@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import pinocchio as pin
 
 from armd.errors import ConfigError
@@ -56,6 +57,10 @@ class Kinematics:
             self.model.nv == len(self._v_index)
             and np.array_equal(self._v_index, np.arange(self.model.nv))
         )
+        # A run of consecutive indices (joints in model order, then a mimic
+        # finger, say) is a slice: a view, far cheaper than a gather.
+        self._q_slot = _as_slice(self._q_index)
+        self._v_slot = _as_slice(self._v_index)
         self.tool_frame = robot.tool_frame
         self._tool_id = self.frame_id(robot.tool_frame)
 
@@ -102,7 +107,7 @@ class Kinematics:
             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
         )  # also updates the joint placements
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
-        jacobian = full if self._identity_columns else full[:, self._v_index]
+        jacobian = full if self._identity_columns else full[:, self._v_slot]
         return placement.translation, placement.rotation, jacobian
 
     def jacobian(self, q: FloatArray, frame_id: int) -> FloatArray:
@@ -116,7 +121,7 @@ class Kinematics:
     def _configuration(self, q: FloatArray) -> FloatArray:
         if self._identity_order:
             return q
-        self._q[self._q_index] = q
+        self._q[self._q_slot] = q
         configuration: FloatArray = self._q
         return configuration
 
@@ -132,3 +137,11 @@ class Kinematics:
                 f"joint {joint_name!r} has {joint.nq} coordinates; armd drives 1-DoF joints"
             )
         return int(joint.idx_q)
+
+
+def _as_slice(index: npt.NDArray[np.int_]) -> slice | npt.NDArray[np.int_]:
+    """``index`` as a slice when it is a run of consecutive integers, else as it is."""
+    start = int(index[0]) if len(index) else 0
+    if np.array_equal(index, np.arange(start, start + len(index))):
+        return slice(start, start + len(index))
+    return index
