@@ -8,6 +8,7 @@ import pytest
 
 from armd.client import Arm
 from armd.kinematics import Kinematics
+from armd.kinematics import ik as ik_module
 from armd.kinematics.ik import IkOptions, IkSolver, IkTarget
 from armd.robot import load_robot
 
@@ -97,6 +98,24 @@ def test_budget_and_restarts_are_bounded() -> None:
     result = solver.solve(IkTarget(np.array([2.0, 0.0, 0.3]), None, "position"),
                           np.array(ROBOT.home))
     assert result.attempts == 4 and not result.success
+
+
+def test_a_smooth_attempt_never_leaves_the_limits_and_reaches_what_it_reports() -> None:
+    # LM on θ, q = middle + half range · sin θ: the restarts of a redundant arm
+    rng = np.random.default_rng(21)
+    solver = IkSolver(Kinematics(ROBOT))
+    reached = 0
+    for _ in range(200):
+        p, rotation = KIN.placement(random_q(rng), KIN.tool_id)
+        task = ik_module._Task(IkTarget(p, rotation, "pose"))
+        solver._deadline = float("inf")
+        q, position_error, orientation_error, _ = solver._attempt(task, random_q(rng),
+                                                                 smooth=True)
+        assert np.all(q >= ROBOT.lower) and np.all(q <= ROBOT.upper)
+        assert (position_error, orientation_error) == pytest.approx(
+            SOLVER.error(q, IkTarget(p, rotation, "pose")), abs=1e-12)
+        reached += position_error <= OPTS.position_tolerance
+    assert reached > 50  # it does solve: from a random seed, a good share of the time
 
 
 def test_desk6_full_poses_are_solved_in_closed_form_in_one_attempt() -> None:

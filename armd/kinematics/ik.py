@@ -278,6 +278,10 @@ class IkSolver:
         self._reach = self._estimate_reach()
         self._idle = self._joints_that_do_not_move_the_frame()
         self._turns = self._full_turn_joints()
+        self._middle = (self.lower + self.upper) / 2
+        self._half_range = np.maximum((self.upper - self.lower) / 2, 1e-12)
+        # Redundant for a full pose (a 7-joint arm): restarts run smooth (see _attempt).
+        self._redundant = int(np.count_nonzero(~self._idle)) > 6
         self._wrist = SphericalWrist.detect(kinematics, self.frame_id, ~self._idle)
         self._diagonal = slice(None, None, len(self.lower) + 1)  # of a flattened dof x dof
 
@@ -324,7 +328,7 @@ class IkSolver:
             else:  # also with a wrist, now and then: a pose out of reach still gets its nearest
                 seed = self._restart_seed(last[0], attempts)
                 seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
-                last = self._attempt(task, seed)
+                last = self._attempt(task, seed, smooth=self._redundant and task.full_pose)
             iterations += last[3]
             attempts += 1
             if _cost(last) < _cost(best):
@@ -429,7 +433,7 @@ class IkSolver:
 
     def _attempt(self, task: _Task | _Center, q: FloatArray,
                  position_tolerance: float | None = None,
-                 max_iterations: int | None = None) -> _Attempt:
+                 max_iterations: int | None = None, smooth: bool = False) -> _Attempt:
         """LM from ``q``: returns (q, position error, orientation error, iterations).
 
         The loop is written for few NumPy calls per iteration (each costs about
@@ -437,6 +441,11 @@ class IkSolver:
         limits are an active set: a step that would cross a limit moves that
         joint onto it, and the other joints are solved again for the error
         that remains, instead of losing that part of the step to clipping.
+
+        With ``smooth``, LM runs on θ instead, q = middle + half range · sin θ:
+        no limit can be crossed, and a joint slows down smoothly as it nears
+        one, so that the others take over (how a redundant arm best slides
+        along its limits; a hard stop serves an arm without redundancy better).
         """
         opts = self._opts
         deadline = self._deadline
@@ -451,6 +460,8 @@ class IkSolver:
         diagonal = self._diagonal
         unweighted = task.unweighted
         count = np.count_nonzero  # far cheaper than ndarray.any() on a few elements
+        middle, half = self._middle, self._half_range
+        theta = np.arcsin(np.clip((q - middle) / half, -1.0, 1.0)) if smooth else q
         best = math.inf
         since_best = 0
         for iteration in range(1, max_iterations + 1):
@@ -470,6 +481,8 @@ class IkSolver:
             squared = (position_error * position_error + orientation_error * orientation_error
                        if unweighted else float(e @ e))
             lam = damping * squared + min_damping
+            if smooth:
+                jac = jac * (half * np.cos(theta))  # d q / d θ
             jt = jac.T
             normal = jt @ jac
             normal.flat[diagonal] += lam
@@ -477,11 +490,15 @@ class IkSolver:
             norm = math.sqrt(step @ step)
             if norm > max_step:  # a trust region: linearisation holds only so far
                 step *= max_step / norm
+            if not math.isfinite(norm):
+                break  # a NaN target or seed: report it as it is
+            if smooth:
+                theta = theta + step
+                q = (middle + half * np.sin(theta)).clip(lower, upper)  # rounding
+                continue
             moved = q + step
             if count(moved < lower) or count(moved > upper):
                 moved, norm = self._limited_step(q, moved, e, jac, lam, norm)
-            if not math.isfinite(norm):
-                break  # a NaN target or seed: report it as it is
             q = moved
         p, rotation = kinematics.placement(q, frame_id)
         return (q, *task.errors(p, rotation), max_iterations)
