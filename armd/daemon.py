@@ -27,6 +27,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Coroutine, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -55,6 +56,11 @@ log = logging.getLogger("armd")
 
 #: Longest wait for a ``--connect`` peer before checking for a duplicate daemon [s].
 PEER_WAIT = 2.0
+#: How long another thread of the daemon may hold the GIL while the loop's waits [s].
+#: Python's default, 5 ms, is 2.5 ticks at 500 Hz: with zenoh's, the ingestion and the
+#: scheduler threads busy (a batch of 200 hard IK queries), the loop missed up to 24 %
+#: of its ticks; at 0.5 ms, at most 1.7 % (tests/test_kinematics_api.py's heavy batch).
+GIL_SWITCH_INTERVAL = 0.0005
 #: Environment variable of the stall test hook: seconds SIGUSR2 blocks the event loop.
 STALL_HOOK_ENV = "ARMD_TEST_STALL_SIGNAL"
 
@@ -90,6 +96,7 @@ async def run_daemon(options: DaemonOptions,
             (:mod:`armd.cli` catches them from the process's start): if so, the
             daemon starts and stops at once, cleanly.
     """
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     notifier = Notifier()
     # first: a signal during start-up must end it cleanly too
     shutdown = _ShutdownSignals(notifier.stopping, stop_requested)

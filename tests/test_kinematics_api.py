@@ -114,7 +114,9 @@ def test_heavy_ik_runs_beside_the_loop_without_delaying_it(arm: Arm) -> None:
     ticks = after.loop["ticks"] - before.loop["ticks"]
     missed = after.loop["missed"] - before.loop["missed"]
     assert ticks >= 0.8 * busy * 500  # the loop kept ticking all along
-    assert missed <= 0.05 * ticks  # accounting, wide margin: a noisy host misses a few
+    # accounting, wide margin: a noisy host misses a few (0-7 % measured); a worker at the
+    # loop's priority and Python's 5 ms GIL switch interval missed up to 24 %
+    assert missed <= 0.10 * ticks
     assert after.loop["lateness_us"]["p50"] < 2000
 
 

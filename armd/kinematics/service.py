@@ -47,6 +47,9 @@ from armd.kinematics.model import Kinematics
 from armd.robot import FloatArray, Robot, load_robot
 
 log = logging.getLogger(__name__)
+
+#: How much nicer than the daemon the worker runs (CFS weights: about 1/10 of its share).
+WORKER_NICENESS = 10
 T = TypeVar("T")
 
 
@@ -177,8 +180,15 @@ PR_SET_PDEATHSIG = 1
 
 
 def _init_worker(robot_path: str, parent: int) -> None:
-    """Tie the worker's life to the daemon ``parent`` (a pid), then build its solvers."""
+    """Tie the worker's life to the daemon ``parent`` (a pid), yield to it, build the solvers.
+
+    The worker runs at :data:`WORKER_NICENESS`: a batch of hard IK keeps a core
+    busy for seconds, and on a machine of few cores the scheduler would
+    otherwise share the loop's core with it evenly, a tick late whenever the
+    worker's slice runs on.  Niced, it still gets every cycle the loop leaves.
+    """
     _end_with_parent(parent)
+    os.nice(WORKER_NICENESS)
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
 
