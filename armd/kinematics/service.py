@@ -188,7 +188,10 @@ def _init_worker(robot_path: str, parent: int) -> None:
     worker's slice runs on.  Niced, it still gets every cycle the loop leaves.
     """
     _end_with_parent(parent)
-    os.nice(WORKER_NICENESS)
+    try:
+        os.nice(WORKER_NICENESS)
+    except OSError as exc:  # a seccomp filter without setpriority: run at the daemon's priority
+        log.warning("armd: the kinematics worker could not lower its priority: %s", exc)
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
 
