@@ -133,11 +133,28 @@ def test_goal_with_torque_on_is_reached(bus: VirtualBus, port: serial.Serial) ->
     assert bus.position(1) == 2500
 
 
-def test_goal_without_torque_does_not_move(bus: VirtualBus, port: serial.Serial) -> None:
-    write_value(port, 1, "goal_position", 2500)
-    time.sleep(0.1)
-    assert read_value(port, 1, "present_position") == 1000
-    assert read_value(port, 1, "moving") == 0
+def test_a_goal_switches_the_torque_on_and_zero_frees_the_servo(bus: VirtualBus,
+                                                                port: serial.Serial) -> None:
+    assert read_value(port, 1, "torque_enable") == 0  # fresh from power-on
+    write_value(port, 1, "goal_position", 1500)  # as the vendor's examples do: no torque write
+    assert read_value(port, 1, "torque_enable") == 1
+    wait_for(lambda: bus.position(1) == 1500)
+    write_value(port, 1, "torque_enable", 0)
+    bus.push(1, 300)  # free: the hand moves it and it stays
+    time.sleep(0.05)
+    assert read_value(port, 1, "present_position") == 1800
+    write_value(port, 1, "goal_position", 1200)  # the next goal engages it again
+    wait_for(lambda: bus.position(1) == 1200)
+
+
+def test_torque_enable_128_makes_the_present_position_the_middle(bus: VirtualBus,
+                                                                port: serial.Serial) -> None:
+    write_value(port, 1, "torque_enable", 128)  # locked EEPROM or not: a calibration
+    assert read_value(port, 1, "present_position") == 2048
+    assert read_value(port, 1, "homing_offset") == 1000 - 2048
+    assert read_value(port, 1, "torque_enable") == 0  # as it was
+    bus.power_cycle()
+    assert read_value(port, 1, "present_position") == 2048  # kept in EEPROM
 
 
 def test_speed_and_load_while_moving(bus: VirtualBus, port: serial.Serial) -> None:
@@ -219,13 +236,18 @@ def test_reg_write_waits_for_action(bus: VirtualBus, port: serial.Serial) -> Non
     assert bus.read_register(2, "acceleration") == 9
 
 
-def test_eeprom_takes_writes_only_unlocked(bus: VirtualBus, port: serial.Serial) -> None:
+def test_eeprom_keeps_only_unlocked_writes_across_a_power_cycle(bus: VirtualBus,
+                                                                port: serial.Serial) -> None:
     assert read_value(port, 1, "lock") == 1
-    assert write_value(port, 1, "max_position_limit", 3000) == (1, 0, b"")  # acknowledged...
-    assert read_value(port, 1, "max_position_limit") == 4095  # ...but refused
+    assert write_value(port, 1, "max_position_limit", 3000) == (1, 0, b"")
+    assert read_value(port, 1, "max_position_limit") == 3000  # in effect, in RAM...
+    bus.power_cycle()
+    assert read_value(port, 1, "max_position_limit") == 4095  # ...until the power goes
     write_value(port, 1, "lock", 0)
     write_value(port, 1, "max_position_limit", 3000)
+    bus.power_cycle()
     assert read_value(port, 1, "max_position_limit") == 3000
+    assert read_value(port, 1, "lock") == 1  # locked again at power-on
     write_value(port, 1, "model_number", 1)  # read-only, even unlocked
     assert read_value(port, 1, "model_number") == 777
 
@@ -241,7 +263,7 @@ def test_position_limits_clamp_the_goal(bus: VirtualBus, port: serial.Serial) ->
 
 def test_id_change_moves_the_servo(bus: VirtualBus, port: serial.Serial) -> None:
     write_value(port, 1, "lock", 0)
-    assert write_value(port, 1, "id", 7) == (7, 0, b"")  # answered from the new id
+    assert write_value(port, 1, "id", 7) == (1, 0, b"")  # answered from the old id
     assert ask(port, feetech.ping(7)) == [(7, 0, b"")]
     port.write(feetech.ping(1))
     assert silent(port)
@@ -453,3 +475,11 @@ def test_module_runs_until_sigterm(tmp_path: Path) -> None:
             process.kill()
             process.wait()
     assert not os.path.lexists(link)
+
+
+def test_factory_registers_are_writable_and_feedback_is_not(bus: VirtualBus,
+                                                            port: serial.Serial) -> None:
+    write_value(port, 1, "maximum_acceleration", 150)  # address 85, beyond the feedback area
+    assert read_value(port, 1, "maximum_acceleration") == 150
+    write_value(port, 1, "present_position", 7)  # feedback: ignored
+    assert read_value(port, 1, "present_position") == 1000

@@ -110,6 +110,8 @@ class BusBackend(Backend):
         self._last_ticks: FloatArray | None = None
         self._reopening: asyncio.Task[None] | None = None
         self._ready = False  # opened, servos checked and holding: ticks may use the bus
+        # Torque switched off (parked): on an STS servo a goal write would switch it on again.
+        self._relaxed = False
 
     # -- Backend ---------------------------------------------------------------
 
@@ -138,8 +140,8 @@ class BusBackend(Backend):
         return self._last
 
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
-        if self._ticks % self.every:
-            return  # between bus cycles
+        if self._ticks % self.every or self._relaxed:
+            return  # between bus cycles, or limp on purpose
         goal = self._goal_ticks(q)
         try:
             self.client.sync_write("goal_position", dict(zip(self.map.ids, goal, strict=True)))
@@ -148,7 +150,7 @@ class BusBackend(Backend):
 
     def stop(self) -> None:  # noqa: D102
         ticks = self._last_ticks
-        if ticks is None or not self.client.is_open:
+        if ticks is None or not self.client.is_open or self._relaxed:
             return
         with contextlib.suppress(Exception):  # the stop path never raises
             hold = [round(float(x)) for x in ticks]
@@ -158,6 +160,7 @@ class BusBackend(Backend):
         if not self.client.is_open:
             return False
         self.client.sync_write("torque_enable", dict.fromkeys(self.map.ids, 0))
+        self._relaxed = True
         return True
 
     def close(self) -> None:  # noqa: D102

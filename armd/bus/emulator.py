@@ -14,19 +14,26 @@ Deliberate choices, where real hardware varies:
 
 * No echo: half-duplex USB adapters with a shared TX/RX line echo the request
   before the reply; this emulator does not (the pty is raw, echo off).
-* The EEPROM area (addresses below 40) takes writes only while ``lock``
-  (address 55) is 0; ``lock`` is 1 at power-on.  Real STS firmware applies a
-  locked write to RAM but does not keep it across a power cycle; refusing it
-  makes a client that forgets to unlock fail here rather than after a reboot.
-* A WRITE that changes ``id`` is answered from the new id.
+* The EEPROM area (addresses below 40) is kept across a power cycle
+  (:meth:`VirtualBus.power_cycle`) only when written while ``lock`` (address
+  55) is 0; ``lock`` is 1 at power-on.  A write while locked takes effect at
+  once, in RAM, until the power goes, as on a real STS3215.
+* A WRITE that changes ``id`` is answered from the old id (the SDK waits for
+  the id it addressed); the servo answers to the new one from then on.
+* A write of ``goal_position`` switches the torque on, as the firmware does:
+  the vendor's examples never write ``torque_enable``.  Writing 0 to it frees
+  the servo until the next goal; writing 128 makes the present position the
+  middle of the turn (2048 of 4096) by adjusting ``homing_offset``.
 * A broadcast PING is answered by every present servo in id order (a real bus
   needs distinct return delays for that; ``armd scan`` relies on unicast).
 * SYNC_READ replies follow the order of the ids in the request; an absent
   servo leaves a gap.
 * A servo whose response status level (address 8) is 0 answers only PING and
   READ, judged after the request runs (so the WRITE that sets it is silent).
-* The return delay register (address 7) is kept but not timed; use
-  :meth:`VirtualBus.reply_delay` for slow replies.
+* Each reply waits for its servo's return delay (address 7, 2 µs per unit;
+  a SYNC_READ's replies one after another): 0 by default, as a set-up arm
+  has it; ``return_delay=250`` is a servo as shipped (500 µs).  Use
+  :meth:`VirtualBus.reply_delay` for slow replies beyond that.
 * A request whose bytes stop arriving for :data:`STALE_S` is dropped, as a
   servo's receive timeout would (much shorter on hardware).
 
@@ -81,18 +88,26 @@ STALE_S = 0.25
 EEPROM_END = 40
 #: Addresses of the read-only firmware version and model number.
 READ_ONLY_LOW = range(0, 5)
-#: First address of the read-only feedback area (present position and after).
-FEEDBACK_START = 56
+#: The read-only feedback area (present position to the second goal position).
+FEEDBACK = range(56, 80)
 #: ``lock`` value at power-on (1: EEPROM writes refused).
 LOCK_AT_POWER_ON = 1
 #: Temperature read by a healthy servo [°C] and by one with an OVERHEAT alarm (above max).
 TEMPERATURE_C = 30
 #: Voltage read by a healthy servo [0.1 V].
 VOLTAGE_DV = 120
+#: Address of the return delay register, and its unit [s].
+RETURN_DELAY = REGISTERS["return_delay"].address
+RETURN_DELAY_UNIT = 2e-6
 #: Address of the ``response status level`` register (0: answer only PING and READ).
 RESPONSE_LEVEL = 8
 #: Address of the asynchronous-write flag (set by REG_WRITE until ACTION).
 ASYNC_FLAG = 64
+#: Addresses of ``torque_enable`` and ``goal_position`` (2 bytes).
+TORQUE_ENABLE = REGISTERS["torque_enable"].address
+GOAL_POSITION = REGISTERS["goal_position"].address
+#: ``torque_enable`` value that makes the present position the middle of the turn.
+SET_MIDDLE = 128
 
 #: Power-on values of the control table beyond those derived from the constructor.
 _DEFAULTS = {
@@ -148,15 +163,27 @@ class _Servo:
         self.blocked = False
         self.error = 0
         self.pending: tuple[int, bytes] | None = None
+        self.eeprom = bytearray(EEPROM_END)  # what survives a power cycle
         for address, value in _DEFAULT_BYTES.items():
             self.memory[address] = value
+            if address < EEPROM_END:
+                self.eeprom[address] = value
         for name, value in _DEFAULTS.items():
             self.set(name, value)
         self.set("model_number", model)
         self.set("id", servo_id)
         self.set("max_position_limit", self.turn - 1)
+        self.power_on()
+
+    def power_on(self) -> None:
+        """The state after power comes back: EEPROM as kept, RAM at its power-on values."""
+        self.memory[:EEPROM_END] = self.eeprom
+        self.memory[EEPROM_END:FEEDBACK.start] = bytes(FEEDBACK.start - EEPROM_END)
+        self.set("torque_limit", self.get("max_torque"))
         self.set("lock", LOCK_AT_POWER_ON)
         self.set("goal_position", self.position)
+        self.speed = 0.0
+        self.pending = None
         self.refresh()
 
     # -- registers ----------------------------------------------------------
@@ -173,10 +200,15 @@ class _Servo:
         return feetech.decode_value(register, data, self.protocol)
 
     def set(self, name: str, value: int) -> None:
-        """Store ``value`` in register ``name``, bypassing lock and read-only rules."""
+        """Store ``value`` in register ``name``, bypassing lock and read-only rules.
+
+        An EEPROM register is kept across a power cycle too (as set at the factory).
+        """
         register = REGISTERS[name]
         data = feetech.encode_value(register, value, self.protocol)
         self.memory[register.address:register.address + register.size] = data
+        if register.address < EEPROM_END:
+            self.eeprom[register.address:register.address + register.size] = data
 
     def read(self, address: int, length: int) -> bytes | None:
         """``length`` bytes from ``address``, or None past the table's end."""
@@ -185,15 +217,38 @@ class _Servo:
         return bytes(self.memory[address:address + length])
 
     def write(self, address: int, data: bytes) -> None:
-        """Apply a WRITE as firmware does: read-only bytes and a locked EEPROM ignore it."""
+        """Apply a WRITE as firmware does (see the module's notes).
+
+        Read-only bytes ignore it; EEPROM bytes written while locked change
+        RAM only; a goal switches the torque on; ``torque_enable`` 128 sets
+        the middle.
+        """
         unlocked = self.memory[REGISTERS["lock"].address] == 0
+        torque = self.memory[TORQUE_ENABLE]
         for offset, byte in enumerate(data):
             at = address + offset
-            if at >= FEEDBACK_START or at in READ_ONLY_LOW or (at < EEPROM_END and not unlocked):
+            if at in FEEDBACK or at in READ_ONLY_LOW:
                 continue
             self.memory[at] = byte
+            if at < EEPROM_END and unlocked:
+                self.eeprom[at] = byte
+        written = range(address, address + len(data))
+        if TORQUE_ENABLE in written:
+            if self.memory[TORQUE_ENABLE] == SET_MIDDLE:
+                self._set_middle()
+                self.memory[TORQUE_ENABLE] = torque
+        elif GOAL_POSITION in written or GOAL_POSITION + 1 in written:
+            self.memory[TORQUE_ENABLE] = 1
         if not self.get("torque_enable"):
             self.speed = 0.0
+
+    def _set_middle(self) -> None:
+        """Make the present position the middle of the turn, in the homing offset (kept)."""
+        register = REGISTERS["homing_offset"]
+        limit = (1 << (register.sign_bit or 15)) - 1  # sign-magnitude: ±2047 on an STS
+        offset = min(max(round(self.raw) - self.turn // 2, -limit), limit)
+        self.set("homing_offset", offset)
+        self.set("goal_position", self.position)  # no jump when torque comes on
 
     # -- motion -------------------------------------------------------------
 
@@ -303,6 +358,8 @@ class VirtualBus:
         protocol: :data:`~armd.bus.feetech.STS` or :data:`~armd.bus.feetech.SCS`.
         model: model number every servo reports (777: STS3215).
         initial_ticks: power-on encoder position per id [ticks]; default half a turn.
+        return_delay: every servo's return delay register [2 µs]: 0 as armd sets
+            an arm up, 250 as the factory ships a servo.
         link: a symlink to create pointing at the pty (a stable name that vanishes
             and reappears with the port); None: :attr:`port` is the pty itself.
 
@@ -313,7 +370,7 @@ class VirtualBus:
 
     def __init__(self, servo_ids: Sequence[int], protocol: Protocol = STS, model: int = 777,
                  initial_ticks: Mapping[int, int] | None = None,
-                 link: str | Path | None = None) -> None:
+                 link: str | Path | None = None, return_delay: int = 0) -> None:
         ids = list(servo_ids)
         bad = [i for i in ids if not 0 <= i <= feetech.MAX_ID]
         if bad or len(set(ids)) != len(ids):
@@ -326,6 +383,9 @@ class VirtualBus:
         self.protocol = protocol
         self.link = Path(link) if link is not None else None
         self._servos = [_Servo(i, protocol, model, ticks.get(i, half)) for i in sorted(ids)]
+        for servo in self._servos:
+            servo.set("return_delay", return_delay)
+            servo.power_on()
         self._lock = threading.RLock()
         self._master: int | None = None
         self._slave: int | None = None
@@ -440,6 +500,17 @@ class VirtualBus:
             servo.blocked = blocked
             servo.speed = 0.0
             servo.refresh()
+
+    def power_cycle(self) -> None:
+        """Switch the servos off and on: EEPROM as last written unlocked, RAM reset.
+
+        Torque comes back off, ``lock`` 1, the goal where each servo is, and
+        an EEPROM write made while locked is gone.
+        """
+        with self._lock:
+            self._advance()
+            for servo in self._servos:
+                servo.power_on()
 
     # -- faults ---------------------------------------------------------------
 
@@ -570,8 +641,8 @@ class VirtualBus:
                 if buffer and time.monotonic() - last_byte > STALE_S:
                     _drop_stale(buffer)
                     last_byte = time.monotonic()
-                replies = self._answer(buffer)
-                delay = self._delay
+                replies, waited = self._answer(buffer)
+                delay = self._delay + waited
             if replies:
                 self._reply(replies, delay, current)
 
@@ -612,9 +683,14 @@ class VirtualBus:
         ids = sorted(s.id for s in self._servos)
         raise LookupError(f"no servo with id {servo_id} on the virtual bus; ids are {ids}")
 
-    def _answer(self, buffer: bytearray) -> bytes:
-        """Execute every whole request in ``buffer`` (consuming it); the reply bytes."""
+    def _answer(self, buffer: bytearray) -> tuple[bytes, float]:
+        """Execute every whole request in ``buffer`` (consuming it).
+
+        Returns:
+            The reply bytes, and the return delays they wait for in all [s].
+        """
         out = bytearray()
+        waited = 0.0
         while buffer:
             try:
                 found, used = feetech.split_packet(buffer)
@@ -625,16 +701,22 @@ class VirtualBus:
             if found is None:
                 break
             self._requests += 1
-            for servo, params in self._execute(*found):
-                out += self._send_status(servo, params)
-        return bytes(out)
+            for servo, params, servo_id in self._execute(*found):
+                reply = self._send_status(servo, params, servo_id)
+                if reply:
+                    waited += servo.memory[RETURN_DELAY] * RETURN_DELAY_UNIT
+                    out += reply
+        return bytes(out), waited
 
-    def _send_status(self, servo: _Servo, params: bytes) -> bytes:
-        """A servo's status packet after faults: empty if dropped, bad checksum if corrupt."""
-        if any(fault.take(servo.id) for fault in self._drops):
+    def _send_status(self, servo: _Servo, params: bytes, servo_id: int) -> bytes:
+        """A servo's status packet from ``servo_id``, after faults.
+
+        Empty if dropped, with a bad checksum if corrupt.
+        """
+        if any(fault.take(servo_id) for fault in self._drops):
             return b""
-        reply = feetech.status(servo.id, servo.error, params)
-        if any(fault.take(servo.id) for fault in self._corruptions):
+        reply = feetech.status(servo_id, servo.error, params)
+        if any(fault.take(servo_id) for fault in self._corruptions):
             reply = reply[:-1] + bytes((reply[-1] ^ 0x5A,))
         return reply
 
@@ -643,17 +725,17 @@ class VirtualBus:
         return [s for s in self._servos
                 if s.present and (servo_id == BROADCAST_ID or s.id == servo_id)]
 
-    def _execute(self, servo_id: int, instruction: int,
-                 params: bytes) -> list[tuple[_Servo, bytes]]:
-        """Run one request on the servos it addresses; (servo, reply params) to send."""
+    def _execute(self, servo_id: int, instruction: int, params: bytes) -> list[_Reply]:
+        """Run one request on the servos it addresses; (servo, reply params, id) to send."""
         targets = self._addressed(servo_id)
         unicast = servo_id != BROADCAST_ID
         if instruction == Instruction.PING:
-            return [(s, b"") for s in sorted(targets, key=lambda s: s.id)]
+            return [(s, b"", s.id) for s in sorted(targets, key=lambda s: s.id)]
         if instruction == Instruction.READ and unicast and len(params) == 2:
-            return [(s, data) for s in targets
+            return [(s, data, s.id) for s in targets
                     if (data := s.read(params[0], params[1])) is not None]
         if instruction in (Instruction.WRITE, Instruction.REG_WRITE) and params:
+            ids = [s.id for s in targets]  # an id change is answered from the old id
             for servo in targets:
                 if instruction == Instruction.WRITE:
                     servo.write(params[0], params[1:])
@@ -661,7 +743,7 @@ class VirtualBus:
                     servo.pending = (params[0], bytes(params[1:]))
                     servo.memory[ASYNC_FLAG] = 1
                 servo.refresh()
-            return _acknowledge(targets, unicast)
+            return _acknowledge(targets, unicast, ids)
         if instruction == Instruction.ACTION:
             for servo in targets:
                 if servo.pending is not None:
@@ -686,22 +768,31 @@ class VirtualBus:
                 servo.write(address, data)
                 servo.refresh()
 
-    def _sync_read(self, address: int, length: int,
-                   ids: bytes) -> list[tuple[_Servo, bytes]]:
+    def _sync_read(self, address: int, length: int, ids: bytes) -> list[_Reply]:
         replies = []
         for servo_id in ids:
             for servo in self._addressed(servo_id):
                 data = servo.read(address, length)
                 if data is not None:
-                    replies.append((servo, data))
+                    replies.append((servo, data, servo.id))
         return replies
 
 
-def _acknowledge(targets: list[_Servo], unicast: bool) -> list[tuple[_Servo, bytes]]:
-    """Empty statuses for a WRITE-like request: none when broadcast or at response level 0."""
+#: A reply to send: the servo, its parameters, and the id it comes from.
+_Reply = tuple[_Servo, bytes, int]
+
+
+def _acknowledge(targets: list[_Servo], unicast: bool,
+                 ids: list[int] | None = None) -> list[_Reply]:
+    """Empty statuses for a WRITE-like request: none when broadcast or at response level 0.
+
+    Each comes from the servo's id, or from ``ids`` (those before the request ran).
+    """
     if not unicast:
         return []
-    return [(s, b"") for s in targets if s.memory[RESPONSE_LEVEL] != 0]
+    ids = ids or [s.id for s in targets]
+    return [(s, b"", i) for s, i in zip(targets, ids, strict=True)
+            if s.memory[RESPONSE_LEVEL] != 0]
 
 
 def _drop_stale(buffer: bytearray) -> None:

@@ -126,8 +126,13 @@ REGISTERS = _table(
     Register("max_voltage", 14, 1, eeprom=True),
     Register("min_voltage", 15, 1, eeprom=True),
     Register("max_torque", 16, 2, eeprom=True),
+    Register("protection_current", 28, 2, eeprom=True),
     Register("homing_offset", 31, 2, sign_bit=11, eeprom=True),
     Register("operating_mode", 33, 1, eeprom=True),
+    Register("protective_torque", 34, 1, eeprom=True),
+    Register("protection_time", 35, 1, eeprom=True),
+    Register("overload_torque", 36, 1, eeprom=True),
+    Register("over_current_protection_time", 38, 1, eeprom=True),
     Register("torque_enable", 40, 1),
     Register("acceleration", 41, 1),
     Register("goal_position", 42, 2, sign_bit=15),
@@ -143,6 +148,7 @@ REGISTERS = _table(
     Register("status", 65, 1),
     Register("moving", 66, 1),
     Register("present_current", 69, 2),
+    Register("maximum_acceleration", 85, 1),
 )
 
 #: Model numbers of common servos.
