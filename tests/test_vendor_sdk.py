@@ -15,8 +15,11 @@ from typing import Any
 import pytest
 import scservo_sdk as scs
 
+from armd.bus import feetech
 from armd.bus.emulator import VirtualBus
 from armd.bus.feetech import REGISTERS
+from armd.bus.scan import model_name
+from armd.errors import PacketError
 
 ADDRESS = {name: register.address for name, register in REGISTERS.items()}
 START = {1: 1000, 2: 2000, 3: 3000}
@@ -143,3 +146,35 @@ def test_a_servo_as_shipped_answers_after_its_return_delay(tmp_path: Path) -> No
             assert took[len(took) // 2] >= 3 * 500e-6  # three replies, each 500 µs late
         finally:
             port.closePort()
+
+
+def test_an_scs_servo_has_its_lock_at_48_and_no_homing_offset(tmp_path: Path) -> None:
+    scs_table = feetech.table(feetech.SCS)
+    assert scs_table["lock"].address == 48 and "homing_offset" not in scs_table
+    assert all(r.sign_bit is None for r in scs_table.values())  # plain unsigned values
+    with pytest.raises(PacketError, match="SCS servos have no 'homing_offset' register"):
+        feetech.register_of(feetech.SCS, "homing_offset")
+    with VirtualBus([4], protocol=feetech.SCS, model=1284, initial_ticks={4: 300},
+                    link=tmp_path / "ttySCS") as bus:
+        port = scs.PortHandler(bus.port)
+        assert port.openPort()
+        packets = scs.PacketHandler(1)  # 1: the SCS byte order (big-endian)
+        try:
+            assert ok(packets.ping(port, 4)) == 1284  # the SCS0009
+            limit = ADDRESS["max_position_limit"]
+            ok(packets.write1ByteTxRx(port, 4, 55, 0))  # the STS lock's place: nothing here
+            ok(packets.write2ByteTxRx(port, 4, limit, 800))
+            bus.power_cycle()
+            assert ok(packets.read2ByteTxRx(port, 4, limit)) == 1023  # still locked: not kept
+            ok(packets.write1ByteTxRx(port, 4, 48, 0))  # the SCS lock
+            ok(packets.write2ByteTxRx(port, 4, limit, 800))
+            bus.power_cycle()
+            assert ok(packets.read2ByteTxRx(port, 4, limit)) == 800
+        finally:
+            port.closePort()
+            scs.PacketHandler(0)  # the SDK's byte order is global: back to STS for the others
+
+
+def test_model_numbers_name_the_servos_feetech_gives_them() -> None:
+    assert [model_name(n) for n in (777, 2825, 1284, 2057)] == [
+        "STS3215", "STS3250", "SCS0009", "STS3235"]

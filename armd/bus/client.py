@@ -21,7 +21,7 @@ import serial
 import serial_asyncio
 
 from armd.bus import feetech
-from armd.bus.feetech import REGISTERS, STS, Protocol, Status
+from armd.bus.feetech import STS, Protocol, Status
 from armd.errors import BusError, BusTimeout, PacketError
 
 #: Default allowance for return delay, adapter latency and scheduling [s].
@@ -198,7 +198,7 @@ class BusClient:
         Raises:
             BusTimeout: no answer.  PacketError: an answer of the wrong size.
         """
-        register = REGISTERS[first]
+        register = feetech.register_of(self.protocol, first)
         request = feetech.read(servo_id, register.address, length)
         size = feetech.MIN_PACKET + length
         status = await self._one(servo_id, request, size, f"a read of {first}")
@@ -213,14 +213,14 @@ class BusClient:
         Raises:
             BusTimeout: no answer.
         """
-        register = REGISTERS[name]
+        register = feetech.register_of(self.protocol, name)
         data = feetech.encode_value(register, value, self.protocol)
         request = feetech.write(servo_id, register.address, data)
         return await self._one(servo_id, request, feetech.MIN_PACKET, f"a write of {name}")
 
     def sync_write(self, name: str, values: Mapping[int, int]) -> None:
         """SYNC_WRITE one register of several servos (no reply, so no wait)."""
-        register = REGISTERS[name]
+        register = feetech.register_of(self.protocol, name)
         data = {i: feetech.encode_value(register, v, self.protocol) for i, v in values.items()}
         self.send(feetech.sync_write(register.address, register.size, data))
 
@@ -233,7 +233,7 @@ class BusClient:
             its status).  Servos missing from the answer are for the caller to
             retry or report.
         """
-        register = REGISTERS[first]
+        register = feetech.register_of(self.protocol, first)
         wanted = list(ids)
         request = feetech.sync_read(register.address, length, wanted)
         statuses = await self.transact(request, len(wanted), feetech.MIN_PACKET + length)

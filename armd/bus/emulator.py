@@ -154,6 +154,7 @@ class _Servo:
 
     def __init__(self, servo_id: int, protocol: Protocol, model: int, ticks: int) -> None:
         self.protocol = protocol
+        self.table = feetech.table(protocol)
         self.turn = protocol.ticks_per_turn
         self.scale = self.turn / 4096  # speeds and accelerations are quoted for 4096 ticks
         self.memory = bytearray(256)
@@ -169,7 +170,8 @@ class _Servo:
             if address < EEPROM_END:
                 self.eeprom[address] = value
         for name, value in _DEFAULTS.items():
-            self.set(name, value)
+            if name in self.table:
+                self.set(name, value)
         self.set("model_number", model)
         self.set("id", servo_id)
         self.set("max_position_limit", self.turn - 1)
@@ -179,7 +181,8 @@ class _Servo:
         """The state after power comes back: EEPROM as kept, RAM at its power-on values."""
         self.memory[:EEPROM_END] = self.eeprom
         self.memory[EEPROM_END:FEEDBACK.start] = bytes(FEEDBACK.start - EEPROM_END)
-        self.set("torque_limit", self.get("max_torque"))
+        if "torque_limit" in self.table:
+            self.set("torque_limit", self.get("max_torque"))
         self.set("lock", LOCK_AT_POWER_ON)
         self.set("goal_position", self.position)
         self.speed = 0.0
@@ -191,11 +194,13 @@ class _Servo:
     @property
     def id(self) -> int:
         """Current id (register ``id``) [0..253]."""
-        return self.memory[REGISTERS["id"].address]
+        return self.memory[self.table["id"].address]
 
     def get(self, name: str) -> int:
-        """Value of register ``name``."""
-        register = REGISTERS[name]
+        """Value of register ``name`` (0 for one the servo's family does not have)."""
+        register = self.table.get(name)
+        if register is None:
+            return 0
         data = bytes(self.memory[register.address:register.address + register.size])
         return feetech.decode_value(register, data, self.protocol)
 
@@ -204,7 +209,7 @@ class _Servo:
 
         An EEPROM register is kept across a power cycle too (as set at the factory).
         """
-        register = REGISTERS[name]
+        register = self.table[name]
         data = feetech.encode_value(register, value, self.protocol)
         self.memory[register.address:register.address + register.size] = data
         if register.address < EEPROM_END:
@@ -223,7 +228,7 @@ class _Servo:
         RAM only; a goal switches the torque on; ``torque_enable`` 128 sets
         the middle.
         """
-        unlocked = self.memory[REGISTERS["lock"].address] == 0
+        unlocked = self.memory[self.table["lock"].address] == 0
         torque = self.memory[TORQUE_ENABLE]
         for offset, byte in enumerate(data):
             at = address + offset
@@ -234,7 +239,7 @@ class _Servo:
                 self.eeprom[at] = byte
         written = range(address, address + len(data))
         if TORQUE_ENABLE in written:
-            if self.memory[TORQUE_ENABLE] == SET_MIDDLE:
+            if self.memory[TORQUE_ENABLE] == SET_MIDDLE and "homing_offset" in self.table:
                 self._set_middle()
                 self.memory[TORQUE_ENABLE] = torque
         elif GOAL_POSITION in written or GOAL_POSITION + 1 in written:
@@ -244,7 +249,7 @@ class _Servo:
 
     def _set_middle(self) -> None:
         """Make the present position the middle of the turn, in the homing offset (kept)."""
-        register = REGISTERS["homing_offset"]
+        register = self.table["homing_offset"]
         limit = (1 << (register.sign_bit or 15)) - 1  # sign-magnitude: ±2047 on an STS
         offset = min(max(round(self.raw) - self.turn // 2, -limit), limit)
         self.set("homing_offset", offset)
@@ -281,7 +286,7 @@ class _Servo:
         brakes in time to stop on the goal.
         """
         before = self.raw, self.speed
-        if self.get("torque_enable") and not self.blocked and self.get("torque_limit") > 0:
+        if self.get("torque_enable") and not self.blocked and self._torque_limit() > 0:
             offset, goal = self.get("homing_offset"), self._goal()
             top, acceleration = self._limits()
             position = (self.raw - offset) % self.turn
@@ -297,6 +302,10 @@ class _Servo:
         if (self.raw, self.speed) != before:  # at rest the registers already hold the truth
             self.refresh()
 
+    def _torque_limit(self) -> int:
+        """The torque limit [0.1 % of max torque] (an SCS servo has none: full torque)."""
+        return self.get("torque_limit") if "torque_limit" in self.table else 1000
+
     def push(self, ticks: float) -> None:
         """Move the shaft by hand by ``ticks`` (torque on: the servo comes back)."""
         self.raw = (self.raw + ticks) % self.turn
@@ -305,7 +314,7 @@ class _Servo:
         """Write present position, speed, load, moving, temperature and status registers."""
         torque = bool(self.get("torque_enable"))
         error = self._goal() - self._frame() if torque else 0.0
-        cap = min(1000, self.get("torque_limit"))
+        cap = min(1000, self._torque_limit())
         load = round(min(max(error * LOAD_PER_TICK, -cap), cap))
         self.set("present_position", self.position)
         self.set("present_speed", round(self.speed))
@@ -466,7 +475,7 @@ class VirtualBus:
             return self._servo(servo_id).position
 
     def read_register(self, servo_id: int, name: str) -> int:
-        """Value of a register of :data:`~armd.bus.feetech.REGISTERS` [register units]."""
+        """Value of a register of the servo's family's table [register units]."""
         with self._lock:
             self._advance()
             return self._servo(servo_id).get(name)

@@ -114,7 +114,7 @@ def _table(*registers: Register) -> dict[str, Register]:
     return {r.name: r for r in registers}
 
 
-#: The STS control table entries that matter for an arm (SCS shares these addresses).
+#: The STS control table entries that matter for an arm (see :func:`table` for SCS).
 REGISTERS = _table(
     Register("model_number", 3, 2, eeprom=True),
     Register("id", 5, 1, eeprom=True),
@@ -151,10 +151,50 @@ REGISTERS = _table(
     Register("maximum_acceleration", 85, 1),
 )
 
-#: Model numbers of common servos.
-MODELS = {777: "STS3215", 1284: "STS3250", 2825: "STS3095", 5: "SCS0009", 4: "SCS15"}
+#: Where an SCS servo's table differs from the STS one (Feetech's SCSCL table): the lock
+#: at 48 (the STS torque limit's place), the protection settings 3 bytes on...
+_SCS_MOVED = {"lock": 48, "protective_torque": 37, "protection_time": 38}
+#: ...and what it does not have: no homing offset, torque limit or current protection.
+_SCS_ABSENT = frozenset({"homing_offset", "operating_mode", "torque_limit", "protection_current",
+                         "overload_torque", "over_current_protection_time",
+                         "maximum_acceleration"})
 
-#: Baud-rate register value -> baud rate [bit/s] (STS and SCS alike).
+
+def _scs_table() -> dict[str, Register]:
+    """The SCS table: the STS one with :data:`_SCS_MOVED` and without :data:`_SCS_ABSENT`.
+
+    No sign bits either: SCS values are plain unsigned numbers.
+    """
+    return {name: Register(name, _SCS_MOVED.get(name, r.address), r.size, None, r.eeprom)
+            for name, r in REGISTERS.items() if name not in _SCS_ABSENT}
+
+
+_TABLES = {"sts": REGISTERS, "scs": _scs_table()}
+
+
+def table(protocol: Protocol) -> dict[str, Register]:
+    """The control table of ``protocol``'s servo family, by register name."""
+    return _TABLES[protocol.name]
+
+
+def register_of(protocol: Protocol, name: str) -> Register:
+    """Register ``name`` of ``protocol``'s family.
+
+    Raises:
+        PacketError: the family has no such register (an SCS servo has no homing offset).
+    """
+    try:
+        return _TABLES[protocol.name][name]
+    except KeyError:
+        raise PacketError(f"{protocol.name.upper()} servos have no {name!r} register") from None
+
+
+#: Model numbers of common servos (Feetech's, as LeRobot's tables list them).
+MODELS = {777: "STS3215", 2057: "STS3235", 2825: "STS3250", 11272: "SM8512BL",
+          1284: "SCS0009"}
+
+#: Baud-rate register value -> baud rate [bit/s], STS and SCS alike, as Feetech's SDK
+#: defines them (SMS_STS_* and SCSCL_*: 76,800 at 5; LeRobot's table has 57,600 there).
 BAUD_RATES = {0: 1_000_000, 1: 500_000, 2: 250_000, 3: 128_000, 4: 115_200, 5: 76_800,
               6: 57_600, 7: 38_400}
 
@@ -189,9 +229,9 @@ def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> i
 
 
 def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict[str, int]:
-    """Every register of :data:`REGISTERS` wholly inside ``data``, read from ``first``."""
+    """Every register of ``protocol``'s table wholly inside ``data``, read from ``first``."""
     values = {}
-    for register in REGISTERS.values():
+    for register in table(protocol).values():
         offset = register.address - first.address
         if offset >= 0 and offset + register.size <= len(data):
             values[register.name] = decode_value(
