@@ -178,3 +178,42 @@ def test_an_scs_servo_has_its_lock_at_48_and_no_homing_offset(tmp_path: Path) ->
 def test_model_numbers_name_the_servos_feetech_gives_them() -> None:
     assert [model_name(n) for n in (777, 2825, 1284, 2057)] == [
         "STS3215", "STS3250", "SCS0009", "STS3235"]
+
+
+def test_a_stalled_servo_trips_its_overload_protection(bus: VirtualBus,
+                                                       sdk: tuple[Any, Any]) -> None:
+    port, packets = sdk
+    bus.block(1)  # jammed: the goal 900 ticks away asks for 90 % of the torque
+    ok(packets.write2ByteTxRx(port, 1, ADDRESS["goal_position"], 1900))
+    current, _, error = packets.read2ByteTxRx(port, 1, ADDRESS["present_current"])
+    assert error == 0 and current * 6.5e-3 > 2.0  # [A]: near the stall current
+    bus.elapse(1.0)
+    assert packets.read1ByteTxRx(port, 1, ADDRESS["torque_enable"])[2] == 0  # not yet: 2 s
+    bus.elapse(1.5)  # over 80 % (overload torque) for 2 s (protection time)
+    torque, comm, error = packets.read1ByteTxRx(port, 1, ADDRESS["torque_enable"])
+    assert comm == scs.COMM_SUCCESS and error & scs.ERRBIT_OVERLOAD
+    assert torque == 0  # unloaded: overload is in the unloading condition
+    bus.block(1, False)
+    restart = packets.write2ByteTxRx(port, 1, ADDRESS["goal_position"], 1100)  # a new start
+    assert restart[0] == scs.COMM_SUCCESS
+    wait_for(lambda: bus.position(1) == 1100)
+    assert packets.read1ByteTxRx(port, 1, ADDRESS["torque_enable"])[2] == 0  # alarm cleared
+
+
+def test_a_grasp_held_for_a_minute_heats_the_servo_until_it_overheats(
+        bus: VirtualBus, sdk: tuple[Any, Any]) -> None:
+    port, packets = sdk
+    bus.block(2)  # an object in the gripper: 75 % of the torque, under the overload level
+    ok(packets.write2ByteTxRx(port, 2, ADDRESS["goal_position"], 2750))
+    temperatures = []
+    for _ in range(6):  # ten seconds at a time
+        bus.elapse(10.0)
+        temperature, _, error = packets.read1ByteTxRx(port, 2, ADDRESS["present_temperature"])
+        temperatures.append(temperature)
+    assert temperatures == sorted(temperatures) and temperatures[0] > 30  # heating all along
+    assert temperatures[-1] < 70 and error == 0  # a minute: hot, not yet over the limit
+    bus.elapse(240.0)
+    temperature, _, error = packets.read1ByteTxRx(port, 2, ADDRESS["present_temperature"])
+    assert temperature > 70 and error & scs.ERRBIT_OVERHEAT
+    torque, _, _ = packets.read1ByteTxRx(port, 2, ADDRESS["torque_enable"])
+    assert torque == 0  # unloaded: overheat is in the unloading condition

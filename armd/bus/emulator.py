@@ -36,6 +36,13 @@ Deliberate choices, where real hardware varies:
   :meth:`VirtualBus.reply_delay` for slow replies beyond that.
 * A request whose bytes stop arriving for :data:`STALE_S` is dropped, as a
   servo's receive timeout would (much shorter on hardware).
+* Load heats the winding (first order: :data:`HEAT_RISE_C` x load² above
+  ambient once steady, time constant :data:`HEAT_TAU_S`) and draws current
+  (``present_current``, 6.5 mA units).  The firmware's protections: OVERHEAT
+  over ``max_temperature``; OVERLOAD after ``protection_time`` over
+  ``overload_torque``, the torque then limited to ``protective_torque``; an
+  alarm in ``unloading_condition`` switches the torque off.
+  :meth:`VirtualBus.elapse` lets emulated minutes pass at once.
 
 Run ``python -m armd.bus.emulator --robot so101`` (or ``armd emulate``) for a
 bus a daemon can open from another process.
@@ -96,6 +103,17 @@ LOCK_AT_POWER_ON = 1
 TEMPERATURE_C = 30
 #: Voltage read by a healthy servo [0.1 V].
 VOLTAGE_DV = 120
+#: Temperature rise of a winding at full load, once steady [°C] (an STS3215 stalled at
+#: 12 V passes 70 °C within a minute or two), and its time constant [s].
+HEAT_RISE_C = 90.0
+HEAT_TAU_S = 60.0
+#: Current drawn at rest and added at full load [A] (STS3215 at 12 V: 2.7 A stall).
+IDLE_CURRENT_A = 0.05
+STALL_CURRENT_A = 2.7
+#: Unit of ``present_current`` [A] (6.5 mA).
+CURRENT_UNIT_A = 0.0065
+#: Address of the unloading condition: the alarm bits that switch the torque off.
+UNLOADING_CONDITION = 19
 #: Address of the return delay register, and its unit [s].
 RETURN_DELAY = REGISTERS["return_delay"].address
 RETURN_DELAY_UNIT = 2e-6
@@ -162,7 +180,10 @@ class _Servo:
         self.speed = 0.0  # [ticks/s], signed
         self.present = True
         self.blocked = False
-        self.error = 0
+        self.error = 0  # alarm bits injected by a test (set_error)
+        self.tripped = 0  # alarm bits the servo's own protections raised
+        self.temperature = float(TEMPERATURE_C)  # winding [°C]
+        self.overloaded_for = 0.0  # how long the load has been over the overload torque [s]
         self.pending: tuple[int, bytes] | None = None
         self.eeprom = bytearray(EEPROM_END)  # what survives a power cycle
         for address, value in _DEFAULT_BYTES.items():
@@ -187,6 +208,8 @@ class _Servo:
         self.set("goal_position", self.position)
         self.speed = 0.0
         self.pending = None
+        self.tripped = 0
+        self.overloaded_for = 0.0
         self.refresh()
 
     # -- registers ----------------------------------------------------------
@@ -244,6 +267,9 @@ class _Servo:
                 self.memory[TORQUE_ENABLE] = torque
         elif GOAL_POSITION in written or GOAL_POSITION + 1 in written:
             self.memory[TORQUE_ENABLE] = 1
+        if self.memory[TORQUE_ENABLE] and not torque:  # switched on again: a new start
+            self.tripped &= ~ServoError.OVERLOAD
+            self.overloaded_for = 0.0
         if not self.get("torque_enable"):
             self.speed = 0.0
 
@@ -278,14 +304,21 @@ class _Servo:
         acceleration = self.get("acceleration") * ACCELERATION_UNIT or DEFAULT_ACCELERATION
         return min(speed, top), acceleration * self.scale
 
+    @property
+    def alarms(self) -> int:
+        """The error bits a status packet carries: injected and tripped."""
+        return self.error | self.tripped
+
     def advance(self, dt: float) -> None:
-        """Integrate the motion over ``dt`` [s], then update the feedback registers.
+        """Integrate the motion and the heat over ``dt`` [s], then update the feedback registers.
 
         The present position runs a trapezoidal profile to the goal (clamped to
         the position limits): it never speeds up beyond the top speed, and it
         brakes in time to stop on the goal.
         """
-        before = self.raw, self.speed
+        before = self.raw, self.speed, round(self.temperature, 1), self.alarms
+        self._heat(dt)
+        self._protect(dt)
         if self.get("torque_enable") and not self.blocked and self._torque_limit() > 0:
             offset, goal = self.get("homing_offset"), self._goal()
             top, acceleration = self._limits()
@@ -299,8 +332,47 @@ class _Servo:
             self.raw = (position + offset) % self.turn
         else:
             self.speed = 0.0
-        if (self.raw, self.speed) != before:  # at rest the registers already hold the truth
-            self.refresh()
+        if (self.raw, self.speed, round(self.temperature, 1), self.alarms) != before:
+            self.refresh()  # unchanged, the registers already hold the truth
+
+    def _load_fraction(self) -> float:
+        """The load as a fraction of the maximum torque [0..1]."""
+        return abs(self.get("present_load")) / 1000
+
+    def _heat(self, dt: float) -> None:
+        """The winding heats towards :data:`HEAT_RISE_C` x load² above ambient (first order)."""
+        steady = TEMPERATURE_C + HEAT_RISE_C * self._load_fraction() ** 2
+        self.temperature += (steady - self.temperature) * (1.0 - math.exp(-dt / HEAT_TAU_S))
+
+    def _protect(self, dt: float) -> None:
+        """The firmware's protections: overheat and overload alarms, and the torque they cut.
+
+        Over ``max_temperature`` the OVERHEAT bit is set (cleared 5 °C below it).  A load
+        over ``overload_torque`` [%] for ``protection_time`` [10 ms] sets OVERLOAD and
+        limits the torque to ``protective_torque`` [%].  An alarm whose bit is in
+        ``unloading_condition`` (address 19) switches the torque off.
+        """
+        limit = self.get("max_temperature")
+        if self.temperature > limit:
+            self._trip(ServoError.OVERHEAT)
+        elif self.temperature < limit - 5:
+            self.tripped &= ~ServoError.OVERHEAT
+        if "overload_torque" not in self.table:
+            return
+        if self._load_fraction() * 100 > self.get("overload_torque"):
+            self.overloaded_for += dt
+            if self.overloaded_for >= self.get("protection_time") * 0.01:
+                self._trip(ServoError.OVERLOAD)
+                self.set("torque_limit", min(self.get("torque_limit"),
+                                             10 * self.get("protective_torque")))
+        else:
+            self.overloaded_for = 0.0
+
+    def _trip(self, alarm: ServoError) -> None:
+        self.tripped |= alarm
+        if self.memory[UNLOADING_CONDITION] & alarm:
+            self.memory[TORQUE_ENABLE] = 0
+            self.speed = 0.0
 
     def _torque_limit(self) -> int:
         """The torque limit [0.1 % of max torque] (an SCS servo has none: full torque)."""
@@ -319,12 +391,14 @@ class _Servo:
         self.set("present_position", self.position)
         self.set("present_speed", round(self.speed))
         self.set("present_load", load)
-        self.set("present_current", abs(load) // 2)
+        amperes = IDLE_CURRENT_A + STALL_CURRENT_A * abs(load) / 1000
+        self.set("present_current", round(amperes / CURRENT_UNIT_A))
         self.set("moving", int(torque and (self.speed != 0.0 or abs(error) >= 1.0)))
-        self.set("status", self.error)
-        hot = self.error & ServoError.OVERHEAT
-        self.set("present_temperature",
-                 min(self.get("max_temperature") + 5, 255) if hot else TEMPERATURE_C)
+        self.set("status", self.alarms)
+        injected_hot = self.error & ServoError.OVERHEAT
+        temperature = max(self.temperature,
+                          self.get("max_temperature") + 5 if injected_hot else 0)
+        self.set("present_temperature", min(round(temperature), 255))
         low = self.error & ServoError.VOLTAGE
         self.set("present_voltage", max(self.get("min_voltage") - 1, 0) if low else VOLTAGE_DV)
 
@@ -510,6 +584,18 @@ class VirtualBus:
             servo.speed = 0.0
             servo.refresh()
 
+    def elapse(self, seconds: float) -> None:
+        """Let ``seconds`` [s] of emulated time pass at once (motion, heat, protections).
+
+        A minute of a stalled gripper heating up takes a moment of real time.
+        """
+        if seconds < 0:
+            raise ValueError(f"cannot elapse {seconds} s")
+        with self._lock:
+            self._advance()
+            for servo in self._servos:
+                servo.advance(seconds)
+
     def power_cycle(self) -> None:
         """Switch the servos off and on: EEPROM as last written unlocked, RAM reset.
 
@@ -594,7 +680,8 @@ class VirtualBus:
             for servo in self._servos:
                 servo.present = True
                 servo.blocked = False
-                servo.error = 0
+                servo.error = servo.tripped = 0
+                servo.overloaded_for = 0.0
                 servo.refresh()
 
     # -- internals: the pty -----------------------------------------------------
@@ -724,7 +811,7 @@ class VirtualBus:
         """
         if any(fault.take(servo_id) for fault in self._drops):
             return b""
-        reply = feetech.status(servo_id, servo.error, params)
+        reply = feetech.status(servo_id, servo.alarms, params)
         if any(fault.take(servo_id) for fault in self._corruptions):
             reply = reply[:-1] + bytes((reply[-1] ^ 0x5A,))
         return reply
