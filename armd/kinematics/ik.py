@@ -343,7 +343,7 @@ class IkSolver:
             return q
         fewest = np.ceil((self.lower - q) / TURN - 1e-12)  # whole turns that stay in range
         most = np.floor((self.upper - q) / TURN + 1e-12)
-        turns = np.clip(np.round((start - q) / TURN), fewest, most) * self._turns
+        turns = np.where(self._turns, np.clip(np.round((start - q) / TURN), fewest, most), 0.0)
         nearer: FloatArray = (q + TURN * turns).clip(self.lower, self.upper)
         return nearer
 
