@@ -11,15 +11,16 @@ import argparse
 from collections.abc import Sequence
 
 from armd.bench.abuse import AbuseOptions, add_abuse_arguments, run_abuse_bench
+from armd.bench.bus import BusBenchOptions, add_bus_arguments, run_bus_bench
 from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
 from armd.bench.soak import SoakOptions, SoakResult, add_soak_arguments, run_soak
 from armd.bench.stream import StreamBenchOptions, add_stream_arguments, run_stream_bench
 
 __all__ = [
-    "AbuseOptions", "IkBenchOptions", "LoopBenchOptions", "RunResult", "SoakOptions",
-    "SoakResult", "StreamBenchOptions", "bench_parser", "main", "run_abuse_bench",
-    "run_ik_bench", "run_loop_bench", "run_soak", "run_stream_bench",
+    "AbuseOptions", "BusBenchOptions", "IkBenchOptions", "LoopBenchOptions", "RunResult",
+    "SoakOptions", "SoakResult", "StreamBenchOptions", "bench_parser", "main", "run_abuse_bench",
+    "run_bus_bench", "run_ik_bench", "run_loop_bench", "run_soak", "run_stream_bench",
 ]
 
 
@@ -66,6 +67,14 @@ def bench_parser() -> argparse.ArgumentParser:
         "silence, stop latency, setpoint step and acceleration over the limits, the daemon's "
         "RSS and an honest ik client's latency.")
     add_abuse_arguments(abuse)
+    bus = sub.add_parser(
+        "bus", help="one servo-bus cycle of armd's serial backend vs Feetech's SDK",
+        description="On the emulated bus of six STS3215 servos, run bus cycles (one SYNC_READ "
+        "of every servo, one SYNC_WRITE of every goal) with armd's serial backend, then with "
+        "Feetech's SDK (GroupSyncRead/GroupSyncWrite); print cycle and software time "
+        "percentiles, bytes per cycle against the protocol's minimum, the sdk/armd ratio and "
+        "the goals.")
+    add_bus_arguments(bus)
     return parser
 
 
@@ -91,5 +100,8 @@ def main(argv: Sequence[str]) -> int:
         return 0
     if ns.bench == "abuse":
         run_abuse_bench(AbuseOptions.from_namespace(ns))
+        return 0
+    if ns.bench == "bus":
+        run_bus_bench(BusBenchOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover

@@ -477,6 +477,8 @@ class VirtualBus:
         self._corruptions: list[_Fault] = []
         self._delay = 0.0
         self._requests = 0
+        self._bytes_in = 0  # from the client, as the servos see them
+        self._bytes_out = 0  # of the servos' replies
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = -1, -1
@@ -541,6 +543,11 @@ class VirtualBus:
             return self._requests
 
     # -- servo state, for tests -----------------------------------------------
+
+    def traffic(self) -> tuple[int, int]:
+        """Bytes on the wire so far: (sent by the client, sent by the servos)."""
+        with self._lock:
+            return self._bytes_in, self._bytes_out
 
     def position(self, servo_id: int) -> int:
         """Present position of a servo [ticks] (raw position minus homing offset)."""
@@ -731,6 +738,7 @@ class VirtualBus:
                 if master is not None and master in ready and current == self._generation:
                     data = self._receive(master)
                     if data:
+                        self._bytes_in += len(data)
                         buffer += data
                         last_byte = time.monotonic()
                 self._advance()
@@ -765,6 +773,7 @@ class VirtualBus:
         with self._lock:
             if generation == self._generation and self._master is not None:
                 _write_all(self._master, replies)
+                self._bytes_out += len(replies)
 
     def _advance(self) -> None:
         now = time.monotonic()

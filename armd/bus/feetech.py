@@ -15,6 +15,7 @@ emulator (:mod:`armd.bus.emulator`) share these codecs.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -55,6 +56,8 @@ class ServoError(IntFlag):
 
     def describe(self) -> str:
         """The set bits as words (``overheat, overload``), or ``none``."""
+        if not self:  # the common case, asked of every status packet
+            return "none"
         names = [flag.name.lower().replace("_", " ") for flag in ServoError
                  if flag in self and flag.name is not None]
         unknown = int(self) & ~sum(int(flag) for flag in ServoError)
@@ -230,13 +233,18 @@ def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> i
 
 def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict[str, int]:
     """Every register of ``protocol``'s table wholly inside ``data``, read from ``first``."""
-    values = {}
-    for register in table(protocol).values():
-        offset = register.address - first.address
-        if offset >= 0 and offset + register.size <= len(data):
-            values[register.name] = decode_value(
-                register, data[offset:offset + register.size], protocol)
-    return values
+    return {register.name: decode_value(register, data[offset:offset + register.size], protocol)
+            for register, offset in _inside(protocol.name, first.address, len(data))}
+
+
+@functools.cache
+def _inside(family: str, address: int, length: int) -> tuple[tuple[Register, int], ...]:
+    """The registers of ``family``'s table within ``length`` bytes from ``address``.
+
+    Each comes with its offset; cached, as a bus cycle decodes the same block every tick.
+    """
+    return tuple((r, r.address - address) for r in _TABLES[family].values()
+                 if r.address >= address and r.address + r.size <= address + length)
 
 
 def _order(protocol: Protocol, size: int) -> Literal["little", "big"]:

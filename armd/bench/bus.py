@@ -1,0 +1,279 @@
+"""``armd bench bus``: one servo-bus cycle of armd's serial backend against Feetech's SDK.
+
+Both run on the same emulated bus (:class:`~armd.bus.emulator.VirtualBus`, six
+STS3215 servos of an SO-101) in the same process, one after the other.  A cycle
+is what a control tick does on the bus: read every servo's position, speed and
+load in one SYNC_READ, then write every goal in one SYNC_WRITE.
+
+- armd: :class:`~armd.backends.serial.BusBackend` itself, ``read()`` then
+  ``write()`` (so encode, decode, unit conversion and its bookkeeping count).
+- SDK: ``scservo_sdk``'s ``GroupSyncRead`` and ``GroupSyncWrite``, used as
+  Feetech's examples use them (``txRxPacket``, ``getData`` per servo, then
+  ``addParam`` per servo, ``txPacket``, ``clearParam``).
+
+Per cycle it measures the wall time, the software time (the CPU time of the
+calling thread: encoding, decoding and bookkeeping, and any busy polling, but
+not the wait for bytes nor the emulator, which runs in a thread of its own),
+and the bytes on the wire as the emulator counts them, against the least the
+protocol needs for the same reads and writes.  On a pseudo-terminal bytes take
+no wire time: a real bus at 1 Mbaud adds 10 µs per byte to every cycle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+
+from armd.backends.serial import FAST_READ, HEALTH_READ, BusBackend, nominal_calibration
+from armd.bus import feetech
+from armd.bus.emulator import VirtualBus
+from armd.robot import FloatArray, Robot, load_robot
+
+#: Goals: software time per cycle [s], and the SDK's cycle time over armd's.
+SOFTWARE_GOAL = 150e-6
+RATIO_GOAL = 2.0
+#: Status packet bytes besides the data: header (2), id, length, error, checksum.
+STATUS_OVERHEAD = 6
+#: SYNC_READ request bytes besides the ids: header, id, length, instruction, address,
+#: length to read, checksum.
+SYNC_READ_OVERHEAD = 8
+#: SYNC_WRITE bytes besides the servos' data: the same, with the data length.
+SYNC_WRITE_OVERHEAD = 8
+#: Goal position: 2 bytes per servo.
+GOAL_BYTES = 2
+
+
+@dataclass(frozen=True)
+class BusBenchOptions:
+    """What ``armd bench bus`` runs.
+
+    Attributes:
+        robot: the robot whose ``[bus]`` the emulator puts on the pty (default so101).
+        cycles: measured cycles per client.
+        warmup: cycles run first and not measured.
+    """
+
+    robot: str = "so101"
+    cycles: int = 3000
+    warmup: int = 200
+
+    @classmethod
+    def from_namespace(cls, ns: argparse.Namespace) -> BusBenchOptions:
+        """From ``armd bench bus``'s parsed command line."""
+        return cls(robot=ns.robot, cycles=ns.cycles, warmup=ns.warmup)
+
+
+@dataclass(frozen=True)
+class BusRow:
+    """One client's measured cycles.
+
+    Attributes:
+        client: ``armd`` or ``sdk``.
+        wall: each cycle's wall time [s].
+        software: each cycle's CPU time on the calling thread [s].
+        wire_bytes: bytes on the wire over all measured cycles, both ways.
+        minimum_bytes: the least the protocol needs for the same reads and writes.
+        late: replies that missed their deadline: armd asks again (bytes beyond the
+            minimum), the SDK's cycle fails.
+    """
+
+    client: str
+    wall: FloatArray
+    software: FloatArray
+    wire_bytes: int
+    minimum_bytes: int
+    late: int = 0
+
+    def percentile_us(self, series: str, q: float) -> float:
+        """Percentile ``q`` of ``wall`` or ``software`` [µs]."""
+        values: FloatArray = getattr(self, series)
+        return float(np.percentile(values, q) * 1e6)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """``armd bench bus``'s options."""
+    defaults = BusBenchOptions()
+    parser.add_argument("--robot", default=defaults.robot,
+                        help=f"robot whose [bus] is emulated (default {defaults.robot})")
+    parser.add_argument("--cycles", type=_positive, default=defaults.cycles,
+                        help=f"measured cycles per client (default {defaults.cycles})")
+    parser.add_argument("--warmup", type=_positive, default=defaults.warmup,
+                        help=f"cycles run first, not measured (default {defaults.warmup})")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a count >= 1")
+    return value
+
+
+def minimum_cycle_bytes(servos: int, read_length: int) -> int:
+    """The least bytes one cycle needs [bytes].
+
+    A SYNC_READ of ``read_length`` bytes from each of ``servos`` and their
+    replies, and a SYNC_WRITE of every goal.
+    """
+    read = SYNC_READ_OVERHEAD + servos + servos * (STATUS_OVERHEAD + read_length)
+    write = SYNC_WRITE_OVERHEAD + servos * (1 + GOAL_BYTES)
+    return read + write
+
+
+def run_bus_bench(options: BusBenchOptions, stream: TextIO = sys.stdout) -> list[BusRow]:
+    """Run armd's cycles, then the SDK's, on one emulated bus; print the report."""
+    robot = load_robot(options.robot)
+    if robot.bus is None or robot.bus.protocol != "sts":
+        raise SystemExit(f"armd bench bus: {robot.name} has no STS [bus] to emulate")
+    ids = list(robot.bus.ids)
+    print(_environment(options, robot), file=stream, flush=True)
+    rows = []
+    with VirtualBus(ids, initial_ticks=dict.fromkeys(ids, 2048)) as bus:
+        rows.append(asyncio.run(_armd_cycles(bus, robot, options)))
+        sdk = _sdk_cycles(bus, ids, options)
+    notes = [] if isinstance(sdk, BusRow) else [sdk]
+    rows += [sdk] if isinstance(sdk, BusRow) else []
+    print(format_report(rows, len(ids), notes), file=stream, flush=True)
+    return rows
+
+
+def _goals(robot: Robot, cycle: int) -> FloatArray:
+    """A slow sine about home on every joint [rad]."""
+    goals: FloatArray = np.asarray(robot.home, dtype=float) + 0.2 * math.sin(cycle * 0.01)
+    return goals
+
+
+async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions) -> BusRow:
+    backend = BusBackend(robot, bus.port, nominal_calibration(robot))
+    await backend.connect()
+    zero = np.zeros(robot.dof)
+    wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
+    reads = {FAST_READ: 0, HEALTH_READ: 0}
+    health_every = robot.bus.health_every if robot.bus else 1
+    try:
+        for k in range(options.warmup + options.cycles):
+            if k == options.warmup:
+                before, timeouts = sum(bus.traffic()), backend.client.timeouts
+            started, spent = time.perf_counter(), time.thread_time()
+            await backend.read(k * 0.004)
+            await backend.write(_goals(robot, k), zero)
+            if k >= options.warmup:
+                i = k - options.warmup
+                cpu[i], wall[i] = time.thread_time() - spent, time.perf_counter() - started
+        wire = sum(bus.traffic()) - before
+        late = backend.client.timeouts - timeouts
+    finally:
+        backend.close()
+    # the backend counts its bus cycles from 1 and reads health every health_every of them
+    for cycle in range(options.warmup + 1, options.warmup + options.cycles + 1):
+        reads[HEALTH_READ if cycle % health_every == 0 else FAST_READ] += 1
+    servos = robot.dof
+    minimum = sum(n * minimum_cycle_bytes(servos, length) for length, n in reads.items())
+    return BusRow("armd", wall, cpu, wire, minimum, late)
+
+
+def _sdk_cycles(bus: VirtualBus, ids: list[int], options: BusBenchOptions) -> BusRow | str:
+    """The SDK's cycles, or why they could not run."""
+    try:
+        import scservo_sdk as scs
+    except ImportError:
+        return "sdk baseline skipped: scservo_sdk is not importable (pip install feetech-servo-sdk)"
+    port = scs.PortHandler(bus.port)
+    if not port.openPort():
+        return f"sdk baseline skipped: it could not open {bus.port}"
+    packets = scs.PacketHandler(0)
+    position = feetech.REGISTERS["present_position"].address
+    goal = feetech.REGISTERS["goal_position"].address
+    reader = scs.GroupSyncRead(port, packets, position, FAST_READ)
+    for servo_id in ids:
+        reader.addParam(servo_id)
+    writer = scs.GroupSyncWrite(port, packets, goal, GOAL_BYTES)
+    wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
+    failed = 0
+    try:
+        for k in range(options.warmup + options.cycles):
+            if k == options.warmup:
+                before, failed = sum(bus.traffic()), 0
+            started, spent = time.perf_counter(), time.thread_time()
+            target = 2048 + round(200 * math.sin(k * 0.01))
+            failed += not _sdk_cycle(scs, reader, writer, ids, position, target)
+            if k >= options.warmup:
+                i = k - options.warmup
+                cpu[i], wall[i] = time.thread_time() - spent, time.perf_counter() - started
+        wire = sum(bus.traffic()) - before
+    finally:
+        port.closePort()
+    minimum = options.cycles * minimum_cycle_bytes(len(ids), FAST_READ)
+    return BusRow("sdk", wall, cpu, wire, minimum, failed)
+
+
+def _sdk_cycle(scs: Any, reader: Any, writer: Any, ids: list[int], position: int,
+               target: int) -> bool:
+    """One cycle as Feetech's sync examples write it; False if its read failed."""
+    read = bool(reader.txRxPacket() == scs.COMM_SUCCESS)
+    for servo_id in ids:
+        reader.getData(servo_id, position, 2)
+    for servo_id in ids:
+        writer.addParam(servo_id, [scs.SCS_LOBYTE(target), scs.SCS_HIBYTE(target)])
+    writer.txPacket()
+    writer.clearParam()
+    return read
+
+
+def _environment(options: BusBenchOptions, robot: Robot) -> str:
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    servos = robot.dof
+    return (f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}\n"
+            f"armd bench bus: {robot.name}'s {servos} STS3215 servos on the emulator (a pty), "
+            f"{options.cycles} cycles per client after {options.warmup}; a cycle = one "
+            f"SYNC_READ of {FAST_READ} bytes from present_position (armd: {HEALTH_READ} every "
+            f"health_every cycles) + one SYNC_WRITE of goal_position; software = CPU time of "
+            f"the calling thread; bytes as the emulator counts them")
+
+
+def format_report(rows: list[BusRow], servos: int, notes: list[str]) -> str:
+    """The table, the byte counts, the ratio and the goals."""
+    header = (f"{'client':<8}{'cycle p50':>11}{'p99':>9}{'software p50':>14}{'p99':>9}"
+              f"{'bytes/cycle':>13}{'minimum':>9}")
+    units = f"{'':<8}{'[us]':>11}{'[us]':>9}{'[us]':>14}{'[us]':>9}"
+    lines = ["", header, units, "-" * len(header)]
+    for r in rows:
+        n = len(r.wall)
+        if r.late:
+            notes = [*notes, f"{r.client}: {r.late} replies missed their deadline"]
+        lines.append(f"{r.client:<8}{r.percentile_us('wall', 50):>11.1f}"
+                     f"{r.percentile_us('wall', 99):>9.1f}{r.percentile_us('software', 50):>14.1f}"
+                     f"{r.percentile_us('software', 99):>9.1f}{r.wire_bytes / n:>13.1f}"
+                     f"{r.minimum_bytes / n:>9.1f}")
+    lines += ["", *notes] if notes else []
+    by = {r.client: r for r in rows}
+    armd, sdk = by.get("armd"), by.get("sdk")
+    verdicts = []
+    if armd is not None:
+        software = armd.percentile_us("software", 50)
+        verdicts.append((f"armd software p50 {software:.1f} us <= {SOFTWARE_GOAL * 1e6:g} us "
+                         f"for {servos} servos", software <= SOFTWARE_GOAL * 1e6))
+        late = f" ({armd.late} late replies asked again)" if armd.late else ""
+        verdicts.append((f"armd bytes {armd.wire_bytes} == protocol minimum "
+                         f"{armd.minimum_bytes}{late}", armd.wire_bytes == armd.minimum_bytes))
+    if armd is not None and sdk is not None:
+        ratio = sdk.percentile_us("wall", 50) / max(armd.percentile_us("wall", 50), 1e-9)
+        lines.append(f"sdk/armd cycle p50: {sdk.percentile_us('wall', 50):.1f} / "
+                     f"{armd.percentile_us('wall', 50):.1f} us = {ratio:.2f}x; software "
+                     f"{sdk.percentile_us('software', 50):.1f} / "
+                     f"{armd.percentile_us('software', 50):.1f} us")
+        verdicts.append((f"sdk/armd cycle p50 {ratio:.2f}x >= {RATIO_GOAL:g}x",
+                         ratio >= RATIO_GOAL))
+    lines += [""] + [f"{'PASS' if passed else 'MISS'}  {text}" for text, passed in verdicts]
+    lines.append("(informational: timing on shared VMs is noisy; the exit code is 0 regardless; "
+                 "a real 1 Mbaud bus adds 10 us per byte to every cycle)")
+    return "\n".join(lines)
+
