@@ -477,6 +477,28 @@ def test_module_runs_until_sigterm(tmp_path: Path) -> None:
     assert not os.path.lexists(link)
 
 
+def test_the_command_line_sets_the_return_delay_of_servos_as_shipped(tmp_path: Path) -> None:
+    link = tmp_path / "ttyNEW"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "armd.bus.emulator", "--ids", "1", "--return-delay", "500",
+         "--link", str(link)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        assert process.stdout is not None
+        ready, _, _ = select.select([process.stdout], [], [], 30)
+        assert ready, "no start-up line"
+        line = process.stdout.readline().strip()
+        assert line == f"armd emulate: STS bus with servos [1] on {link}, return delay 500 us"
+        with serial.Serial(str(link), 1_000_000, timeout=0.02) as port:
+            assert read_value(port, 1, "return_delay") == 250  # 2 us units
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=10)
+    bad = subprocess.run([sys.executable, "-m", "armd.bus.emulator", "--return-delay", "900"],
+                         cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "900 us is outside 0..508 us" in bad.stderr
+
+
 def test_factory_registers_are_writable_and_feedback_is_not(bus: VirtualBus,
                                                             port: serial.Serial) -> None:
     write_value(port, 1, "maximum_acceleration", 150)  # address 85, beyond the feedback area

@@ -946,7 +946,21 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--ids", type=int, nargs="+", help="servo ids (override the robot's)")
     parser.add_argument("--link", type=Path,
                         help="symlink to the pty (default /tmp/armd-emulator-<pid>/ttyARM)")
+    parser.add_argument("--return-delay", type=_return_delay, default=0, metavar="US",
+                        help="every servo's return delay [us], in steps of 2: 0 as armd sets an "
+                             "arm up (default), 500 as a servo comes from the factory")
     return parser
+
+
+def _return_delay(text: str) -> int:
+    """``--return-delay`` [µs] as the register's value (2 µs units, 0..254)."""
+    try:
+        microseconds = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a time in us") from None
+    if not 0 <= microseconds <= 508:
+        raise argparse.ArgumentTypeError(f"{text} us is outside 0..508 us (the register's range)")
+    return round(microseconds * 1e-6 / RETURN_DELAY_UNIT)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -966,13 +980,15 @@ def main(argv: list[str] | None = None) -> int:
         link = temporary / "ttyARM"
     try:
         ids = args.ids or _robot_ids(args.robot)
-        bus = VirtualBus(ids, link=link)
+        bus = VirtualBus(ids, link=link, return_delay=args.return_delay)
     except (ValueError, OSError) as exc:  # ConfigError is a ValueError
         print(f"armd emulate: {exc}", file=sys.stderr)
         return 2
     with _signals() as done, bus:
+        delay = f", return delay {args.return_delay * RETURN_DELAY_UNIT * 1e6:g} us"
         print(f"armd emulate: {bus.protocol.name.upper()} bus with servos "
-              f"{list(bus.servo_ids)} on {bus.port}", flush=True)
+              f"{list(bus.servo_ids)} on {bus.port}{delay if args.return_delay else ''}",
+              flush=True)
         while not done.wait(0.5):
             pass
     if temporary is not None:
