@@ -16,7 +16,10 @@ def test_servos_too_weak_for_the_arm_fault_at_rest_naming_the_joint(tmp_path: Pa
     toml = robot / "robot.toml"
     toml.write_text(toml.read_text().replace("torque = 2.9 ", "torque = 0.02 ", 1)
                     .replace('name = "so101"', 'name = "weak101"', 1))
-    daemon = start_daemon("--robot", str(toml), "--backend", "sim", name="weak101")
+    # started reaching forward, where gravity has leverage (the folded-up home is so near
+    # balance that, on a loaded machine, a weak arm may settle there within the tolerance)
+    daemon = start_daemon("--robot", str(toml), "--backend", "sim", "--initial-q", "0", "-0.3",
+                          "0.3", "0", "0", "0", name="weak101")
     try:
         with daemon.arm() as arm:
             started = time.monotonic()
