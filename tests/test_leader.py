@@ -293,6 +293,22 @@ class Followed:
                 f"dropped targets {self.dropped}")
 
 
+class SenderStalled(Exception):
+    """The daemon's watchdog ended the stream: the host paused the sending tool."""
+
+
+def follow_a_sine_again_if_stalled(arm: Arm, follower: Daemon, tools: list[Tool],
+                                   *extra: str) -> Followed:
+    """:func:`follow_a_sine`, run again (twice at most) when the host stalled the sender."""
+    for _ in range(2):
+        try:
+            return follow_a_sine(arm, follower, tools, *extra)
+        except SenderStalled as stalled:
+            print(f"\ntried again: {stalled}")
+            arm.home(timeout=20)
+    return follow_a_sine(arm, follower, tools, *extra)
+
+
 def follow_a_sine(arm: Arm, follower: Daemon, tools: list[Tool], *extra: str,
                   seconds: float = 4.0, frequency: float = 0.5) -> Followed:
     """Run the tool while the leader's shafts move along a sine; measure the follower."""
@@ -319,7 +335,11 @@ def follow_a_sine(arm: Arm, follower: Daemon, tools: list[Tool], *extra: str,
         spy.close()
     assert code == 0, err
     states = recorder.states
-    assert all(s.mode == "streaming" for s in states), {s.mode for s in states}
+    if not all(s.mode == "streaming" for s in states):
+        reasons = {str(s.raw["stream"].get("reason", "")) for s in states if s.raw.get("stream")}
+        if any(r.startswith("watchdog") for r in reasons):  # the sender stalled, not armd
+            raise SenderStalled(f"the stream paused: {sorted(reasons)}")
+        raise AssertionError({s.mode for s in states})
     settled = [s for s in states if s.t - offset > motion.times[0] + 0.5]  # past the start
     lag, p50, p99 = end_to_end(motion, settled, offset, np.flatnonzero(amplitude))
     first, last = states[0].raw["stream"], states[-1].raw["stream"]
@@ -344,7 +364,7 @@ def test_the_follower_follows_a_moving_leader_at_150_hz_with_its_lag_measured(
 
     ``pytest -s -k lag_measured tests/test_leader.py`` prints the measurements.
     """
-    followed = follow_a_sine(arm, follower, tools, *extra)
+    followed = follow_a_sine_again_if_stalled(arm, follower, tools, *extra)
     print(f"\n{' '.join(extra) or 'defaults'}: {followed}")
     assert "150 Hz (follow track, stamped" in followed.out, followed.out
     states = followed.states  # what the recorder got: all of it while streaming
