@@ -455,16 +455,20 @@ def test_bad_construction() -> None:
 # -- the command line --------------------------------------------------------------
 
 
+def start_emulator(*args: str) -> tuple[subprocess.Popen[str], str]:
+    """``python -m armd.bus.emulator ARGS`` and its start-up line."""
+    process = subprocess.Popen([sys.executable, "-m", "armd.bus.emulator", *args], cwd=REPO,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert process.stdout is not None
+    ready, _, _ = select.select([process.stdout], [], [], 30)
+    assert ready, "no start-up line"
+    return process, process.stdout.readline().strip()
+
+
 def test_module_runs_until_sigterm(tmp_path: Path) -> None:
     link = tmp_path / "ttyEMU"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "armd.bus.emulator", "--robot", "so101", "--link", str(link)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process, line = start_emulator("--robot", "so101", "--link", str(link))
     try:
-        assert process.stdout is not None
-        ready, _, _ = select.select([process.stdout], [], [], 30)
-        assert ready, "no start-up line"
-        line = process.stdout.readline().strip()
         assert line == f"armd emulate: STS bus with servos [1, 2, 3, 4, 5, 6] on {link}"
         with serial.Serial(str(link), 1_000_000, timeout=0.02) as port:
             assert ask(port, feetech.ping(6)) == [(6, 0, b"")]
@@ -479,15 +483,8 @@ def test_module_runs_until_sigterm(tmp_path: Path) -> None:
 
 def test_the_command_line_sets_the_return_delay_of_servos_as_shipped(tmp_path: Path) -> None:
     link = tmp_path / "ttyNEW"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "armd.bus.emulator", "--ids", "1", "--return-delay", "500",
-         "--link", str(link)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True)
+    process, line = start_emulator("--ids", "1", "--return-delay", "500", "--link", str(link))
     try:
-        assert process.stdout is not None
-        ready, _, _ = select.select([process.stdout], [], [], 30)
-        assert ready, "no start-up line"
-        line = process.stdout.readline().strip()
         assert line == f"armd emulate: STS bus with servos [1] on {link}, return delay 500 us"
         with serial.Serial(str(link), 1_000_000, timeout=0.02) as port:
             assert read_value(port, 1, "return_delay") == 250  # 2 us units
