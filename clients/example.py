@@ -7,6 +7,7 @@ Run a daemon first (``armd``), then: ``python clients/example.py``.
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 
@@ -40,6 +41,7 @@ def main() -> None:
         show("reached", arm.state())
 
         goal = arm.home(wait=False)  # returns at once; the arm moves on
+        time.sleep(0.5)
         show("on the way", arm.state())
         goal.wait(timeout=20)
         show("home", arm.state())

@@ -142,6 +142,19 @@ def test_goal_life_cycle_and_preemption_events() -> None:
     assert modes == ["moving", "stopping", "idle"]
 
 
+def test_a_host_pause_mid_motion_is_not_a_tracking_failure() -> None:
+    """After a pause the setpoint takes a long step; the reading answers the previous one."""
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        sink.stall_at, sink.stall = 150, 0.4  # 0.3 s into a fast move: a 0.4 s pause
+        goal = loop.submit(JointGoal(TARGET))
+        await asyncio.sleep(3.0)
+        assert [e["status"] for e in sink.goal_events(goal)] == ["active", "succeeded"]
+
+    loop, sink, _ = run_loop(script)
+    assert loop.stats.missed >= 150  # the pause did skip ticks mid-motion
+    assert not any(s.faults for s in sink.states)
+
+
 PUSHED = (0.2, 0.8, -1.0, 1.2, 1.0, -0.2)  # where the arm ends up while the bus is down
 
 

@@ -7,10 +7,12 @@ One tick, on the clock's grid:
    stop first (it cancels what arrived before it), then the rest in order,
    each planned from the commanded state at this tick, so motion stays
    continuous;
-3. sample the active motion at the tick's grid time (trajectory time follows
+3. compare the reading with the setpoint written last tick (the one it
+   answers): a joint that does not follow ends the motion;
+4. sample the active motion at the tick's grid time (trajectory time follows
    the wall clock: a missed tick is a longer step, not a lag);
-4. check the setpoint (finite, inside position limits) and write it;
-5. advance the goal's life cycle and publish state (every ``state_decimation``
+5. check the setpoint (finite, inside position limits) and write it;
+6. advance the goal's life cycle and publish state (every ``state_decimation``
    ticks) through the sink.
 
 The loop owns the state machine (:class:`Mode`) and never knows which backend
@@ -458,11 +460,11 @@ class ControlLoop:
             await self._try_recover(t, measured)
         self._apply_requests(t)  # also in fault: goals get their answer, stops succeed
         if self.mode is not Mode.FAULT:
+            self._check_following(t)  # the reading answers the setpoint written last tick
             setpoint = self._current(t)
             if self._check(setpoint):
                 self._setpoint = setpoint
                 await self._write(setpoint)
-            self._check_following(t)
             self._advance_goal(t)
             self._advance_gripper(t)
         self._publish(t)
