@@ -36,6 +36,7 @@ SUBCOMMANDS = {
     "bench": "armd.bench",
     "scan": "armd.bus.scan",
     "calibrate": "armd.bus.calibrate",
+    "setup-servos": "armd.bus.setup",
     "emulate": "armd.bus.emulator",
     "doctor": "armd.doctor",
     "echo": "armd.api.browse:echo_main",

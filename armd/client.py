@@ -76,6 +76,9 @@ class ArmState:
             ``session``), or None while nobody holds it.
         stops: stop requests applied so far.
         intake: what ingestion dropped or refused (counters), or None.
+        protection: the servos' protection (``torque_limit`` per joint as a
+            fraction of full torque, ``released`` and ``hot`` joint names,
+            ``holding`` a grasp), or None from a daemon that sends none.
     """
 
     t: float
@@ -99,6 +102,7 @@ class ArmState:
     control: dict[str, Any] | None = None
     stops: int = 0
     intake: dict[str, Any] | None = field(default=None, repr=False)
+    protection: dict[str, Any] | None = None
 
     @classmethod
     def from_wire(cls, m: dict[str, Any]) -> ArmState:
@@ -112,6 +116,7 @@ class ArmState:
             ddq_cmd=np.array(m.get("ddq_cmd", [])),
             backend=m.get("backend"), stream=m.get("stream"), control=m.get("control"),
             stops=int(m.get("stops") or 0), intake=m.get("intake"),
+            protection=m.get("protection"),
         )
 
 

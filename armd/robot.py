@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from armd.errors import ConfigError
+from armd.errors import ConfigError, PacketError
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -189,6 +189,10 @@ class Bus:
         latency: allowance per reply for return delay and adapter latency [s].
         retries: attempts after the first for a failed transaction.
         health_every: read temperature and voltage every this many bus cycles.
+        model: the servo model every joint needs (``STS3215``), or None for any.
+        settings: register values (``return_delay``: 0) ``armd setup-servos``
+            writes into every servo, as ``(name, value)`` pairs.
+        joint_settings: per joint name, values that replace or add to ``settings``.
     """
 
     protocol: str
@@ -197,6 +201,14 @@ class Bus:
     latency: float = 0.005
     retries: int = 2
     health_every: int = 25
+    model: str | None = None
+    settings: tuple[tuple[str, int], ...] = ()
+    joint_settings: tuple[tuple[str, tuple[tuple[str, int], ...]], ...] = ()
+
+    def settings_of(self, joint: str) -> dict[str, int]:
+        """The register values joint ``joint``'s servo is set up with."""
+        own = dict(self.joint_settings).get(joint, ())
+        return {**dict(self.settings), **dict(own)}
 
 
 @dataclass(frozen=True)
@@ -207,11 +219,40 @@ class Gripper:
         joint: its joint name (it must not move the tool frame).
         open: joint position when open [rad].
         closed: joint position when closed [rad].
+        grasp_torque: its torque limit while it moves and grasps, a fraction of
+            the servo's full torque (0, 1].
+        hold_torque: its torque limit once it holds a grasped object (0, grasp_torque].
     """
 
     joint: str
     open: float
     closed: float
+    grasp_torque: float = 0.5
+    hold_torque: float = 0.25
+
+
+@dataclass(frozen=True)
+class Protection:
+    """Stall and temperature protection of the servos (the ``[protection]`` table).
+
+    Attributes:
+        enabled: on by default; off only for a backend that must not be second-guessed.
+        stall_load: a joint held still at this load or more, a fraction of full
+            torque (0, 1], ...
+        stall_time: ... for this long [s] is released: commanded where it is,
+            its torque limited.
+        stall_torque: the released joint's torque limit (0, 1] (raised to what
+            holding the arm up takes, as measured once it is released), until
+            the next motion.
+        max_temperature: a servo at this temperature [°C] or over ends the goals
+            that drive it, and refuses new ones until 5 °C cooler.
+    """
+
+    enabled: bool = True
+    stall_load: float = 0.8
+    stall_time: float = 0.5
+    stall_torque: float = 0.5
+    max_temperature: float = 65.0
 
 
 @dataclass(frozen=True)
@@ -239,6 +280,7 @@ class Robot:
         gripper: the gripper, if the robot has one.
         bus: its servo bus map, if it can run on real servos.
         policies: what it does when its controller goes away.
+        protection: stall and temperature protection of its servos.
         package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
@@ -260,6 +302,7 @@ class Robot:
     gripper: Gripper | None = None
     bus: Bus | None = None
     policies: Policies = Policies()
+    protection: Protection = Protection()
     package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
@@ -360,7 +403,7 @@ def load_robot(name_or_path: str) -> Robot:
 #: The keys robot.toml may have at its top level.
 TOP_LEVEL_KEYS = ("name", "model", "tool_frame", "rate", "home", "goal_tolerance", "settle_time",
                   "following_tolerance", "package_dirs", "joints", "workspace", "cartesian",
-                  "servo", "gripper", "bus", "policies")
+                  "servo", "gripper", "bus", "policies", "protection")
 
 
 class _Problems:
@@ -425,6 +468,8 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
                                                 0.2),
         "workspace": problems.attempt(_parse_workspace, raw.get("workspace", {}), where),
         "cartesian": problems.attempt(_parse_cartesian, raw.get("cartesian", {}), where),
+        "protection": problems.attempt(_parse_protection, raw.get("protection", {}), where,
+                                       default=Protection()),
         "package_dirs": problems.attempt(_get_package_dirs, raw, root, where, default=()),
     }
     model_path = problems.attempt(_get_model, raw, root, where)
@@ -436,7 +481,7 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         fields["servo"], fields["servos"] = problems.attempt(
             _parse_servos, raw, names, facts, model_path, where, default=(Servo(), ()))
         fields["gripper"] = problems.attempt(_parse_gripper, raw.get("gripper"), joints, where)
-        fields["bus"] = problems.attempt(_parse_bus, raw.get("bus"), len(joints), where)
+        fields["bus"] = problems.attempt(_parse_bus, raw.get("bus"), names, where)
         fields["policies"] = problems.attempt(_parse_policies, raw.get("policies", {}), joints,
                                               where)
     problems.raise_any()
@@ -564,20 +609,53 @@ def _parse_gripper(table: Any, joints: tuple[Joint, ...], where: str) -> Gripper
     if table is None:
         return None
     here = f"{where}: [gripper]"
-    if not isinstance(table, dict) or set(table) != {"joint", "open", "closed"}:
+    if not isinstance(table, dict) or not {"joint", "open", "closed"} <= set(table):
         raise ConfigError(f"{here} must be a table with joint, open and closed")
     joint = next((j for j in joints if j.name == table["joint"]), None)
     if joint is None:
         raise ConfigError(f"{here}: joint {table['joint']!r} is not one of the robot's joints")
     problems = _Problems(where)
+    _unknown_keys(table, sorted(Gripper.__dataclass_fields__), here, problems)
     for key in ("open", "closed"):
         value = table[key]
         low, high = joint.position
         if not _is_number(value) or not low <= value <= high:
             problems.note(f"{here}: {key} = {value!r} must be inside {joint.name}'s "
                           f"limits {list(joint.position)} rad")
+    grasp = problems.attempt(_fraction, table, "grasp_torque", here, Gripper.grasp_torque)
+    hold = problems.attempt(_fraction, table, "hold_torque", here, Gripper.hold_torque)
+    if grasp is not None and hold is not None and hold > grasp:
+        problems.note(f"{here}: hold_torque {hold} must not exceed grasp_torque {grasp}")
     problems.raise_any()
-    return Gripper(joint.name, float(table["open"]), float(table["closed"]))
+    return Gripper(joint.name, float(table["open"]), float(table["closed"]), grasp, hold)
+
+
+def _parse_protection(table: Any, where: str) -> Protection:
+    here = f"{where}: [protection]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    problems = _Problems(where)
+    _unknown_keys(table, sorted(Protection.__dataclass_fields__), here, problems)
+    enabled = table.get("enabled", True)
+    if not isinstance(enabled, bool):
+        problems.note(f"{here}: enabled must be true or false, got {enabled!r}")
+    values = {name: problems.attempt(_fraction, table, name, here,
+                                     getattr(Protection, name))
+              for name in ("stall_load", "stall_torque")}
+    values["stall_time"] = problems.attempt(_positive, table, "stall_time", here,
+                                            Protection.stall_time)
+    values["max_temperature"] = problems.attempt(_positive, table, "max_temperature", here,
+                                                 Protection.max_temperature)
+    problems.raise_any()
+    return Protection(enabled=enabled, **values)
+
+
+def _fraction(table: dict[str, Any], key: str, here: str, default: float) -> float:
+    """``table[key]`` as a fraction in (0, 1], or ``default`` when absent."""
+    value = table.get(key, default)
+    if not _is_number(value) or not 0 < value <= 1:
+        raise ConfigError(f"{here}: {key} must be a fraction in (0, 1], got {value!r}")
+    return float(value)
 
 
 def _parse_cartesian(table: Any, where: str) -> CartesianLimits:
@@ -621,23 +699,24 @@ def _parse_park(park: Any, joints: tuple[Joint, ...], here: str) -> tuple[float,
     return tuple(float(x) for x in park)
 
 
-def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:
+def _parse_bus(table: Any, joints: list[str], where: str) -> Bus | None:
     if table is None:
         return None
     here = f"{where}: [bus]"
     if not isinstance(table, dict):
         raise ConfigError(f"{here} must be a table")
     problems = _Problems(where)
-    _unknown_keys(table, sorted(Bus.__dataclass_fields__), here, problems)
+    fields = set(Bus.__dataclass_fields__) - {"joint_settings"}
+    _unknown_keys(table, sorted(fields), here, problems)
     protocol: Any = table.get("protocol")
     if protocol not in BUS_PROTOCOLS:
         problems.note(f"{here}: protocol must be one of {', '.join(BUS_PROTOCOLS)}, "
                       f"got {protocol!r}")
     ids: Any = table.get("ids")
-    if (not isinstance(ids, list) or len(ids) != dof
+    if (not isinstance(ids, list) or len(ids) != len(joints)
             or not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= 253
                        for i in ids) or len(set(ids)) != len(ids)):
-        problems.note(f"{here}: ids must be {dof} distinct servo ids 0..253 in joint "
+        problems.note(f"{here}: ids must be {len(joints)} distinct servo ids 0..253 in joint "
                       f"order, got {ids!r}")
     numbers: dict[str, Any] = {}
     for name, kind in (("baud", int), ("retries", int), ("health_every", int),
@@ -648,9 +727,62 @@ def _parse_bus(table: Any, dof: int, where: str) -> Bus | None:
                 problems.note(f"{here}: {name} must be a number >= 0, got {value!r}")
             else:
                 numbers[name] = kind(value)
+    from armd.bus import feetech  # here: armd.bus imports this module
+
+    model = table.get("model")
+    if model is not None and model not in feetech.MODELS.values():
+        problems.note(f"{here}: model must be one of {', '.join(feetech.MODELS.values())}, "
+                      f"got {model!r}")
+    settings = problems.attempt(_parse_settings, table.get("settings", {}), protocol, joints,
+                                f"{here}.settings", default=((), ()))
     problems.raise_any()
     numbers.setdefault("baud", 115_200 if protocol == "pwm" else 1_000_000)
-    return Bus(protocol=protocol, ids=tuple(ids), **numbers)
+    return Bus(protocol=protocol, ids=tuple(ids), model=model, settings=settings[0],
+               joint_settings=settings[1], **numbers)
+
+
+_Settings = tuple[tuple[str, int], ...]
+
+
+def _parse_settings(table: Any, protocol: str, joints: list[str], here: str
+                    ) -> tuple[_Settings, tuple[tuple[str, _Settings], ...]]:
+    """``[bus.settings]``: register values for every servo, and tables per joint name."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table of register = value")
+    problems = _Problems(here)
+    shared = {k: v for k, v in table.items() if not isinstance(v, dict)}
+    per_joint = {k: v for k, v in table.items() if isinstance(v, dict)}
+    for name in sorted(set(per_joint) - set(joints)):
+        problems.note(f"{here}.{name}: {name!r} is not one of the robot's joints")
+    values = problems.attempt(_setting_values, shared, protocol, here, default=())
+    own = tuple((name, problems.attempt(_setting_values, per_joint[name], protocol,
+                                        f"{here}.{name}", default=()))
+                for name in joints if name in per_joint)
+    problems.raise_any()
+    return values, own
+
+
+def _setting_values(table: dict[str, Any], protocol: str, here: str) -> _Settings:
+    """Register values, each checked against the servo family's control table."""
+    from armd.bus import feetech
+    if table and protocol not in feetech.PROTOCOLS:
+        raise ConfigError(f"{here}: settings need an sts or scs bus, not {protocol!r}")
+    problems = _Problems(here)
+    values = []
+    for name, value in table.items():
+        try:
+            register = feetech.setting(feetech.PROTOCOLS[protocol], name)
+        except PacketError as exc:
+            problems.note(f"{here}: {exc}")
+            continue
+        low, high = register.limits
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+            problems.note(f"{here}: {name} must be a whole number in [{low}, {high}], "
+                          f"got {value!r}")
+            continue
+        values.append((name, value))
+    problems.raise_any()
+    return tuple(values)
 
 
 def _parse_table(table: Any, default: Any, here: str) -> Any:

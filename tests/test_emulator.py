@@ -6,6 +6,7 @@ and generous deadlines: the machines are shared and noisy.
 
 from __future__ import annotations
 
+import asyncio
 import os
 import select
 import signal
@@ -19,6 +20,7 @@ import pytest
 import serial
 
 from armd.bus import feetech
+from armd.bus.client import BusClient
 from armd.bus.emulator import VirtualBus
 from armd.bus.feetech import REGISTERS, ServoError
 from armd.errors import PacketError
@@ -502,3 +504,31 @@ def test_factory_registers_are_writable_and_feedback_is_not(bus: VirtualBus,
     assert read_value(port, 1, "maximum_acceleration") == 150
     write_value(port, 1, "present_position", 7)  # feedback: ignored
     assert read_value(port, 1, "present_position") == 1000
+
+
+def test_the_p_coefficient_sets_how_hard_a_held_servo_pushes(bus: VirtualBus,
+                                                            port: serial.Serial) -> None:
+    bus.block(1)
+    write_value(port, 1, "goal_position", 1050)  # 50 ticks on: at P 32, 8 per tick
+    assert read_value(port, 1, "present_load") == 400
+    write_value(port, 1, "lock", 0)
+    write_value(port, 1, "p_coefficient", 16)  # softer, as LeRobot sets its arms
+    assert read_value(port, 1, "present_load") == 200
+    write_value(port, 1, "torque_limit", 150)
+    assert read_value(port, 1, "present_load") == 150  # capped by the torque limit
+
+
+def test_a_late_reply_to_an_earlier_request_is_not_taken_for_the_answer(
+        bus: VirtualBus) -> None:
+    async def exchange() -> int:
+        client = BusClient(bus.port, latency=0.05, retries=2)
+        await client.open()
+        try:
+            client.send(feetech.ping(1))  # its answer arrives during the read below
+            values, _ = await client.read(1, "max_torque", 2)
+            return values["max_torque"]
+        finally:
+            client.close()
+
+    bus.reply_delay(0.005)
+    assert asyncio.run(exchange()) == 1000

@@ -21,7 +21,7 @@ import pytest
 from armd.bus.emulator import VirtualBus
 from armd.bus.feetech import ServoError
 from armd.client import Arm, ArmState
-from armd.errors import NotConnected
+from armd.errors import GoalFailed, NotConnected
 from armd.robot import load_robot
 from tests.conftest import REPO, free_port, wait_for_state
 
@@ -183,3 +183,75 @@ def test_a_bus_slower_than_the_loop_runs_every_other_tick_and_says_so(
     serial.bus.clear_faults()
     fast = wait_for_state(serial.arm, lambda s: s.raw["backend"]["every"] == 1, timeout=15)
     assert fast.raw["backend"]["rate"] > 0.8 * 250
+
+
+def wait_until(check: Callable[[], bool], timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, "not within the time"
+        time.sleep(0.02)
+
+
+def test_a_blocked_joint_is_released_and_stays_cool_for_a_minute(serial: SerialDaemon) -> None:
+    bus, arm = serial.bus, serial.arm
+    assert arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
+    events: list[dict[str, Any]] = []
+    unsubscribe = arm.on_event(events.append)
+    bus.block(2)  # shoulder_lift jammed: a goal 0.18 rad on pushes at full torque
+    target = list(GOAL)
+    target[1] += 0.18  # within following_tolerance (0.2 rad): only the load tells
+    with pytest.raises(GoalFailed) as failed:
+        arm.move_joints(target, speed=0.5, timeout=20)
+    assert failed.value.reason.startswith("joint shoulder_lift stalled: held still at")
+    wait_until(lambda: bus.read_register(2, "torque_limit") == 500)  # stall_torque, 50 %
+    state = wait_for_state(arm, lambda s: s.mode == "idle")
+    assert state.protection is not None and state.protection["released"] == ["shoulder_lift"]
+    assert abs(bus.read_register(2, "present_load")) <= 20  # commanded where it is: no push
+    bus.elapse(60.0)  # a minute of emulated time, blocked
+    assert bus.read_register(2, "present_temperature") < 35  # at full torque: about 80 °C
+    assert bus.read_register(2, "status") == 0  # no overload, no overheat
+    assert arm.state().mode == "idle" and not arm.state().faults
+    stalled = [e for e in events if e["kind"] == "protection" and e["status"] == "stalled"]
+    assert stalled[0]["joint"] == "shoulder_lift" and stalled[0]["load"] >= 0.8
+    assert stalled[0]["temperature"] is not None
+    unsubscribe()
+    bus.block(2, False)
+    assert arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
+    assert bus.read_register(2, "torque_limit") == 1000  # full torque for the next motion
+
+
+def test_a_grasp_is_held_at_a_quarter_torque_for_a_minute_without_heating(
+        serial: SerialDaemon) -> None:
+    bus, arm = serial.bus, serial.arm
+    assert bus.read_register(6, "torque_limit") == 500  # the gripper grasps at 50 %
+    assert arm.gripper("open", timeout=10).status == "succeeded"
+    closing = arm.gripper("close", speed=0.5, wait=False)
+    wait_until(lambda: arm.state().q[5] < 0.8)
+    bus.block(6)  # the jaws meet an object
+    assert closing.wait(10) == "succeeded"
+    wait_until(lambda: bus.read_register(6, "torque_limit") == 250)  # held at 25 %
+    state = arm.state()
+    assert state.protection is not None and state.protection["holding"] is True
+    bus.elapse(60.0)  # a minute of emulated time, holding
+    assert 100 <= abs(bus.read_register(6, "present_load")) <= 250  # it still squeezes
+    assert bus.read_register(6, "present_temperature") < 35  # at 50 %: about 40 °C
+    assert arm.state().mode != "fault"
+    bus.block(6, False)
+    assert arm.gripper("open", timeout=10).status == "succeeded"
+    assert bus.read_register(6, "torque_limit") == 500
+
+
+def test_a_hot_servo_ends_the_goal_driving_it(serial: SerialDaemon) -> None:
+    bus, arm = serial.bus, serial.arm
+    moving = arm.move_joints(SO101.home, speed=0.3, wait=False)
+    time.sleep(0.3)
+    bus.set_temperature(3, 68.0)  # elbow_flex, after hard use
+    with pytest.raises(GoalFailed) as failed:
+        moving.wait(10)
+    assert failed.value.reason.startswith("joint elbow_flex's servo is at 68 °C")
+    with pytest.raises(GoalFailed) as refused:
+        arm.move_joints(GOAL, timeout=10)
+    assert refused.value.reason.startswith("refused: the servo of elbow_flex is at or over")
+    bus.set_temperature(3, 45.0)
+    wait_until(lambda: arm.state().protection["hot"] == [])  # type: ignore[index]
+    assert arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"

@@ -183,7 +183,7 @@ def test_model_numbers_name_the_servos_feetech_gives_them() -> None:
 def test_a_stalled_servo_trips_its_overload_protection(bus: VirtualBus,
                                                        sdk: tuple[Any, Any]) -> None:
     port, packets = sdk
-    bus.block(1)  # jammed: the goal 900 ticks away asks for 90 % of the torque
+    bus.block(1)  # jammed: the goal 900 ticks away asks for all of the torque
     ok(packets.write2ByteTxRx(port, 1, ADDRESS["goal_position"], 1900))
     current, _, error = packets.read2ByteTxRx(port, 1, ADDRESS["present_current"])
     assert error == 0 and current * 6.5e-3 > 2.0  # [A]: near the stall current
@@ -204,7 +204,7 @@ def test_a_grasp_held_for_a_minute_heats_the_servo_until_it_overheats(
         bus: VirtualBus, sdk: tuple[Any, Any]) -> None:
     port, packets = sdk
     bus.block(2)  # an object in the gripper: 75 % of the torque, under the overload level
-    ok(packets.write2ByteTxRx(port, 2, ADDRESS["goal_position"], 2750))
+    ok(packets.write2ByteTxRx(port, 2, ADDRESS["goal_position"], 2094))  # 94 ticks on, P 32
     temperatures = []
     for _ in range(6):  # ten seconds at a time
         bus.elapse(10.0)

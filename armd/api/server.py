@@ -89,6 +89,7 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "backend": sample.backend,
         "stream": sample.stream,
         "stops": sample.stops,
+        "protection": sample.protection,
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,

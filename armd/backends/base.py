@@ -18,10 +18,16 @@ class JointState(NamedTuple):
     Attributes:
         q: positions [rad], in the robot's joint order.
         dq: velocities [rad/s].
+        load: each joint's load, signed, as a fraction of its full torque [-1, 1];
+            None when the backend cannot measure it.
+        temperature: each joint's servo temperature [°C], NaN where not (yet)
+            read; None when the backend has no thermometers.
     """
 
     q: FloatArray
     dq: FloatArray
+    load: FloatArray | None = None
+    temperature: FloatArray | None = None
 
 
 class Backend(ABC):
@@ -69,6 +75,13 @@ class Backend(ABC):
         """Switch the actuators' torque off (the arm is parked); False if it cannot.
 
         Called only once the arm rests in its park pose, never to stop it.
+        """
+        return False
+
+    def limit_torque(self, joint: int, fraction: float) -> bool:
+        """Cap joint ``joint``'s torque at ``fraction`` of its full torque; False if it cannot.
+
+        1.0 restores the full torque.  Called from the loop's tick: it must be quick.
         """
         return False
 

@@ -13,6 +13,12 @@ motion resumes only on a new goal.
 Start-up reads every servo before commanding any: the first goal position
 written is where each servo already is, then torque is switched on.  Closing
 leaves torque on, holding the arm: a gravity-loaded arm must never drop.
+
+The state read carries each servo's load (every cycle) and temperature (with
+the health read) for the loop's stall and heat protection, and the loop's
+torque limits go to each STS servo's ``torque_limit`` register (an SCS servo
+has none), re-applied whenever the port is opened again, as are the RAM
+registers of ``[bus.settings]`` (``armd setup-servos`` writes the EEPROM ones).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import numpy as np
 from armd.backends.base import Backend, JointState
 from armd.bus.calibration import Calibration, TickMap
 from armd.bus.client import BusClient
-from armd.bus.feetech import PROTOCOLS, ServoError
+from armd.bus.feetech import PROTOCOLS, ServoError, table
 from armd.errors import BackendError, BusError, ConfigError, ServoAlarm
 from armd.robot import Bus, FloatArray, Robot
 
@@ -43,6 +49,8 @@ BUS_SHARE = 0.8
 FAST_READ = 6
 #: ... and with voltage and temperature.
 HEALTH_READ = 8
+#: Full scale of ``present_load`` and ``torque_limit`` [0.1 % of the servo's maximum torque].
+FULL_SCALE = 1000
 
 
 class ServoHealth:
@@ -112,6 +120,9 @@ class BusBackend(Backend):
         self._ready = False  # opened, servos checked and holding: ticks may use the bus
         # Torque switched off (parked): on an STS servo a goal write would switch it on again.
         self._relaxed = False
+        self._can_limit = "torque_limit" in table(PROTOCOLS[bus.protocol])
+        self._torque_limit = [1.0] * robot.dof  # per joint, of its maximum torque, as last asked
+        self._max_torque = [FULL_SCALE] * robot.dof  # each servo's max_torque [0.1 % of stall]
 
     # -- Backend ---------------------------------------------------------------
 
@@ -135,7 +146,8 @@ class BusBackend(Backend):
         ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
         speed = np.array([values[i]["present_speed"] for i in self.map.ids], dtype=float)
         self._last_ticks = ticks
-        self._last = JointState(self.map.to_radians(ticks), self.map.speed_to_radians(speed))
+        self._last = JointState(self.map.to_radians(ticks), self.map.speed_to_radians(speed),
+                                self._loads(), self._temperatures())
         self._note_cycle(time.monotonic() - started)
         return self._last
 
@@ -155,6 +167,18 @@ class BusBackend(Backend):
         with contextlib.suppress(Exception):  # the stop path never raises
             hold = [round(float(x)) for x in ticks]
             self.client.sync_write("goal_position", dict(zip(self.map.ids, hold, strict=True)))
+
+    def limit_torque(self, joint: int, fraction: float) -> bool:  # noqa: D102
+        if not self._can_limit:
+            return False
+        self._torque_limit[joint] = min(max(fraction, 0.0), 1.0)
+        if self.client.is_open:  # else _open() writes it
+            try:
+                self.client.sync_write("torque_limit",
+                                       {self.map.ids[joint]: self._limit_register(joint)})
+            except BusError as exc:  # the next read finds the port gone and re-opens it
+                log.warning("could not limit %s's torque: %s", self.robot.joint_names[joint], exc)
+        return True
 
     def relax(self) -> bool:  # noqa: D102
         if not self.client.is_open:
@@ -212,9 +236,14 @@ class BusBackend(Backend):
             values = await self._read_all(HEALTH_READ)
             ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
             self._last_ticks = ticks
-            self._last = JointState(self.map.to_radians(ticks), np.zeros(self.robot.dof))
+            self._last = JointState(self.map.to_radians(ticks), np.zeros(self.robot.dof),
+                                    self._loads(), self._temperatures())
             hold = dict(zip(self.map.ids, (int(x) for x in ticks), strict=True))
             self.client.sync_write("goal_position", hold)  # first command: where it is
+            self._write_ram_settings()
+            if self._can_limit:
+                self.client.sync_write("torque_limit", {
+                    i: self._limit_register(joint) for joint, i in enumerate(self.map.ids)})
             self.client.sync_write("torque_enable", dict.fromkeys(self.map.ids, 1))
             self._ready = True
         except BaseException:
@@ -222,8 +251,8 @@ class BusBackend(Backend):
             raise
 
     async def _check_servos(self) -> None:
-        """Ping every servo; check the homing offsets a LeRobot calibration assumes."""
-        for health in self.health:
+        """Ping every servo; read its maximum torque; check a LeRobot calibration's offsets."""
+        for joint, health in enumerate(self.health):
             try:
                 await self.client.ping(health.id)
             except BusError as exc:
@@ -231,6 +260,8 @@ class BusBackend(Backend):
                     f"servo {health.id} ({health.joint}) does not answer on {self.client.port} "
                     f"at {self.bus.baud} baud: check its power and cable, the baud rate and "
                     f"its id (`armd scan`)") from exc
+            values, _ = await self.client.read(health.id, "max_torque", 2)
+            self._max_torque[joint] = max(1, values["max_torque"])
             expected = self.calibration.joints[health.joint].homing_offset
             if expected is not None:
                 values, _ = await self.client.read(health.id, "homing_offset", 2)
@@ -239,6 +270,14 @@ class BusBackend(Backend):
                         f"servo {health.id} ({health.joint}) has homing offset "
                         f"{values['homing_offset']}, the calibration expects {expected}: this "
                         f"calibration was made for another arm or the servo was re-homed")
+
+    def _write_ram_settings(self) -> None:
+        """``[bus.settings]`` values of RAM registers (``acceleration``): lost at power-off."""
+        registers = table(PROTOCOLS[self.bus.protocol])
+        for servo, joint in zip(self.map.ids, self.robot.joint_names, strict=True):
+            for name, value in self.bus.settings_of(joint).items():
+                if not registers[name].eeprom:
+                    self.client.sync_write(name, {servo: value})
 
     def _reopen_in_background(self) -> None:
         if self._reopening is None or self._reopening.done():
@@ -291,7 +330,7 @@ class BusBackend(Backend):
     def _note(self, health: ServoHealth, registers: dict[str, int], error: ServoError) -> None:
         health.errors = error.describe()
         if "present_load" in registers:
-            health.load = registers["present_load"] / 1000.0
+            health.load = registers["present_load"] / FULL_SCALE
         if "present_voltage" in registers:
             health.voltage = registers["present_voltage"] / 10.0
         if "present_temperature" in registers:
@@ -299,6 +338,20 @@ class BusBackend(Backend):
         if error:
             raise ServoAlarm(f"servo {health.id} ({health.joint}) reports {health.errors}",
                              health.id, int(error))
+
+    def _limit_register(self, joint: int) -> int:
+        """``torque_limit`` for ``joint``'s limit [0.1 % of stall torque]."""
+        return round(self._torque_limit[joint] * self._max_torque[joint])
+
+    def _loads(self) -> FloatArray:
+        """Each joint's load, signed, as a fraction of its servo's maximum torque."""
+        return np.array([h.load * FULL_SCALE / m for h, m in zip(self.health, self._max_torque,
+                                                                  strict=True)])
+
+    def _temperatures(self) -> FloatArray:
+        """Each joint's servo temperature [°C], NaN before the first health read."""
+        return np.array([math.nan if h.temperature is None else h.temperature
+                         for h in self.health])
 
     def _goal_ticks(self, q: FloatArray) -> list[int]:
         """Goal positions [ticks], never beyond the calibrated range."""

@@ -4,6 +4,8 @@ Physics runs on the model's own timestep (1 ms for desk6), stepped until the
 simulated clock reaches the tick's time, so a control tick advances exactly
 the time that passed, and a late or missed tick is caught up, not lost.
 Servos are the model's position actuators: the loop writes their targets.
+Their force against its limit (``forcerange``) is the load state reports, and
+the loop's torque limits scale that range.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ class SimBackend(Backend):
         self._qvel = _index([self._joint(name).dofadr[0] for name in robot.joint_names])
         self._ctrl = _index([self._actuator_for(name) for name in robot.joint_names])
         self._timestep = float(self.model.opt.timestep)
+        limited = self.model.actuator_forcelimited[self._ctrl].astype(bool)
+        #: each actuator's full force [N.m], inf where the model sets no forcerange
+        self._full_force = np.where(limited, np.abs(self.model.actuator_forcerange[self._ctrl, 1]),
+                                    np.inf)
         self._initial = np.array(robot.home if initial_q is None else initial_q, dtype=float)
         self._want_viewer = viewer
         self._viewer: Any = None
@@ -94,6 +100,14 @@ class SimBackend(Backend):
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
         self.data.ctrl[self._ctrl] = q
 
+    def limit_torque(self, joint: int, fraction: float) -> bool:  # noqa: D102
+        full = self._full_force[joint]
+        if not np.isfinite(full):
+            return False
+        actuator = np.arange(self.model.nu)[self._ctrl][joint]
+        self.model.actuator_forcerange[actuator] = (-full * fraction, full * fraction)
+        return True
+
     def stop(self) -> None:  # noqa: D102
         try:
             self.data.ctrl[self._ctrl] = self.data.qpos[self._qpos]
@@ -115,7 +129,9 @@ class SimBackend(Backend):
         return float(self.data.time)
 
     def _state(self) -> JointState:
-        return JointState(self.data.qpos[self._qpos].copy(), self.data.qvel[self._qvel].copy())
+        load = self.data.actuator_force[self._ctrl] / self._full_force
+        return JointState(self.data.qpos[self._qpos].copy(), self.data.qvel[self._qvel].copy(),
+                          load)
 
     def _sync_viewer(self, t: float) -> None:
         if self._viewer is None or t - self._last_sync < VIEWER_PERIOD:

@@ -175,7 +175,9 @@ class BusClient:
         """
         for _ in range(self.retries + 1):
             for status in await self.transact(request, 1, reply_size):
-                if status.servo_id == servo_id:
+                # the right servo and size: a late reply to an earlier request is not the answer
+                if status.servo_id == servo_id and len(status.params) == \
+                        reply_size - feetech.MIN_PACKET:
                     return status
             self.timeouts += 1
         raise BusTimeout(f"servo {servo_id} did not answer {what} on {self.port} "
@@ -196,15 +198,12 @@ class BusClient:
             (the registers wholly inside the bytes read, the status).
 
         Raises:
-            BusTimeout: no answer.  PacketError: an answer of the wrong size.
+            BusTimeout: no answer of the right size.
         """
         register = feetech.register_of(self.protocol, first)
         request = feetech.read(servo_id, register.address, length)
         size = feetech.MIN_PACKET + length
         status = await self._one(servo_id, request, size, f"a read of {first}")
-        if len(status.params) != length:
-            raise PacketError(f"servo {servo_id} sent {len(status.params)} bytes of {first}, "
-                              f"expected {length}")
         return feetech.decode_block(register, status.params, self.protocol), status
 
     async def write(self, servo_id: int, name: str, value: int) -> Status:

@@ -26,6 +26,11 @@ Deliberate choices, where real hardware varies:
   middle of the turn (2048 of 4096) by adjusting ``homing_offset``.
 * A broadcast PING is answered by every present servo in id order (a real bus
   needs distinct return delays for that; ``armd scan`` relies on unicast).
+  Servos that share an id (a new kit's, all at id 1: :meth:`VirtualBus.kit`)
+  answer at once and their replies collide: the bytes arrive garbled.
+* A servo hears only requests sent at its baud rate (``baud_rate``, address
+  6), read from the pty's line settings as the client set them; a rate the
+  pty cannot name (250 and 128 kbaud) reaches every servo.
 * SYNC_READ replies follow the order of the ids in the request; an absent
   servo leaves a gap.
 * A servo whose response status level (address 8) is 0 answers only PING and
@@ -58,6 +63,7 @@ import select
 import signal
 import sys
 import tempfile
+import termios
 import threading
 import time
 import tty
@@ -83,8 +89,9 @@ DEFAULT_SPEED = 3400.0
 DEFAULT_ACCELERATION = 50_000.0
 #: Unit of the ``acceleration`` register [ticks/s^2].
 ACCELERATION_UNIT = 100.0
-#: Load per tick of error between goal and position [0.1 % of max torque / tick].
-LOAD_PER_TICK = 1.0
+#: Load per tick of error between goal and position, per unit of ``p_coefficient``
+#: [0.1 % of max torque / tick]: the default 32 gives full torque 125 ticks (11°) off.
+LOAD_PER_P_TICK = 0.25
 #: Longest integration step of the dynamics [s].
 STEP_S = 0.002
 #: Poll period of the serving thread: dynamics advance at least this often [s].
@@ -126,6 +133,12 @@ TORQUE_ENABLE = REGISTERS["torque_enable"].address
 GOAL_POSITION = REGISTERS["goal_position"].address
 #: ``torque_enable`` value that makes the present position the middle of the turn.
 SET_MIDDLE = 128
+
+#: Return delay of a servo as the factory ships it [2 µs]: 500 µs.
+FACTORY_RETURN_DELAY = 250
+#: The pty's line speed code -> baud rate [bit/s], for the rates a servo can be set to.
+_LINE_RATES = {code: rate for rate in feetech.BAUD_RATES.values()
+               if (code := getattr(termios, f"B{rate}", None)) is not None}
 
 #: Power-on values of the control table beyond those derived from the constructor.
 _DEFAULTS = {
@@ -387,7 +400,8 @@ class _Servo:
         torque = bool(self.get("torque_enable"))
         error = self._goal() - self._frame() if torque else 0.0
         cap = min(1000, self._torque_limit())
-        load = round(min(max(error * LOAD_PER_TICK, -cap), cap))
+        stiffness = LOAD_PER_P_TICK * self.get("p_coefficient")
+        load = round(min(max(error * stiffness, -cap), cap))
         self.set("present_position", self.position)
         self.set("present_speed", round(self.speed))
         self.set("present_load", load)
@@ -483,6 +497,42 @@ class VirtualBus:
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = -1, -1
         self._last = time.monotonic()
+        self._line_rate: int | None = None  # the client's baud rate, if the pty names it
+
+    @classmethod
+    def kit(cls, models: Sequence[int], protocol: Protocol = STS,
+            link: str | Path | None = None) -> VirtualBus:
+        """Servos as a new kit's box holds them: all at id 1, 1 Mbaud, 500 µs return delay.
+
+        None is plugged in: :meth:`plug` connects some of them.
+
+        Args:
+            models: each servo's model number (777: STS3215), in the order
+                :meth:`plug` counts them from 0.
+            protocol: their protocol.
+            link: as for the constructor.
+        """
+        bus = cls([1], protocol, models[0], link=link, return_delay=FACTORY_RETURN_DELAY)
+        half = protocol.ticks_per_turn // 2
+        bus._servos = [_Servo(1, protocol, model, half) for model in models]
+        for servo in bus._servos:
+            servo.set("return_delay", FACTORY_RETURN_DELAY)
+            servo.power_on()
+            servo.present = False
+        return bus
+
+    def plug(self, *indices: int) -> None:
+        """Connect exactly the servos at ``indices`` (the constructor's order); unplug the rest."""
+        with self._lock:
+            self._advance()
+            for index, servo in enumerate(self._servos):
+                servo.present = index in indices
+
+    def register_at(self, index: int, name: str) -> int:
+        """Register ``name`` of the servo at ``index`` (the constructor's order), by any id."""
+        with self._lock:
+            self._advance()
+            return self._servos[index].get(name)
 
     # -- life cycle ---------------------------------------------------------
 
@@ -651,6 +701,14 @@ class VirtualBus:
             servo.error = int(bits) & 0xFF
             servo.refresh()
 
+    def set_temperature(self, servo_id: int, celsius: float) -> None:
+        """Make a servo's winding ``celsius`` [°C] warm (after hard use); it cools from there."""
+        with self._lock:
+            self._advance()
+            servo = self._servo(servo_id)
+            servo.temperature = float(celsius)
+            servo.refresh()
+
     def reply_delay(self, seconds: float) -> None:
         """Hold every reply back by ``seconds`` [s] (0: answer at once)."""
         if seconds < 0:
@@ -738,6 +796,7 @@ class VirtualBus:
                 if master is not None and master in ready and current == self._generation:
                     data = self._receive(master)
                     if data:
+                        self._line_rate = _line_rate(master)
                         self._bytes_in += len(data)
                         buffer += data
                         last_byte = time.monotonic()
@@ -782,10 +841,13 @@ class VirtualBus:
             servo.advance(dt)
 
     def _servo(self, servo_id: int) -> _Servo:
-        for servo in self._servos:
-            if servo.id == servo_id:
-                return servo
+        found = [servo for servo in self._servos if servo.id == servo_id]
+        if len(found) == 1:
+            return found[0]
         ids = sorted(s.id for s in self._servos)
+        if found:
+            raise LookupError(f"{len(found)} servos share id {servo_id}: name one by its index "
+                              f"(register_at)")
         raise LookupError(f"no servo with id {servo_id} on the virtual bus; ids are {ids}")
 
     def _answer(self, buffer: bytearray) -> tuple[bytes, float]:
@@ -806,11 +868,15 @@ class VirtualBus:
             if found is None:
                 break
             self._requests += 1
+            by_id: dict[int, list[bytes]] = {}
             for servo, params, servo_id in self._execute(*found):
                 reply = self._send_status(servo, params, servo_id)
                 if reply:
-                    waited += servo.memory[RETURN_DELAY] * RETURN_DELAY_UNIT
-                    out += reply
+                    if servo_id not in by_id:  # servos sharing an id answer at the same time
+                        waited += servo.memory[RETURN_DELAY] * RETURN_DELAY_UNIT
+                    by_id.setdefault(servo_id, []).append(reply)
+            for replies in by_id.values():
+                out += replies[0] if len(replies) == 1 else _collide(replies)
         return bytes(out), waited
 
     def _send_status(self, servo: _Servo, params: bytes, servo_id: int) -> bytes:
@@ -826,9 +892,11 @@ class VirtualBus:
         return reply
 
     def _addressed(self, servo_id: int) -> list[_Servo]:
-        """Present servos that obey a request to ``servo_id`` (all, for broadcast)."""
+        """Present servos that hear and obey a request to ``servo_id`` (all, for broadcast)."""
+        rate = self._line_rate
         return [s for s in self._servos
-                if s.present and (servo_id == BROADCAST_ID or s.id == servo_id)]
+                if s.present and (servo_id == BROADCAST_ID or s.id == servo_id)
+                and (rate is None or feetech.BAUD_RATES.get(s.get("baud_rate")) == rate)]
 
     def _execute(self, servo_id: int, instruction: int, params: bytes) -> list[_Reply]:
         """Run one request on the servos it addresses; (servo, reply params, id) to send."""
@@ -898,6 +966,29 @@ def _acknowledge(targets: list[_Servo], unicast: bool,
     ids = ids or [s.id for s in targets]
     return [(s, b"", i) for s, i in zip(targets, ids, strict=True)
             if s.memory[RESPONSE_LEVEL] != 0]
+
+
+def _collide(replies: list[bytes]) -> bytes:
+    """What arrives when servos answer at once: a bit is low if any sender drove it low.
+
+    No two servos' clocks agree, so each reply runs a bit behind the one before
+    (a rotation here): even identical replies garble each other.
+    """
+    size = max(len(r) for r in replies)
+    merged = bytearray(b"\xff" * size)
+    for k, reply in enumerate(replies):
+        shift = k % 8
+        for i, byte in enumerate(reply):
+            merged[i] &= ((byte >> shift) | (byte << (8 - shift))) & 0xFF
+    return bytes(merged)
+
+
+def _line_rate(master: int) -> int | None:
+    """The baud rate the client set on the pty, or None if the pty cannot name it."""
+    try:
+        return _LINE_RATES.get(termios.tcgetattr(master)[4])
+    except termios.error:
+        return None
 
 
 def _drop_stale(buffer: bytearray) -> None:

@@ -129,6 +129,9 @@ REGISTERS = _table(
     Register("max_voltage", 14, 1, eeprom=True),
     Register("min_voltage", 15, 1, eeprom=True),
     Register("max_torque", 16, 2, eeprom=True),
+    Register("p_coefficient", 21, 1, eeprom=True),
+    Register("d_coefficient", 22, 1, eeprom=True),
+    Register("i_coefficient", 23, 1, eeprom=True),
     Register("protection_current", 28, 2, eeprom=True),
     Register("homing_offset", 31, 2, sign_bit=11, eeprom=True),
     Register("operating_mode", 33, 1, eeprom=True),
@@ -200,6 +203,31 @@ MODELS = {777: "STS3215", 2057: "STS3235", 2825: "STS3250", 11272: "SM8512BL",
 #: defines them (SMS_STS_* and SCSCL_*: 76,800 at 5; LeRobot's table has 57,600 there).
 BAUD_RATES = {0: 1_000_000, 1: 500_000, 2: 250_000, 3: 128_000, 4: 115_200, 5: 76_800,
               6: 57_600, 7: 38_400}
+
+
+#: Baud rate [bit/s] -> its baud-rate register value.
+BAUD_CODES = {rate: code for code, rate in BAUD_RATES.items()}
+
+#: Registers that are not settings: the servo's identity and bus address (written by
+#: ``armd setup-servos`` from the bus map), calibration, commands and the lock.
+NOT_SETTINGS = frozenset({"model_number", "id", "baud_rate", "homing_offset", "torque_enable",
+                          "goal_position", "goal_time", "goal_speed", "lock"})
+#: First and last address of the read-only feedback block (present position ... current).
+FEEDBACK = (56, 79)
+
+
+def setting(protocol: Protocol, name: str) -> Register:
+    """Register ``name`` as a servo setting ``armd setup-servos`` may write (``return_delay``).
+
+    Raises:
+        PacketError: the family has no such register, or it is not a setting
+            (an id, a command, feedback), saying which.
+    """
+    register = register_of(protocol, name)
+    if name in NOT_SETTINGS or FEEDBACK[0] <= register.address <= FEEDBACK[1]:
+        raise PacketError(f"{name!r} is not a servo setting: ids and baud rates come from the "
+                          f"bus map, calibration from armd calibrate, and feedback is read-only")
+    return register
 
 
 # -- values --------------------------------------------------------------------

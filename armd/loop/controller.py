@@ -58,6 +58,7 @@ from armd.loop.commands import (
 from armd.loop.follow import TrackingMotion
 from armd.loop.gripper import GripperChannel
 from armd.loop.inbox import Inbox
+from armd.loop.protection import Protector
 from armd.loop.stats import LoopReport, LoopStats
 from armd.loop.stream import (
     StreamCommand,
@@ -140,6 +141,7 @@ class StateSample(NamedTuple):
         stream: the stream followed (or the last one), or None.
         stops: stop requests applied so far (a stop shows here even when a
             later goal of the same tick moves the arm again).
+        protection: torque limits, released and hot joints, the grasp held.
     """
 
     t: float
@@ -158,6 +160,7 @@ class StateSample(NamedTuple):
     backend: dict[str, Any] | None = None
     stream: dict[str, Any] | None = None
     stops: int = 0
+    protection: dict[str, Any] | None = None
 
 
 class LoopSink(Protocol):
@@ -238,6 +241,7 @@ class ControlLoop:
         self._motion: Motion | PathMotion | VelocityTracker | TrackingMotion | None = None
         self._gripper = None if robot.gripper is None else GripperChannel(robot)
         self._gripper_goal: _GoalRecord | None = None
+        self._protector = Protector(robot, backend, sink.event)
         self._stream: StreamSession | None = None
         self._closed_sessions: deque[tuple[str, str]] = deque(maxlen=CLOSED_SESSIONS)
         self._twist = TwistSolver(kinematics, robot.max_velocity,
@@ -372,6 +376,7 @@ class ControlLoop:
             self._setpoint = Setpoint.at_rest(initial.q)  # first setpoint = measured: no jump
             self._set_bounds(initial.q)
             self._warn_outside_limits(initial.q)
+            self._protector.start()
             self._clock = make_clock(self.config.rate, self.config.clock, self.config.spin)
             self._clock.start()
             self.started.set()
@@ -460,6 +465,7 @@ class ControlLoop:
             await self._try_recover(t, measured)
         self._apply_requests(t)  # also in fault: goals get their answer, stops succeed
         if self.mode is not Mode.FAULT:
+            self._protect(t)
             self._check_following(t)  # the reading answers the setpoint written last tick
             setpoint = self._current(t)
             if self._check(setpoint):
@@ -566,6 +572,9 @@ class ControlLoop:
         if isinstance(goal, JointGoal | PathGoal | GripperGoal) and self.mode is Mode.FAULT:
             self._set_status(record, GoalStatus.ABORTED, reason="the arm is in fault: "
                              + "; ".join(self.faults))
+        elif isinstance(goal, JointGoal | PathGoal | GripperGoal) and (
+                hot := self._protector.too_hot(gripper=isinstance(goal, GripperGoal))):
+            self._set_status(record, GoalStatus.ABORTED, reason=f"refused: {hot}")
         elif isinstance(goal, GripperGoal):
             self._begin_gripper(t, record, goal)
         elif isinstance(goal, JointGoal):
@@ -598,6 +607,7 @@ class ControlLoop:
             self._set_status(previous, GoalStatus.PREEMPTED,
                              reason=f"preempted by goal {record.id}")
         self._gripper_goal = record
+        self._protector.gripper_moves()
         record.target = motion.target
         self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6))
 
@@ -622,6 +632,7 @@ class ControlLoop:
 
     def _activate(self, t: float, record: _GoalRecord, motion: Motion | PathMotion) -> None:
         self._end_stream(t, f"preempted by goal {record.id}")
+        self._protector.arm_moves()
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
         self._motion = motion
         record.target = motion.target
@@ -699,6 +710,70 @@ class ControlLoop:
         if record is not None and not record.status.terminal:
             self._set_status(record, GoalStatus.CANCELED, reason=reason)
 
+    def _protect(self, t: float) -> None:
+        """Stall and heat protection (:mod:`armd.loop.protection`) on this tick's reading."""
+        protector, measured = self._protector, self._measured
+        for joint in protector.heat(t, measured):
+            self._overheated(t, joint)
+        for joint in protector.stalled(t, measured):
+            self._release_stalled(t, joint)
+        protector.settle(t, measured)
+
+    def _arm_in_motion(self) -> bool:
+        """Whether a goal (moving or settling) or a stream drives the arm."""
+        record = self._goal
+        return self.mode is Mode.STREAMING or (
+            self.mode is Mode.MOVING and record is not None and not record.status.terminal)
+
+    def _end_arm_motion(self, t: float, reason: str, anchor: BoolArray | None = None) -> None:
+        """Abort the goal or end the stream driving the arm; stop, jerk-limited."""
+        record = self._goal
+        if self.mode is Mode.MOVING and record is not None and not record.status.terminal:
+            log.warning("goal %d aborted: %s", record.id, reason)
+            self._set_status(record, GoalStatus.ABORTED, reason=reason)
+        self._begin_stop(t, None, reason, anchor=anchor)
+
+    def _release_stalled(self, t: float, joint: int) -> None:
+        """A stalled joint is commanded where it is (the push ends); its motion ends."""
+        measured = self._measured
+        reason = self._protector.stall_reason(joint, measured)
+        log.warning("%s", reason)
+        assert measured.load is not None
+        self.sink.event({"kind": "protection", "t": t, "status": "stalled",
+                         "joint": self.robot.joint_names[joint],
+                         "load": round(abs(float(measured.load[joint])), 3),
+                         "temperature": _degrees(measured, joint), "message": reason})
+        mask: BoolArray = np.arange(self.robot.dof) == joint
+        if self._arm_in_motion():
+            self._end_arm_motion(t, reason, anchor=mask)
+        elif self.mode is Mode.STOPPING:
+            self._reanchor = True  # at rest it is commanded where it is
+        else:
+            self._setpoint = self._anchored(self._setpoint, mask)
+
+    def _overheated(self, t: float, joint: int) -> None:
+        """A servo at its temperature limit: the goals that drive it end."""
+        degrees = _degrees(self._measured, joint) or math.nan
+        name = self.robot.joint_names[joint]
+        reason = (f"joint {name}'s servo is at {degrees:.0f} °C, at or over max_temperature "
+                  f"{self.robot.protection.max_temperature:g} °C")
+        log.warning("%s", reason)
+        channel = self._gripper
+        gripper = channel is not None and joint == channel.index
+        released = ""
+        if channel is not None and gripper:
+            record = self._gripper_goal
+            if record is not None and not record.status.terminal:
+                self._set_status(record, GoalStatus.ABORTED, reason=reason)
+            if self._protector.holding or channel.motion is not None:
+                channel.hold_at(self._measured.q[joint])  # the squeeze ends
+                self._protector.holding = False
+                released = "; the gripper is commanded where it is, its grasp loosened"
+        elif self._arm_in_motion():
+            self._end_arm_motion(t, reason)
+        self.sink.event({"kind": "protection", "t": t, "status": "hot", "joint": name,
+                         "temperature": degrees, "message": reason + released})
+
     def _check_following(self, t: float) -> None:
         """Stop a motion the arm does not follow (blocked, overloaded, a collision).
 
@@ -707,23 +782,18 @@ class ControlLoop:
         stop.  The gripper joint is not watched: an object it closes on stops
         it by design.
         """
-        record = self._goal
-        goal_moving = (self.mode is Mode.MOVING and record is not None
-                       and not record.status.terminal)
-        if not goal_moving and self.mode is not Mode.STREAMING:
+        if not self._arm_in_motion():
             self._check_holding(t)
             return
         self._drifting_since = None
         reason = self._lagging_joint()
-        if not reason and goal_moving and record is not None and isinstance(record.goal, PathGoal):
+        record = self._goal
+        if not reason and self.mode is Mode.MOVING and record is not None \
+                and isinstance(record.goal, PathGoal):
             line = record.goal.line
             reason = "" if line is None else self._off_the_line(line)
-        if not reason:
-            return
-        if goal_moving and record is not None:
-            log.warning("goal %d aborted: %s", record.id, reason)
-            self._set_status(record, GoalStatus.ABORTED, reason=reason)
-        self._begin_stop(t, None, reason, anchor=self._lagging_mask())
+        if reason:
+            self._end_arm_motion(t, reason, anchor=self._lagging_mask())
 
     def _check_holding(self, t: float) -> None:
         """Fault when the arm at rest stays away from its command (it cannot hold itself).
@@ -837,26 +907,53 @@ class ControlLoop:
             self._set_mode(t, Mode.IDLE)
 
     def _advance_gripper(self, t: float) -> None:
-        """A gripper goal succeeds within tolerance; stopped short, it grasped or was blocked."""
+        """A gripper goal succeeds within tolerance; stopped short, it grasped or was blocked.
+
+        A ``close`` stopped by an object is a grasp as soon as the gripper is
+        still and pressing (where the backend measures load), else once its
+        motion has ended and ``settle_time`` passed; the grasp is then held at
+        the gripper's holding torque.  Any other gripper goal stopped short is
+        blocked: the gripper is commanded where it stopped.
+        """
         channel, record = self._gripper, self._gripper_goal
         if channel is None:
             return
         if channel.advance(t) and record is not None and not record.status.terminal:
             record.reached_at = t
-        if record is None or record.status.terminal or record.reached_at is None:
+        if record is None or record.status.terminal:
             return
         assert record.target is not None and isinstance(record.goal, GripperGoal)
+        closing = record.goal.command == "close"
+        if closing and self._protector.grasped(t, self._measured):
+            self._grasp(record, channel)
+            return
+        if record.reached_at is None:
+            return
         error = float(abs(self._measured.q[channel.index] - record.target[0]))
         if error <= self.robot.goal_tolerance:
             self._set_status(record, GoalStatus.SUCCEEDED)
         elif t - record.reached_at > self.robot.settle_time:
-            where = (f"stopped at {self._measured.q[channel.index]:.3f} rad, {error:.3f} rad "
-                     f"short of {record.target[0]:.3f} rad")
-            if record.goal.command == "close":
-                self._set_status(record, GoalStatus.SUCCEEDED, grasped=True,
-                                 reason=f"grasped: {where}")
+            if closing:
+                self._grasp(record, channel)
             else:
-                self._set_status(record, GoalStatus.ABORTED, reason=f"blocked: {where}")
+                self._set_status(record, GoalStatus.ABORTED,
+                                 reason=f"blocked: {self._short_of(record, channel)}")
+                channel.hold_at(self._measured.q[channel.index])
+
+    def _grasp(self, record: _GoalRecord, channel: GripperChannel) -> None:
+        """A close stopped by an object: it succeeds, and the grasp is held at less torque."""
+        self._protector.hold_grasp()
+        held = self.robot.gripper.hold_torque if self.robot.gripper is not None else 1.0
+        self._set_status(record, GoalStatus.SUCCEEDED, grasped=True,
+                         reason=f"grasped: {self._short_of(record, channel)}; held at "
+                                f"{held:.0%} torque")
+
+    def _short_of(self, record: _GoalRecord, channel: GripperChannel) -> str:
+        """Where the gripper stopped, short of its goal's target."""
+        assert record.target is not None
+        q = self._measured.q[channel.index]
+        return (f"stopped at {q:.3f} rad, {abs(q - record.target[0]):.3f} rad short of "
+                f"{record.target[0]:.3f} rad")
 
     # -- streaming -------------------------------------------------------------
 
@@ -864,7 +961,7 @@ class ControlLoop:
         """Follow one stream message, or ignore it (and count it) when it is stale."""
         stream = self._stream
         if command.key in self._closed_sessions or self.mode is Mode.FAULT \
-                or self._shutdown_at is not None:
+                or self._shutdown_at is not None or self._protector.too_hot(gripper=False):
             self._count_ignored(command.key)
             return
         if stream is not None and stream.key == command.key:
@@ -891,6 +988,7 @@ class ControlLoop:
         if command.type != "twist":  # it names every joint: the gripper's too
             self._release_gripper(reason)
         self._stream = StreamSession(command, t)
+        self._protector.arm_moves()
         self.sink.event({"kind": "stream", "t": t, "status": "started",
                          "session": command.session, "type": command.type})
         self._set_mode(t, Mode.STREAMING)
@@ -1105,8 +1203,16 @@ class ControlLoop:
             faults=self.faults, loop=self.stats.report, backend=self.backend.report(),
             stream=None if self._stream is None else self._stream.to_wire(
                 t, self._twist.dropped),
-            stops=self._applied_epoch,
+            stops=self._applied_epoch, protection=self._protector.report(),
         ))
+
+
+def _degrees(measured: JointState, joint: int) -> float | None:
+    """A joint's servo temperature [°C], or None where not measured."""
+    temperature = measured.temperature
+    if temperature is None or math.isnan(temperature[joint]):
+        return None
+    return float(temperature[joint])
 
 
 def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:

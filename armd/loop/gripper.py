@@ -74,6 +74,15 @@ class GripperChannel:
         self.motion = None
         return True
 
+    def hold_at(self, position: float) -> None:
+        """Stop where the gripper is measured (``position`` [rad]), without a trajectory.
+
+        Used when an object stopped it: commanding it where it stands ends the
+        push, and it is already at rest there.
+        """
+        self.motion = None
+        self.rest = Setpoint.at_rest([float(position)])
+
     def release(self) -> None:
         """Give the joint back to the arm's motion (a joint goal, a fault)."""
         self.driving = False
