@@ -1,4 +1,4 @@
-"""Transactions on one Feetech bus, over pyserial-asyncio.
+"""Transactions on one Feetech bus, on the port's file descriptor.
 
 A transaction sends one instruction packet and collects the status packets it
 asks for, until they are all in or its deadline passes.  The deadline is what
@@ -7,18 +7,26 @@ fixed allowance for the servos' return delay and the USB adapter's latency
 (``latency``; an FTDI adapter left at its default 16 ms latency timer needs
 more: set it to 1 ms).  Received bytes are framed
 incrementally: noise is skipped, a corrupted packet is counted and skipped.
+
+The wait for the replies blocks the calling thread (a ``select`` on the
+port, never longer than the deadline) instead of going through the event
+loop: the control tick waits for its reading either way, and the event
+loop's reader, event and timeout machinery cost about 100 µs of CPU per
+transaction, more than the protocol work itself (measured with the
+emulator: 123-155 µs per SYNC_READ through pyserial-asyncio, 21 µs here).
+The methods stay coroutines, so callers are free to change how they wait.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
+import os
+import select
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import serial
-import serial_asyncio
 
 from armd.bus import feetech
 from armd.bus.feetech import STS, Protocol, Status
@@ -26,23 +34,78 @@ from armd.errors import BusError, BusTimeout, PacketError
 
 #: Default allowance for return delay, adapter latency and scheduling [s].
 DEFAULT_LATENCY = 0.005
+#: Longest wait for the port to take a request's bytes [s].
+WRITE_TIMEOUT = 0.05
+#: Every error byte's flags, made once (an enum call per status packet costs a tick's µs).
+_ERRORS = tuple(feetech.ServoError(bits) for bits in range(256))
 
 
-class _Receiver(asyncio.Protocol):
-    """Collects bytes from the port; notes when the port goes away."""
+class _Line:
+    """An open port: non-blocking reads and writes on its file descriptor.
 
-    def __init__(self) -> None:
-        self.buffer = bytearray()
-        self.arrived = asyncio.Event()
-        self.lost: str | None = None
+    Args:
+        device: the opened pyserial port (it set the baud rate and raw mode).
+    """
 
-    def data_received(self, data: bytes) -> None:
+    def __init__(self, device: serial.Serial) -> None:
+        self.device = device
+        self.fd = device.fileno()
+        os.set_blocking(self.fd, False)
+        self.buffer = bytearray()  # received, not yet framed
+        self.lost: str | None = None  # why the port went away
+
+    def write(self, data: bytes) -> None:
+        """Write all of ``data`` (waiting at most :data:`WRITE_TIMEOUT` for room).
+
+        Raises:
+            BusError: the port went away or does not take the bytes.
+        """
+        view, deadline = memoryview(data), time.monotonic() + WRITE_TIMEOUT
+        while view:
+            try:
+                view = view[os.write(self.fd, view):]
+            except BlockingIOError:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not select.select([], [self.fd], [], remaining)[1]:
+                    raise BusError("the port takes no more bytes (flow control?)") from None
+            except OSError as exc:
+                self._lose(exc)
+                raise BusError(f"the port closed: {exc}") from exc
+
+    def receive(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` [s] for bytes; append what is there; True if any came.
+
+        Raises:
+            BusError: the port went away.
+        """
+        ready = timeout > 0
+        if ready and not select.select([self.fd], [], [], timeout)[0]:
+            return False
+        try:
+            data = os.read(self.fd, 4096)
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            self._lose(exc)
+            raise BusError(f"the port closed: {exc}") from exc
+        if not data and ready:  # readable yet empty: the device was unplugged
+            self._lose(None)
+            raise BusError("the port closed")
         self.buffer += data
-        self.arrived.set()
+        return bool(data)
 
-    def connection_lost(self, exc: Exception | None) -> None:
+    def discard(self) -> None:
+        """Drop what has arrived unasked for (a late answer to an earlier request)."""
+        while self.receive(0):
+            pass
+        self.buffer.clear()
+
+    def _lose(self, exc: OSError | None) -> None:
         self.lost = f"the port closed: {exc}" if exc else "the port closed"
-        self.arrived.set()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):  # closing a port that vanished
+            self.device.close()
 
 
 class BusClient:
@@ -65,8 +128,7 @@ class BusClient:
         self.retries = retries
         self.timeouts = 0  # replies that did not come in time
         self.corrupted = 0  # packets dropped for a bad checksum or length
-        self._transport: asyncio.Transport | None = None
-        self._receiver: _Receiver | None = None
+        self._line: _Line | None = None
 
     # -- the port --------------------------------------------------------------
 
@@ -76,36 +138,36 @@ class BusClient:
         Raises:
             BusError: it does not exist, is busy, or this user may not open it.
         """
-        loop = asyncio.get_running_loop()
         try:
-            transport, receiver = await serial_asyncio.create_serial_connection(
-                loop, _Receiver, self.port, baudrate=self.baud)
-        except (serial.SerialException, OSError) as exc:
+            device = serial.Serial(self.port, self.baud, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
             raise BusError(f"cannot open {self.port}: {exc}") from exc
-        self._transport, self._receiver = transport, receiver
+        self._line = _Line(device)
 
     @property
     def is_open(self) -> bool:
         """True while the port is open and has not gone away."""
-        return self._receiver is not None and self._receiver.lost is None
+        return self._line is not None and self._line.lost is None
 
     def close(self) -> None:
         """Close the port (never raises)."""
-        transport, self._transport, self._receiver = self._transport, None, None
-        if transport is not None:
-            with contextlib.suppress(Exception):  # closing a port that vanished
-                transport.close()
+        line, self._line = self._line, None
+        if line is not None:
+            line.close()
 
     def send(self, data: bytes) -> None:
-        """Queue bytes for the port without waiting (safe from a stop path).
+        """Write bytes to the port without waiting for any answer (safe from a stop path).
 
         Raises:
-            BusError: the port is not open.
+            BusError: the port is not open, went away or takes no bytes.
         """
-        receiver, transport = self._receiver, self._transport
-        if transport is None or receiver is None or receiver.lost is not None:
+        self._open_line().write(data)
+
+    def _open_line(self) -> _Line:
+        line = self._line
+        if line is None or line.lost is not None:
             raise BusError(f"{self.port}: {self._why_closed()}")
-        transport.write(data)
+        return line
 
     def wire_time(self, size: int) -> float:
         """Time ``size`` bytes take on the bus [s] (start, 8 data and stop bits each)."""
@@ -122,49 +184,37 @@ class BusClient:
         Raises:
             BusError: the port is closed or went away.
         """
-        receiver = self._receiver
-        if receiver is not None:
-            receiver.buffer.clear()  # a late answer to an earlier request
-        self.send(request)
-        assert receiver is not None
+        line = self._open_line()
+        line.discard()  # a late answer to an earlier request is not this one's
+        line.write(request)
         budget = self.wire_time(len(request) + replies * reply_size) + self.latency
-        return await self._collect(receiver, replies, time.monotonic() + budget)
+        return self._collect(line, replies, time.monotonic() + budget)
 
-    async def _collect(self, receiver: _Receiver, replies: int, deadline: float) -> list[Status]:
-        statuses: list[Status] = []
+    def _collect(self, line: _Line, replies: int, deadline: float) -> list[Status]:
+        statuses = self._frame(line)
         while len(statuses) < replies:
-            statuses += self._frame(receiver)
-            if len(statuses) >= replies:
-                break
-            if receiver.lost is not None:
-                raise BusError(f"{self.port}: {receiver.lost}")
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if remaining <= 0 or not line.receive(remaining):
                 break
-            receiver.arrived.clear()
-            try:  # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancel
-                async with asyncio.timeout(remaining):
-                    await receiver.arrived.wait()
-            except TimeoutError:
-                statuses += self._frame(receiver)
-                break
+            statuses += self._frame(line)
         return statuses
 
-    def _frame(self, receiver: _Receiver) -> list[Status]:
+    def _frame(self, line: _Line) -> list[Status]:
         """Every whole status packet in the buffer; corrupted ones are counted and dropped."""
         found = []
-        while receiver.buffer:
+        buffer = line.buffer
+        while buffer:
             try:
-                packet, used = feetech.split_packet(receiver.buffer)
+                packet, used = feetech.split_packet(buffer)
             except PacketError as exc:
                 self.corrupted += 1
-                del receiver.buffer[:exc.consumed]
+                del buffer[:exc.consumed]
                 continue
-            del receiver.buffer[:used]
+            del buffer[:used]
             if packet is None:
                 break
             servo_id, error, params = packet
-            found.append(Status(servo_id, feetech.ServoError(error), params))
+            found.append(Status(servo_id, _ERRORS[error], params))
         return found
 
     async def _one(self, servo_id: int, request: bytes, reply_size: int, what: str) -> Status:
@@ -245,9 +295,9 @@ class BusClient:
         return answers
 
     def _why_closed(self) -> str:
-        if self._receiver is None:
+        if self._line is None:
             return "the port is not open"
-        return self._receiver.lost or "the port is not open"
+        return self._line.lost or "the port is not open"
 
     def stats(self) -> dict[str, Any]:
         """Counters of failed replies (for state and ``armd scan``)."""

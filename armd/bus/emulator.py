@@ -128,6 +128,8 @@ RETURN_DELAY_UNIT = 2e-6
 RESPONSE_LEVEL = 8
 #: Address of the asynchronous-write flag (set by REG_WRITE until ACTION).
 ASYNC_FLAG = 64
+#: Address of ``baud_rate`` (1 byte: a code of :data:`~armd.bus.feetech.BAUD_RATES`).
+BAUD_RATE = REGISTERS["baud_rate"].address
 #: Addresses of ``torque_enable`` and ``goal_position`` (2 bytes).
 TORQUE_ENABLE = REGISTERS["torque_enable"].address
 GOAL_POSITION = REGISTERS["goal_position"].address
@@ -198,6 +200,7 @@ class _Servo:
         self.temperature = float(TEMPERATURE_C)  # winding [°C]
         self.overloaded_for = 0.0  # how long the load has been over the overload torque [s]
         self.pending: tuple[int, bytes] | None = None
+        self.stale = False  # written since the feedback registers were last refreshed
         self.eeprom = bytearray(EEPROM_END)  # what survives a power cycle
         for address, value in _DEFAULT_BYTES.items():
             self.memory[address] = value
@@ -237,8 +240,14 @@ class _Servo:
         register = self.table.get(name)
         if register is None:
             return 0
-        data = bytes(self.memory[register.address:register.address + register.size])
-        return feetech.decode_value(register, data, self.protocol)
+        at = register.address
+        raw = (self.memory[at] if register.size == 1
+               else int.from_bytes(self.memory[at:at + 2], self.protocol.byteorder))
+        bit = register.sign_bit
+        if bit is None:
+            return raw
+        magnitude = raw & ((1 << bit) - 1)
+        return -magnitude if raw >> bit & 1 else magnitude
 
     def set(self, name: str, value: int) -> None:
         """Store ``value`` in register ``name``, bypassing lock and read-only rules.
@@ -255,6 +264,8 @@ class _Servo:
         """``length`` bytes from ``address``, or None past the table's end."""
         if length < 1 or address + length > len(self.memory):
             return None
+        if self.stale:
+            self.refresh()
         return bytes(self.memory[address:address + length])
 
     def write(self, address: int, data: bytes) -> None:
@@ -329,7 +340,7 @@ class _Servo:
         the position limits): it never speeds up beyond the top speed, and it
         brakes in time to stop on the goal.
         """
-        before = self.raw, self.speed, round(self.temperature, 1), self.alarms
+        before = self.raw, self.speed, round(self.temperature, 1), self.alarms, False
         self._heat(dt)
         self._protect(dt)
         if self.get("torque_enable") and not self.blocked and self._torque_limit() > 0:
@@ -345,7 +356,7 @@ class _Servo:
             self.raw = (position + offset) % self.turn
         else:
             self.speed = 0.0
-        if (self.raw, self.speed, round(self.temperature, 1), self.alarms) != before:
+        if (self.raw, self.speed, round(self.temperature, 1), self.alarms, self.stale) != before:
             self.refresh()  # unchanged, the registers already hold the truth
 
     def _load_fraction(self) -> float:
@@ -397,6 +408,7 @@ class _Servo:
 
     def refresh(self) -> None:
         """Write present position, speed, load, moving, temperature and status registers."""
+        self.stale = False
         torque = bool(self.get("torque_enable"))
         error = self._goal() - self._frame() if torque else 0.0
         cap = min(1000, self._torque_limit())
@@ -896,7 +908,7 @@ class VirtualBus:
         rate = self._line_rate
         return [s for s in self._servos
                 if s.present and (servo_id == BROADCAST_ID or s.id == servo_id)
-                and (rate is None or feetech.BAUD_RATES.get(s.get("baud_rate")) == rate)]
+                and (rate is None or feetech.BAUD_RATES.get(s.memory[BAUD_RATE]) == rate)]
 
     def _execute(self, servo_id: int, instruction: int, params: bytes) -> list[_Reply]:
         """Run one request on the servos it addresses; (servo, reply params, id) to send."""
@@ -939,7 +951,7 @@ class VirtualBus:
         for servo_id, data in items.items():
             for servo in self._addressed(servo_id):
                 servo.write(address, data)
-                servo.refresh()
+                servo.stale = True  # refreshed when next read or advanced: once per cycle
 
     def _sync_read(self, address: int, length: int, ids: bytes) -> list[_Reply]:
         replies = []

@@ -16,6 +16,7 @@ emulator (:mod:`armd.bus.emulator`) share these codecs.
 from __future__ import annotations
 
 import functools
+import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
@@ -260,9 +261,34 @@ def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> i
 
 
 def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict[str, int]:
-    """Every register of ``protocol``'s table wholly inside ``data``, read from ``first``."""
-    return {register.name: decode_value(register, data[offset:offset + register.size], protocol)
-            for register, offset in _inside(protocol.name, first.address, len(data))}
+    """Every register of ``protocol``'s table wholly inside ``data``, read from ``first``.
+
+    One precompiled unpack per block (a bus cycle decodes the same block for
+    every servo, every tick), then the sign-magnitude registers' signs.
+    """
+    layout, names, sign_bits = _layout(protocol, first.address, len(data))
+    values = dict(zip(names, layout.unpack_from(data), strict=True))
+    for name, bit in sign_bits:
+        raw = values[name]
+        magnitude = raw & ((1 << bit) - 1)
+        values[name] = -magnitude if raw >> bit & 1 else magnitude
+    return values
+
+
+@functools.cache
+def _layout(protocol: Protocol, address: int, length: int
+            ) -> tuple[struct.Struct, tuple[str, ...], tuple[tuple[str, int], ...]]:
+    """How to unpack ``length`` bytes read from ``address``: a struct, names, sign bits."""
+    order = "<" if protocol.byteorder == "little" else ">"
+    fields, names, signs, at = [order], [], [], 0
+    for register, offset in sorted(_inside(protocol.name, address, length),
+                                   key=lambda entry: entry[1]):
+        fields.append("x" * (offset - at) + {1: "B", 2: "H"}[register.size])
+        names.append(register.name)
+        if register.sign_bit is not None:
+            signs.append((register.name, register.sign_bit))
+        at = offset + register.size
+    return struct.Struct("".join(fields)), tuple(names), tuple(signs)
 
 
 @functools.cache
@@ -376,7 +402,7 @@ def split_packet(buffer: bytes | bytearray) -> tuple[tuple[int, int, bytes] | No
             it and looks for the next header inside it: a false ``FF FF`` in
             noise never swallows the real packets after it.
     """
-    start = bytes(buffer).find(HEADER)
+    start = buffer.find(HEADER)
     if start < 0:  # keep a trailing FF: it may start the next header
         keep = 1 if buffer[-1:] == b"\xff" else 0
         return None, len(buffer) - keep
