@@ -123,6 +123,7 @@ class BusBackend(Backend):
         self._can_limit = "torque_limit" in table(PROTOCOLS[bus.protocol])
         self._torque_limit = [1.0] * robot.dof  # per joint, of its maximum torque, as last asked
         self._max_torque = [FULL_SCALE] * robot.dof  # each servo's max_torque [0.1 % of stall]
+        self._temperature = np.full(robot.dof, math.nan)  # [°C], as last read
 
     # -- Backend ---------------------------------------------------------------
 
@@ -315,10 +316,10 @@ class BusBackend(Backend):
         except BusError as exc:
             raise BackendError(str(exc)) from exc
         values = {}
-        for health in self.health:
-            registers, status = answers[health.id]
-            self._note(health, registers, status.error)
-            values[health.id] = registers
+        for joint, servo in enumerate(self.map.ids):
+            registers, status = answers[servo]
+            self._note(joint, registers, status.error)
+            values[servo] = registers
         return values
 
     async def _read_one(self, health: ServoHealth, length: int) -> tuple[dict[str, int], Any]:
@@ -327,7 +328,8 @@ class BusBackend(Backend):
         except BusError as exc:
             raise BackendError(f"servo {health.id} ({health.joint}) did not answer: {exc}") from exc
 
-    def _note(self, health: ServoHealth, registers: dict[str, int], error: ServoError) -> None:
+    def _note(self, joint: int, registers: dict[str, int], error: ServoError) -> None:
+        health = self.health[joint]
         health.errors = error.describe()
         if "present_load" in registers:
             health.load = registers["present_load"] / FULL_SCALE
@@ -335,6 +337,7 @@ class BusBackend(Backend):
             health.voltage = registers["present_voltage"] / 10.0
         if "present_temperature" in registers:
             health.temperature = float(registers["present_temperature"])
+            self._temperature[joint] = health.temperature
         if error:
             raise ServoAlarm(f"servo {health.id} ({health.joint}) reports {health.errors}",
                              health.id, int(error))
@@ -350,13 +353,13 @@ class BusBackend(Backend):
 
     def _temperatures(self) -> FloatArray:
         """Each joint's servo temperature [°C], NaN before the first health read."""
-        return np.array([math.nan if h.temperature is None else h.temperature
-                         for h in self.health])
+        return self._temperature.copy()
 
     def _goal_ticks(self, q: FloatArray) -> list[int]:
         """Goal positions [ticks], never beyond the calibrated range."""
-        ticks = np.clip(np.rint(self.map.to_ticks(q)), self.map.low, self.map.high)
-        return [int(x) for x in ticks]
+        ticks: list[int] = np.rint(self.map.to_ticks(q)).clip(
+            self.map.low, self.map.high).astype(int).tolist()
+        return ticks
 
 
 def nominal_calibration(robot: Robot) -> Calibration:
