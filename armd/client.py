@@ -45,6 +45,8 @@ TERMINAL = frozenset({"succeeded", "aborted", "preempted", "canceled"})
 #: How long a newer goal must be in state before a goal with no final event counts
 #: as replaced [s].
 SUPERSEDED_GRACE = 1.0
+#: What zenoh replies when the queryable still held the query at the querier's timeout.
+ZENOH_TIMEOUT = b"Timeout"
 
 
 @dataclass(frozen=True)
@@ -690,7 +692,11 @@ class Arm:
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes(), limit=None)  # type: ignore[no-any-return]
         err = reply.err
-        error = _decode_error(b"" if err is None else err.payload.to_bytes())
+        payload = b"" if err is None else err.payload.to_bytes()
+        if payload == ZENOH_TIMEOUT:  # the daemon held the query past our timeout
+            raise ArmdTimeout(f"arm {self.keys.arm!r} did not answer on {key} within "
+                              f"{timeout} s")
+        error = _decode_error(payload)
         raise RequestError(error.get("error", "error"), error.get("message", repr(error)),
                            {k: v for k, v in error.items() if k not in ("error", "message")})
 

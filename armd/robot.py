@@ -189,6 +189,9 @@ class Bus:
         latency: allowance per reply for return delay and adapter latency [s].
         retries: attempts after the first for a failed transaction.
         health_every: read temperature and voltage every this many bus cycles.
+        read_ahead: send each cycle's SYNC_READ right after the previous cycle's
+            goals, so its answers wait in the port's buffer and a tick spends no
+            time waiting for them; the reading is then as old as a tick.
         model: the servo model every joint needs (``STS3215``), or None for any.
         settings: register values (``return_delay``: 0) ``armd setup-servos``
             writes into every servo, as ``(name, value)`` pairs.
@@ -201,6 +204,7 @@ class Bus:
     latency: float = 0.005
     retries: int = 2
     health_every: int = 25
+    read_ahead: bool = False
     model: str | None = None
     settings: tuple[tuple[str, int], ...] = ()
     joint_settings: tuple[tuple[str, tuple[tuple[str, int], ...]], ...] = ()
@@ -729,6 +733,9 @@ def _parse_bus(table: Any, joints: list[str], where: str) -> Bus | None:
                 numbers[name] = kind(value)
     from armd.bus import feetech  # here: armd.bus imports this module
 
+    read_ahead = table.get("read_ahead", False)
+    if not isinstance(read_ahead, bool):
+        problems.note(f"{here}: read_ahead must be true or false, got {read_ahead!r}")
     model = table.get("model")
     if model is not None and model not in feetech.MODELS.values():
         problems.note(f"{here}: model must be one of {', '.join(feetech.MODELS.values())}, "
@@ -737,7 +744,8 @@ def _parse_bus(table: Any, joints: list[str], where: str) -> Bus | None:
                                 f"{here}.settings", default=((), ()))
     problems.raise_any()
     numbers.setdefault("baud", 115_200 if protocol == "pwm" else 1_000_000)
-    return Bus(protocol=protocol, ids=tuple(ids), model=model, settings=settings[0],
+    return Bus(protocol=protocol, ids=tuple(ids), read_ahead=read_ahead, model=model,
+               settings=settings[0],
                joint_settings=settings[1], **numbers)
 
 

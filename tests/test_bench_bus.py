@@ -20,14 +20,16 @@ def test_bench_bus_runs_armd_and_the_sdk_and_armd_sends_no_byte_too_many() -> No
     assert result.returncode == 0, result.stderr
     out = result.stdout
     rows = {line.split()[0]: line.split() for line in out.splitlines()
-            if line.startswith(("armd ", "sdk "))}
-    assert set(rows) == {"armd", "sdk"}
-    bytes_per_cycle, minimum = float(rows["armd"][5]), float(rows["armd"][6])
-    if "late replies asked again" in out:
-        assert bytes_per_cycle > minimum  # a stalled host: retries, and said so
-    else:
-        assert bytes_per_cycle == minimum, out  # accounting: exact
+            if line.startswith(("armd ", "armd-ahead ", "sdk "))}
+    assert set(rows) == {"armd", "armd-ahead", "sdk"}
+    for client in ("armd", "armd-ahead"):
+        bytes_per_cycle, minimum = float(rows[client][5]), float(rows[client][6])
+        if f"{client} bytes" in out and "late replies asked again" in out:
+            assert bytes_per_cycle >= minimum  # a stalled host: retries, and said so
+        else:
+            assert bytes_per_cycle == minimum, out  # accounting: exact
     # the SDK's bytes are the emulator's count too, but on a loaded host a reply it gave up
     # on can spill into its next cycle: only armd's are held to the minimum here
     assert float(rows["sdk"][5]) > 0
     assert "armd bytes" in out and "sdk/armd cycle p50:" in out
+    assert "sdk/armd-ahead cycle p50:" in out

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from armd.client import Arm
-from armd.errors import RequestError
+from armd.errors import ArmdTimeout, RequestError
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
 from tests.conftest import Daemon
@@ -123,3 +123,15 @@ def test_a_killed_worker_is_replaced(sim_daemon: Daemon, arm: Arm) -> None:
     assert replacement != worker
     assert sim_daemon.process.poll() is None
     arm.home(timeout=20)  # goals work as before
+
+
+def test_a_client_that_stops_waiting_gets_a_timeout_not_a_bare_error(arm: Arm) -> None:
+    """zenoh answers "Timeout" when the daemon still plans at the query's deadline."""
+    patient = arm.timeout
+    arm.timeout = 0.3  # shorter than planning the line takes
+    try:
+        with pytest.raises(ArmdTimeout, match="did not answer on armd/desk6/goal within 0.3 s"):
+            arm.send_goal({**SLOW_LINE, "plan_timeout": 30.0}, wait=False)
+    finally:
+        arm.timeout = patient
+        arm.stop()

@@ -6,6 +6,8 @@ The daemon runs as a subprocess exactly as on a real arm (``--backend serial
 
 from __future__ import annotations
 
+import asyncio
+import dataclasses
 import os
 import signal
 import subprocess
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from armd.backends.serial import BusBackend, nominal_calibration
 from armd.bus.emulator import VirtualBus
 from armd.bus.feetech import ServoError
 from armd.client import Arm, ArmState
@@ -255,3 +258,35 @@ def test_a_hot_servo_ends_the_goal_driving_it(serial: SerialDaemon) -> None:
     bus.set_temperature(3, 45.0)
     wait_until(lambda: arm.state().protection["hot"] == [])  # type: ignore[index]
     assert arm.move_joints(GOAL, speed=0.8, timeout=20).status == "succeeded"
+
+
+def test_read_ahead_readings_are_the_answers_to_the_request_sent_with_the_goals(
+        tmp_path: Path) -> None:
+    robot = dataclasses.replace(SO101, bus=dataclasses.replace(SO101.bus, read_ahead=True))
+    zero = np.zeros(robot.dof)
+
+    async def cycles(bus: VirtualBus) -> None:
+        backend = BusBackend(robot, bus.port, nominal_calibration(robot))
+        state = await backend.connect()
+        goal = state.q + 0.1
+        try:
+            for k in range(100):
+                state = await backend.read(k * 0.004)
+                await backend.write(goal, zero)
+                await asyncio.sleep(0.004)
+            np.testing.assert_allclose(state.q, goal, atol=2 * TICK)  # it got there, and says so
+            requests = bus.requests
+            await backend.read(0.4)
+            assert bus.requests == requests  # the reading was asked with the last goals
+            bus.drop_replies(3, count=1)  # the reply about to be asked ahead is lost...
+            await backend.write(goal, zero)
+            await asyncio.sleep(0.004)
+            timeouts = backend.client.timeouts
+            state = await backend.read(0.404)  # ...so servo 3 is asked again within the tick
+            assert backend.client.timeouts == timeouts + 1
+            np.testing.assert_allclose(state.q, goal, atol=2 * TICK)
+        finally:
+            backend.close()
+
+    with VirtualBus(IDS, initial_ticks=START_TICKS, link=tmp_path / "ttyAHEAD") as bus:
+        asyncio.run(cycles(bus))

@@ -111,7 +111,8 @@ class PlanJob:
 
     It is not started when a stop or a goal that arrived after it has reached
     the loop meanwhile (the caller changed its mind), nor once its
-    ``plan_timeout`` has passed (the caller gave up).
+    ``plan_timeout`` has passed (the caller gave up); either is answered as
+    soon as it happens, not once the worker has finished planning.
 
     Args:
         client: whose work it is.
@@ -133,25 +134,40 @@ class PlanJob:
         self.received = arrival.received
         self._goal, self._query, self._service, self._control = goal, query, service, control
         self._newest_goal, self._start, self._arrival = newest_goal, start, arrival
+        self._answered = False  # told it will not start, while the worker still plans it
 
     def step(self) -> bool:  # noqa: D102
         goal = self._goal
         try:
             planned, extra = self._plan_pose(goal) if isinstance(goal, PoseGoal) \
                 else self._plan_line(goal)
+            if self._answered:
+                return True
             self._check_still_wanted()
             self._start(self._query, planned, self._arrival, extra)
         except RequestError as exc:
-            reply_error(self._query, {**exc.to_wire(), **exc.details})
+            if not self._answered:
+                reply_error(self._query, {**exc.to_wire(), **exc.details})
         except Exception as exc:
             log.exception("%s goal failed", goal.type)
-            reply_error(self._query, {"error": "internal",
-                                      "message": f"the daemon failed on this goal: {show(exc)}"})
+            if not self._answered:
+                reply_error(self._query, {"error": "internal", "message":
+                                          f"the daemon failed on this goal: {show(exc)}"})
         return True
 
     def drop(self, why: str) -> None:  # noqa: D102
         reply_error(self._query, {"error": "unavailable",
                                   "message": f"the {self._goal.type} goal was not planned: {why}"})
+
+    def _answer_if_unwanted(self) -> None:
+        """While the worker plans: answer at once when the goal will not be started."""
+        if self._answered:
+            return
+        try:
+            self._check_still_wanted()
+        except RequestError as exc:
+            self._answered = True
+            reply_error(self._query, {**exc.to_wire(), **exc.details})
 
     def _check_still_wanted(self) -> None:
         arrival, control = self._arrival, self._control
@@ -166,7 +182,8 @@ class PlanJob:
 
     def _plan_pose(self, goal: PoseGoal) -> tuple[Goal, dict[str, Any]]:
         """IK from the commanded pose; the joint goal that reaches the pose."""
-        [result] = self._service.run(solve_ik, [goal.target], goal.frame)
+        [result] = self._service.run(solve_ik, [goal.target], goal.frame,
+                                     check=self._answer_if_unwanted)
         if not result["success"]:
             raise RequestError(
                 "unreachable",
@@ -184,7 +201,7 @@ class PlanJob:
                                f"{control.mode.value}: wait for it or stop it first")
         plan = self._service.run(
             plan_line, control.commanded_q, goal.p, goal.quat_xyzw, goal.mode, goal.relative,
-            goal.reference, goal.speed, control.config.rate)
+            goal.reference, goal.speed, control.config.rate, check=self._answer_if_unwanted)
         if "error" in plan:
             raise RequestError("unreachable", f"the straight line cannot be followed: "
                                f"{plan['error']}", {"reason": plan["error"]})

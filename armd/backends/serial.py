@@ -34,7 +34,7 @@ import numpy as np
 
 from armd.backends.base import Backend, JointState
 from armd.bus.calibration import Calibration, TickMap
-from armd.bus.client import BusClient
+from armd.bus.client import BusClient, PendingRead
 from armd.bus.feetech import PROTOCOLS, ServoError, table
 from armd.errors import BackendError, BusError, ConfigError, ServoAlarm
 from armd.robot import Bus, FloatArray, Robot
@@ -120,6 +120,7 @@ class BusBackend(Backend):
         self._ready = False  # opened, servos checked and holding: ticks may use the bus
         # Torque switched off (parked): on an STS servo a goal write would switch it on again.
         self._relaxed = False
+        self._ahead: PendingRead | None = None  # the next cycle's SYNC_READ, if sent
         self._can_limit = "torque_limit" in table(PROTOCOLS[bus.protocol])
         self._torque_limit = [1.0] * robot.dof  # per joint, of its maximum torque, as last asked
         self._max_torque = [FULL_SCALE] * robot.dof  # each servo's max_torque [0.1 % of stall]
@@ -142,8 +143,8 @@ class BusBackend(Backend):
             return self._last  # the bus cannot keep up with every tick: see report()
         started = time.monotonic()
         self._cycle += 1
-        health = self._cycle % self.bus.health_every == 0
-        values = await self._read_all(HEALTH_READ if health else FAST_READ)
+        ahead, self._ahead = self._ahead, None
+        values = await self._read_all(self._read_length(self._cycle), ahead)
         ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
         speed = np.array([values[i]["present_speed"] for i in self.map.ids], dtype=float)
         self._last_ticks = ticks
@@ -155,9 +156,15 @@ class BusBackend(Backend):
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
         if self._ticks % self.every or self._relaxed:
             return  # between bus cycles, or limp on purpose
-        goal = self._goal_ticks(q)
+        goals = self.client.sync_write_packet(
+            "goal_position", dict(zip(self.map.ids, self._goal_ticks(q), strict=True)))
         try:
-            self.client.sync_write("goal_position", dict(zip(self.map.ids, goal, strict=True)))
+            if self.bus.read_ahead:  # with the next cycle's reading, answered meanwhile
+                self._ahead = self.client.sync_read_request(
+                    "present_position", self._read_length(self._cycle + 1), self.map.ids,
+                    preceding=goals)
+            else:
+                self.client.send(goals)
         except BusError as exc:
             raise BackendError(str(exc)) from exc
 
@@ -228,6 +235,7 @@ class BusBackend(Backend):
 
     async def _open(self) -> None:
         """Open the port, find every servo, read them, command them where they are."""
+        self._ahead = None  # asked on a port that is gone
         try:
             await self.client.open()
         except BusError as exc:
@@ -300,15 +308,26 @@ class BusBackend(Backend):
 
     # -- per tick ----------------------------------------------------------------
 
-    async def _read_all(self, length: int) -> dict[int, dict[str, int]]:
+    def _read_length(self, cycle: int) -> int:
+        """Bytes bus cycle ``cycle`` reads: with voltage and temperature every ``health_every``."""
+        return HEALTH_READ if cycle % self.bus.health_every == 0 else FAST_READ
+
+    async def _read_all(self, length: int, ahead: PendingRead | None = None
+                        ) -> dict[int, dict[str, int]]:
         """Present state of every servo: one SYNC_READ, then single reads for the missing.
+
+        Args:
+            length: bytes to read from ``present_position``.
+            ahead: that SYNC_READ, already sent (``[bus] read_ahead``), or None.
 
         Raises:
             BackendError: a servo did not answer after the retries, reported error
                 bits, or the port failed.
         """
         try:
-            answers = await self.client.sync_read("present_position", length, self.map.ids)
+            if ahead is None or ahead.length != length:
+                ahead = self.client.sync_read_request("present_position", length, self.map.ids)
+            answers = await self.client.sync_read_answers(ahead)
             for health in self.health:
                 if health.id not in answers:
                     health.timeouts += 1

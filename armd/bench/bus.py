@@ -3,10 +3,15 @@
 Both run on the same emulated bus (:class:`~armd.bus.emulator.VirtualBus`, six
 STS3215 servos of an SO-101) in the same process, one after the other.  A cycle
 is what a control tick does on the bus: read every servo's position, speed and
-load in one SYNC_READ, then write every goal in one SYNC_WRITE.
+load in one SYNC_READ, then write every goal in one SYNC_WRITE.  Cycles start
+on the robot's tick grid (250 Hz for so101; ``--rate 0``: back to back), as the
+loop runs them, so the cycle time is what a tick spends on the bus.
 
 - armd: :class:`~armd.backends.serial.BusBackend` itself, ``read()`` then
   ``write()`` (so encode, decode, unit conversion and its bookkeeping count).
+- armd-ahead: the same with ``[bus] read_ahead``: ``write()`` sends the next
+  cycle's SYNC_READ, whose answers wait in the port's buffer for ``read()``
+  (the reading is then as old as the time between the two).
 - SDK: ``scservo_sdk``'s ``GroupSyncRead`` and ``GroupSyncWrite``, used as
   Feetech's examples use them (``txRxPacket``, ``getData`` per servo, then
   ``addParam`` per servo, ``txPacket``, ``clearParam``).
@@ -28,7 +33,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TextIO
 
 import numpy as np
@@ -50,6 +55,8 @@ SYNC_READ_OVERHEAD = 8
 SYNC_WRITE_OVERHEAD = 8
 #: Goal position: 2 bytes per servo.
 GOAL_BYTES = 2
+#: Wait for the answers to a read asked ahead, before and after the measured cycles [s].
+SETTLE_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -60,16 +67,18 @@ class BusBenchOptions:
         robot: the robot whose ``[bus]`` the emulator puts on the pty (default so101).
         cycles: measured cycles per client.
         warmup: cycles run first and not measured.
+        rate: cycles per second [Hz]; None: the robot's loop rate; 0: back to back.
     """
 
     robot: str = "so101"
     cycles: int = 3000
     warmup: int = 200
+    rate: float | None = None
 
     @classmethod
     def from_namespace(cls, ns: argparse.Namespace) -> BusBenchOptions:
         """From ``armd bench bus``'s parsed command line."""
-        return cls(robot=ns.robot, cycles=ns.cycles, warmup=ns.warmup)
+        return cls(robot=ns.robot, cycles=ns.cycles, warmup=ns.warmup, rate=ns.rate)
 
 
 @dataclass(frozen=True)
@@ -77,7 +86,7 @@ class BusRow:
     """One client's measured cycles.
 
     Attributes:
-        client: ``armd`` or ``sdk``.
+        client: ``armd``, ``armd-ahead`` or ``sdk``.
         wall: each cycle's wall time [s].
         software: each cycle's CPU time on the calling thread [s].
         wire_bytes: bytes on the wire over all measured cycles, both ways.
@@ -108,6 +117,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"measured cycles per client (default {defaults.cycles})")
     parser.add_argument("--warmup", type=_positive, default=defaults.warmup,
                         help=f"cycles run first, not measured (default {defaults.warmup})")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help="cycles per second (default: the robot's loop rate; 0: back to "
+                             "back)")
 
 
 def _positive(text: str) -> int:
@@ -136,9 +148,12 @@ def run_bus_bench(options: BusBenchOptions, stream: TextIO = sys.stdout) -> list
     ids = list(robot.bus.ids)
     print(_environment(options, robot), file=stream, flush=True)
     rows = []
+    period = 0.0 if options.rate == 0 else 1.0 / (options.rate or robot.rate)
     with VirtualBus(ids, initial_ticks=dict.fromkeys(ids, 2048)) as bus:
-        rows.append(asyncio.run(_armd_cycles(bus, robot, options)))
-        sdk = _sdk_cycles(bus, ids, options)
+        rows.append(asyncio.run(_armd_cycles(bus, robot, options, period)))
+        ahead = replace(robot, bus=replace(robot.bus, read_ahead=True))
+        rows.append(asyncio.run(_armd_cycles(bus, ahead, options, period)))
+        sdk = _sdk_cycles(bus, ids, options, period)
     notes = [] if isinstance(sdk, BusRow) else [sdk]
     rows += [sdk] if isinstance(sdk, BusRow) else []
     print(format_report(rows, len(ids), notes), file=stream, flush=True)
@@ -151,16 +166,21 @@ def _goals(robot: Robot, cycle: int) -> FloatArray:
     return goals
 
 
-async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions) -> BusRow:
+async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions,
+                       period: float) -> BusRow:
     backend = BusBackend(robot, bus.port, nominal_calibration(robot))
     await backend.connect()
     zero = np.zeros(robot.dof)
     wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
     reads = {FAST_READ: 0, HEALTH_READ: 0}
-    health_every = robot.bus.health_every if robot.bus else 1
+    assert robot.bus is not None
+    health_every, ahead = robot.bus.health_every, robot.bus.read_ahead
+    grid = time.perf_counter()
     try:
         for k in range(options.warmup + options.cycles):
+            await asyncio.sleep(_until(grid, k, period))
             if k == options.warmup:
+                await asyncio.sleep(SETTLE_S)  # a read asked ahead is answered: counted before
                 before, timeouts = sum(bus.traffic()), backend.client.timeouts
             started, spent = time.perf_counter(), time.thread_time()
             await backend.read(k * 0.004)
@@ -168,19 +188,28 @@ async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions) 
             if k >= options.warmup:
                 i = k - options.warmup
                 cpu[i], wall[i] = time.thread_time() - spent, time.perf_counter() - started
+        await asyncio.sleep(SETTLE_S)  # the last cycle's read asked ahead: counted
         wire = sum(bus.traffic()) - before
         late = backend.client.timeouts - timeouts
     finally:
         backend.close()
-    # the backend counts its bus cycles from 1 and reads health every health_every of them
-    for cycle in range(options.warmup + 1, options.warmup + options.cycles + 1):
+    # the backend counts its bus cycles from 1 and reads health every health_every of them;
+    # asked ahead, the reads counted are each one cycle later
+    first = options.warmup + 1 + ahead
+    for cycle in range(first, first + options.cycles):
         reads[HEALTH_READ if cycle % health_every == 0 else FAST_READ] += 1
     servos = robot.dof
     minimum = sum(n * minimum_cycle_bytes(servos, length) for length, n in reads.items())
-    return BusRow("armd", wall, cpu, wire, minimum, late)
+    return BusRow("armd-ahead" if ahead else "armd", wall, cpu, wire, minimum, late)
 
 
-def _sdk_cycles(bus: VirtualBus, ids: list[int], options: BusBenchOptions) -> BusRow | str:
+def _until(grid: float, k: int, period: float) -> float:
+    """Time left until cycle ``k``'s start on the grid from ``grid`` [s] (0 when late)."""
+    return max(0.0, grid + k * period - time.perf_counter())
+
+
+def _sdk_cycles(bus: VirtualBus, ids: list[int], options: BusBenchOptions,
+                period: float) -> BusRow | str:
     """The SDK's cycles, or why they could not run."""
     try:
         import scservo_sdk as scs
@@ -198,8 +227,10 @@ def _sdk_cycles(bus: VirtualBus, ids: list[int], options: BusBenchOptions) -> Bu
     writer = scs.GroupSyncWrite(port, packets, goal, GOAL_BYTES)
     wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
     failed = 0
+    grid = time.perf_counter()
     try:
         for k in range(options.warmup + options.cycles):
+            time.sleep(_until(grid, k, period))
             if k == options.warmup:
                 before, failed = sum(bus.traffic()), 0
             started, spent = time.perf_counter(), time.thread_time()
@@ -233,44 +264,54 @@ def _environment(options: BusBenchOptions, robot: Robot) -> str:
     servos = robot.dof
     return (f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}\n"
             f"armd bench bus: {robot.name}'s {servos} STS3215 servos on the emulator (a pty), "
-            f"{options.cycles} cycles per client after {options.warmup}; a cycle = one "
+            f"{options.cycles} cycles per client after {options.warmup}, "
+            f"{_pace(options, robot)}; a cycle = one "
             f"SYNC_READ of {FAST_READ} bytes from present_position (armd: {HEALTH_READ} every "
             f"health_every cycles) + one SYNC_WRITE of goal_position; software = CPU time of "
             f"the calling thread; bytes as the emulator counts them")
 
 
+def _pace(options: BusBenchOptions, robot: Robot) -> str:
+    if options.rate == 0:
+        return "back to back"
+    return f"one every {1e3 / (options.rate or robot.rate):g} ms (a tick)"
+
+
 def format_report(rows: list[BusRow], servos: int, notes: list[str]) -> str:
     """The table, the byte counts, the ratio and the goals."""
-    header = (f"{'client':<8}{'cycle p50':>11}{'p99':>9}{'software p50':>14}{'p99':>9}"
+    header = (f"{'client':<12}{'cycle p50':>11}{'p99':>9}{'software p50':>14}{'p99':>9}"
               f"{'bytes/cycle':>13}{'minimum':>9}")
-    units = f"{'':<8}{'[us]':>11}{'[us]':>9}{'[us]':>14}{'[us]':>9}"
+    units = f"{'':<12}{'[us]':>11}{'[us]':>9}{'[us]':>14}{'[us]':>9}"
     lines = ["", header, units, "-" * len(header)]
     for r in rows:
         n = len(r.wall)
         if r.late:
             notes = [*notes, f"{r.client}: {r.late} replies missed their deadline"]
-        lines.append(f"{r.client:<8}{r.percentile_us('wall', 50):>11.1f}"
+        lines.append(f"{r.client:<12}{r.percentile_us('wall', 50):>11.1f}"
                      f"{r.percentile_us('wall', 99):>9.1f}{r.percentile_us('software', 50):>14.1f}"
                      f"{r.percentile_us('software', 99):>9.1f}{r.wire_bytes / n:>13.1f}"
                      f"{r.minimum_bytes / n:>9.1f}")
     lines += ["", *notes] if notes else []
     by = {r.client: r for r in rows}
-    armd, sdk = by.get("armd"), by.get("sdk")
     verdicts = []
-    if armd is not None:
+    for name in ("armd", "armd-ahead"):
+        armd = by.get(name)
+        if armd is None:
+            continue
         software = armd.percentile_us("software", 50)
-        verdicts.append((f"armd software p50 {software:.1f} us <= {SOFTWARE_GOAL * 1e6:g} us "
+        verdicts.append((f"{name} software p50 {software:.1f} us <= {SOFTWARE_GOAL * 1e6:g} us "
                          f"for {servos} servos", software <= SOFTWARE_GOAL * 1e6))
         late = f" ({armd.late} late replies asked again)" if armd.late else ""
-        verdicts.append((f"armd bytes {armd.wire_bytes} == protocol minimum "
+        verdicts.append((f"{name} bytes {armd.wire_bytes} == protocol minimum "
                          f"{armd.minimum_bytes}{late}", armd.wire_bytes == armd.minimum_bytes))
-    if armd is not None and sdk is not None:
+        sdk = by.get("sdk")
+        if sdk is None:
+            continue
         ratio = sdk.percentile_us("wall", 50) / max(armd.percentile_us("wall", 50), 1e-9)
-        lines.append(f"sdk/armd cycle p50: {sdk.percentile_us('wall', 50):.1f} / "
+        lines.append(f"sdk/{name} cycle p50: {sdk.percentile_us('wall', 50):.1f} / "
                      f"{armd.percentile_us('wall', 50):.1f} us = {ratio:.2f}x; software "
-                     f"{sdk.percentile_us('software', 50):.1f} / "
-                     f"{armd.percentile_us('software', 50):.1f} us")
-        verdicts.append((f"sdk/armd cycle p50 {ratio:.2f}x >= {RATIO_GOAL:g}x",
+                     f"{sdk.percentile_us('software', 50):.1f} / {software:.1f} us")
+        verdicts.append((f"sdk/{name} cycle p50 {ratio:.2f}x >= {RATIO_GOAL:g}x",
                          ratio >= RATIO_GOAL))
     lines += [""] + [f"{'PASS' if passed else 'MISS'}  {text}" for text, passed in verdicts]
     lines.append("(informational: timing on shared VMs is noisy; the exit code is 0 regardless; "

@@ -24,6 +24,7 @@ import os
 import select
 import time
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import serial
@@ -34,6 +35,8 @@ from armd.errors import BusError, BusTimeout, PacketError
 
 #: Default allowance for return delay, adapter latency and scheduling [s].
 DEFAULT_LATENCY = 0.005
+#: Bytes asked of the port per read.
+CHUNK = 4096
 #: Longest wait for the port to take a request's bytes [s].
 WRITE_TIMEOUT = 0.05
 #: Every error byte's flags, made once (an enum call per status packet costs a tick's µs).
@@ -81,10 +84,19 @@ class _Line:
         ready = timeout > 0
         if ready and not select.select([self.fd], [], [], timeout)[0]:
             return False
+        return self._read(ready) > 0
+
+    def drain(self) -> None:
+        """Append what has arrived, without waiting (reads until one comes back short)."""
+        while self._read(False) == CHUNK:
+            pass
+
+    def _read(self, ready: bool) -> int:
+        """One read of what is there: the bytes appended (0 when none)."""
         try:
-            data = os.read(self.fd, 4096)
+            data = os.read(self.fd, CHUNK)
         except BlockingIOError:
-            return False
+            return 0
         except OSError as exc:
             self._lose(exc)
             raise BusError(f"the port closed: {exc}") from exc
@@ -92,12 +104,11 @@ class _Line:
             self._lose(None)
             raise BusError("the port closed")
         self.buffer += data
-        return bool(data)
+        return len(data)
 
     def discard(self) -> None:
         """Drop what has arrived unasked for (a late answer to an earlier request)."""
-        while self.receive(0):
-            pass
+        self.drain()
         self.buffer.clear()
 
     def _lose(self, exc: OSError | None) -> None:
@@ -106,6 +117,23 @@ class _Line:
     def close(self) -> None:
         with contextlib.suppress(Exception):  # closing a port that vanished
             self.device.close()
+
+
+@dataclass(frozen=True)
+class PendingRead:
+    """A SYNC_READ sent and not yet collected.
+
+    Attributes:
+        register: the first register read.
+        length: bytes read from it per servo.
+        ids: the servos asked.
+        deadline: when its last reply is due [s, monotonic].
+    """
+
+    register: feetech.Register
+    length: int
+    ids: tuple[int, ...]
+    deadline: float
 
 
 class BusClient:
@@ -184,13 +212,24 @@ class BusClient:
         Raises:
             BusError: the port is closed or went away.
         """
+        return self._collect(replies, self._request(request, replies, reply_size))
+
+    def _request(self, request: bytes, replies: int, reply_size: int) -> float:
+        """Send ``request``; the deadline of its replies [s, monotonic]."""
         line = self._open_line()
         line.discard()  # a late answer to an earlier request is not this one's
         line.write(request)
-        budget = self.wire_time(len(request) + replies * reply_size) + self.latency
-        return self._collect(line, replies, time.monotonic() + budget)
+        return time.monotonic() + self.wire_time(len(request) + replies * reply_size) \
+            + self.latency
 
-    def _collect(self, line: _Line, replies: int, deadline: float) -> list[Status]:
+    def _collect(self, replies: int, deadline: float) -> list[Status]:
+        """The status packets that have come or come before ``deadline``, up to ``replies``.
+
+        Raises:
+            BusError: the port is closed or went away.
+        """
+        line = self._open_line()
+        line.drain()  # what came while nobody waited (an answer collected late)
         statuses = self._frame(line)
         while len(statuses) < replies:
             remaining = deadline - time.monotonic()
@@ -269,9 +308,13 @@ class BusClient:
 
     def sync_write(self, name: str, values: Mapping[int, int]) -> None:
         """SYNC_WRITE one register of several servos (no reply, so no wait)."""
+        self.send(self.sync_write_packet(name, values))
+
+    def sync_write_packet(self, name: str, values: Mapping[int, int]) -> bytes:
+        """The SYNC_WRITE of :meth:`sync_write`, to send with a request (``sync_read_request``)."""
         register = feetech.register_of(self.protocol, name)
         data = {i: feetech.encode_value(register, v, self.protocol) for i, v in values.items()}
-        self.send(feetech.sync_write(register.address, register.size, data))
+        return feetech.sync_write(register.address, register.size, data)
 
     async def sync_read(self, first: str, length: int, ids: Iterable[int]
                         ) -> dict[int, tuple[dict[str, int], Status]]:
@@ -282,15 +325,48 @@ class BusClient:
             its status).  Servos missing from the answer are for the caller to
             retry or report.
         """
+        return await self.sync_read_answers(self.sync_read_request(first, length, ids))
+
+    def sync_read_request(self, first: str, length: int, ids: Iterable[int],
+                          preceding: bytes = b"") -> PendingRead:
+        """Send a SYNC_READ now; :meth:`sync_read_answers` collects its answers later.
+
+        The servos answer at once and their replies wait in the port's buffer,
+        so a reading requested at the end of one tick is there at the start of
+        the next without waiting (it is as old as the time between).
+
+        Args:
+            first: the first register to read.
+            length: bytes to read from it.
+            ids: the servos to ask, in the order they answer.
+            preceding: packets that need no answer (a SYNC_WRITE), sent just
+                before the request, in the same write.
+
+        Raises:
+            BusError: the port is closed or went away.
+        """
         register = feetech.register_of(self.protocol, first)
-        wanted = list(ids)
+        wanted = tuple(ids)
         request = feetech.sync_read(register.address, length, wanted)
-        statuses = await self.transact(request, len(wanted), feetech.MIN_PACKET + length)
+        deadline = self._request(preceding + request, len(wanted), feetech.MIN_PACKET + length)
+        return PendingRead(register, length, wanted, deadline)
+
+    async def sync_read_answers(self, pending: PendingRead
+                                ) -> dict[int, tuple[dict[str, int], Status]]:
+        """The answers to a :meth:`sync_read_request`, waiting until its deadline at most.
+
+        Returns:
+            As :meth:`sync_read`.
+
+        Raises:
+            BusError: the port is closed or went away.
+        """
+        wanted, length = pending.ids, pending.length
         answers: dict[int, tuple[dict[str, int], Status]] = {}
-        for status in statuses:
+        for status in self._collect(len(wanted), pending.deadline):
             if status.servo_id in wanted and len(status.params) == length:
                 answers[status.servo_id] = (
-                    feetech.decode_block(register, status.params, self.protocol), status)
+                    feetech.decode_block(pending.register, status.params, self.protocol), status)
         self.timeouts += len(set(wanted) - set(answers))
         return answers
 

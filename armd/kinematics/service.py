@@ -101,6 +101,10 @@ def _given(value: float | None, default: float) -> float:
     return default if value is None else value
 
 
+#: How often a wait for the worker asks whether its answer is still wanted [s].
+CHECK_INTERVAL = 0.05
+
+
 class KinematicsService:
     """A worker process answering kinematics for one robot, restarted if it dies.
 
@@ -131,11 +135,20 @@ class KinematicsService:
         """The worker's first answer: await it so the first query does not pay for imports."""
         return self._started
 
-    def run(self, function: Callable[..., T], *args: Any) -> T:
+    def run(self, function: Callable[..., T], *args: Any,
+            check: Callable[[], None] | None = None) -> T:
         """Run ``function(*args)`` in the worker and wait for its result (blocking).
 
         ``function`` must be a module-level function (it is pickled by name).
         Called from the daemon's kinematics thread.
+
+        Args:
+            function: what to run.
+            args: its arguments.
+            check: called every :data:`CHECK_INTERVAL` while waiting (to answer
+                a caller who no longer wants the result at once); it must not
+                raise.  The wait still lasts until the worker is done, so the
+                worker is never handed a second call while busy.
 
         Raises:
             RequestError: ``unavailable`` when the worker died on the way; a new
@@ -148,6 +161,11 @@ class KinematicsService:
             pool = self._restart(pool)
             future = pool.submit(function, *args)
         try:
+            while check is not None:
+                try:
+                    return future.result(timeout=CHECK_INTERVAL)
+                except TimeoutError:
+                    check()
             return future.result()
         except BrokenProcessPool as exc:
             self._restart(pool)
