@@ -93,7 +93,9 @@ def test_echo_takes_wildcards_and_shows_each_sample_key(sim_daemon: Daemon, arm:
         arm.move_joints(list(arm.state().q + 0.02), speed=0.5)
         out, err = echo.communicate(timeout=20)
     line, = json_lines(out)
-    assert line["key"] == "armd/desk6/event" and line["value"]["kind"] in ("goal", "mode"), err
+    # the first event is the goal's or the mode's, or (on a busy host) the loop saying it is late
+    assert line["key"] == "armd/desk6/event", err
+    assert line["value"]["kind"] in ("goal", "mode", "loop"), err
 
 
 def test_echo_get_answers_the_queryables(sim_daemon: Daemon) -> None:

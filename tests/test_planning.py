@@ -130,7 +130,7 @@ def test_a_client_that_stops_waiting_gets_a_timeout_not_a_bare_error(arm: Arm) -
     patient = arm.timeout
     arm.timeout = 0.3  # shorter than planning the line takes
     try:
-        with pytest.raises(ArmdTimeout, match="did not answer on armd/desk6/goal within 0.3 s"):
+        with pytest.raises(ArmdTimeout, match=r"did not answer on armd/desk6/goal within 0\.3 s"):
             arm.send_goal({**SLOW_LINE, "plan_timeout": 30.0}, wait=False)
     finally:
         arm.timeout = patient

@@ -97,6 +97,30 @@ def test_a_goal_pushing_into_a_blocked_joint_is_aborted_and_the_joint_anchored()
     run(script)
 
 
+def test_a_joint_pushed_past_its_limit_is_commanded_at_the_limit() -> None:
+    upper = SO101.upper[SHOULDER]
+    at_limit = HOME.copy()
+    at_limit[SHOULDER] = upper
+
+    elbow_away = at_limit.copy()
+    elbow_away[ELBOW] -= 1.5
+
+    async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
+        goal = loop.submit(JointGoal(at_limit))
+        assert (await until_done(sink, goal))[goal]["status"] == "succeeded"
+        loop.submit(JointGoal(elbow_away, speed=0.1))  # the elbow moves on, slowly
+        backend.stuck = {SHOULDER: upper + 0.045}  # something forces the shoulder past its limit
+        await until_event(sink, "stalled")  # the elbow's goal is aborted, braked to rest...
+        for _ in range(300):
+            if loop.mode is Mode.IDLE:
+                break
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.1)  # ...and at rest the shoulder is commanded where it is
+
+    _, sink, _ = run(script)
+    assert max(s.q_cmd[SHOULDER] for s in sink.states) == pytest.approx(upper)  # never beyond
+
+
 def test_a_grasp_is_held_at_the_holding_torque_and_opening_restores_the_grasp_torque() -> None:
     async def script(loop: ControlLoop, sink: Sink, backend: MockBackend) -> None:
         opened = loop.submit(GripperGoal(OPEN, command="open"))

@@ -1,7 +1,9 @@
 """``armd bench bus``: one servo-bus cycle of armd's serial backend against Feetech's SDK.
 
 Both run on the same emulated bus (:class:`~armd.bus.emulator.VirtualBus`, six
-STS3215 servos of an SO-101) in the same process, one after the other.  A cycle
+STS3215 servos of an SO-101), one after the other.  The emulator runs in a
+process of its own, as servos do: in this one it would compete with the
+client under test for the interpreter.  A cycle
 is what a control tick does on the bus: read every servo's position, speed and
 load in one SYNC_READ, then write every goal in one SYNC_WRITE.  Cycles start
 on the robot's tick grid (250 Hz for so101; ``--rate 0``: back to back), as the
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import multiprocessing
 import os
 import platform
 import sys
@@ -149,7 +152,7 @@ def run_bus_bench(options: BusBenchOptions, stream: TextIO = sys.stdout) -> list
     print(_environment(options, robot), file=stream, flush=True)
     rows = []
     period = 0.0 if options.rate == 0 else 1.0 / (options.rate or robot.rate)
-    with VirtualBus(ids, initial_ticks=dict.fromkeys(ids, 2048)) as bus:
+    with EmulatorProcess(ids) as bus:
         rows.append(asyncio.run(_armd_cycles(bus, robot, options, period)))
         ahead = replace(robot, bus=replace(robot.bus, read_ahead=True))
         rows.append(asyncio.run(_armd_cycles(bus, ahead, options, period)))
@@ -166,7 +169,7 @@ def _goals(robot: Robot, cycle: int) -> FloatArray:
     return goals
 
 
-async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions,
+async def _armd_cycles(bus: EmulatorProcess, robot: Robot, options: BusBenchOptions,
                        period: float) -> BusRow:
     backend = BusBackend(robot, bus.port, nominal_calibration(robot))
     await backend.connect()
@@ -203,12 +206,50 @@ async def _armd_cycles(bus: VirtualBus, robot: Robot, options: BusBenchOptions,
     return BusRow("armd-ahead" if ahead else "armd", wall, cpu, wire, minimum, late)
 
 
+class EmulatorProcess:
+    """A :class:`~armd.bus.emulator.VirtualBus` in a process of its own.
+
+    Offers what the bench uses of it: :attr:`port` and :meth:`traffic`.
+
+    Args:
+        ids: the servo ids, every servo at the middle of its turn.
+    """
+
+    def __init__(self, ids: list[int]) -> None:
+        context = multiprocessing.get_context("spawn")
+        self._pipe, child = context.Pipe()
+        self._process = context.Process(target=_serve_bus, args=(ids, child), daemon=True)
+
+    def __enter__(self) -> EmulatorProcess:
+        self._process.start()
+        self.port: str = self._pipe.recv()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._pipe.send("stop")
+        self._process.join(10)
+
+    def traffic(self) -> tuple[int, int]:
+        """Bytes on the wire so far: (sent by the client, sent by the servos)."""
+        self._pipe.send("traffic")
+        sent, answered = self._pipe.recv()
+        return int(sent), int(answered)
+
+
+def _serve_bus(ids: list[int], pipe: Any) -> None:
+    """The emulator process: serve the bus, answer the bench's questions until told to stop."""
+    with VirtualBus(ids, initial_ticks=dict.fromkeys(ids, 2048)) as bus:
+        pipe.send(bus.port)
+        while pipe.recv() == "traffic":
+            pipe.send(bus.traffic())
+
+
 def _until(grid: float, k: int, period: float) -> float:
     """Time left until cycle ``k``'s start on the grid from ``grid`` [s] (0 when late)."""
     return max(0.0, grid + k * period - time.perf_counter())
 
 
-def _sdk_cycles(bus: VirtualBus, ids: list[int], options: BusBenchOptions,
+def _sdk_cycles(bus: EmulatorProcess, ids: list[int], options: BusBenchOptions,
                 period: float) -> BusRow | str:
     """The SDK's cycles, or why they could not run."""
     try:
@@ -263,7 +304,8 @@ def _environment(options: BusBenchOptions, robot: Robot) -> str:
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     servos = robot.dof
     return (f"python {platform.python_version()}, {os.cpu_count()} cpus, load {load}\n"
-            f"armd bench bus: {robot.name}'s {servos} STS3215 servos on the emulator (a pty), "
+            f"armd bench bus: {robot.name}'s {servos} STS3215 servos on the emulator (a pty, "
+            f"in a process of its own), "
             f"{options.cycles} cycles per client after {options.warmup}, "
             f"{_pace(options, robot)}; a cycle = one "
             f"SYNC_READ of {FAST_READ} bytes from present_position (armd: {HEALTH_READ} every "

@@ -680,9 +680,14 @@ class ControlLoop:
         self._set_mode(t, Mode.STOPPING)
 
     def _anchored(self, setpoint: Setpoint, joints: BoolArray) -> Setpoint:
-        """``setpoint`` with ``joints`` (a mask) moved to where they are measured, at rest."""
+        """``setpoint`` with ``joints`` (a mask) moved to where they are measured, at rest.
+
+        Never beyond the setpoint bounds: a joint pushed past its limit is
+        commanded at the limit.
+        """
         q, dq, ddq = setpoint.q.copy(), setpoint.dq.copy(), setpoint.ddq.copy()
-        q[joints] = self._measured.q[joints]
+        low, high = self._bounds
+        q[joints] = np.clip(self._measured.q[joints], low[joints], high[joints])
         dq[joints] = 0.0
         ddq[joints] = 0.0
         return Setpoint(q, dq, ddq)

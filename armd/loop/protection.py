@@ -62,7 +62,8 @@ class Protector:
         self.grasp_torque = 1.0 if gripper is None else gripper.grasp_torque
         self.hold_torque = 1.0 if gripper is None else gripper.hold_torque
         self.limits: FloatArray = np.ones(robot.dof)  # torque limits asked for [fraction]
-        self._still_since: FloatArray = np.full(robot.dof, math.nan)
+        self._still_since: FloatArray = np.full(robot.dof, math.nan)  # held loaded since [s]
+        self._timing = False  # some joint's time held loaded is being counted
         self._released: dict[int, float | None] = {}  # joint -> release time, None once limited
         self._hot: set[int] = set()
         self._grasp_since: float | None = None
@@ -91,6 +92,7 @@ class Protector:
             self._limit(joint, 1.0)
         self._released.clear()
         self._still_since[:] = math.nan
+        self._timing = False
 
     def gripper_moves(self) -> None:
         """A new gripper goal: it moves and grasps at its grasp torque."""
@@ -112,9 +114,16 @@ class Protector:
         load = measured.load
         if load is None or not self.config.enabled:
             return []
-        loaded = (np.abs(load) >= self.config.stall_load) & (np.abs(measured.dq) < STILL)
+        loaded = np.abs(load) >= self.config.stall_load
         if self.gripper is not None:
             loaded[self.gripper] = False  # a grasp is a stall on purpose
+        if not loaded.any():  # the common case, every tick: nothing more to do
+            if self._timing:
+                self._still_since[:] = math.nan
+                self._timing = False
+            return []
+        loaded &= np.abs(measured.dq) < STILL
+        self._timing = True
         self._still_since[~loaded] = math.nan
         fresh = loaded & np.isnan(self._still_since)
         self._still_since[fresh] = t
@@ -134,7 +143,9 @@ class Protector:
 
     def settle(self, t: float, measured: JointState) -> None:
         """Limit the torque of joints released long enough ago to have settled."""
-        assert measured.load is not None or not self._released
+        if not self._released:
+            return
+        assert measured.load is not None
         for joint, since in self._released.items():
             if since is None or t - since < RELEASE_SETTLE:
                 continue
