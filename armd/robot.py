@@ -640,9 +640,7 @@ def _parse_protection(table: Any, where: str) -> Protection:
         raise ConfigError(f"{here} must be a table")
     problems = _Problems(where)
     _unknown_keys(table, sorted(Protection.__dataclass_fields__), here, problems)
-    enabled = table.get("enabled", True)
-    if not isinstance(enabled, bool):
-        problems.note(f"{here}: enabled must be true or false, got {enabled!r}")
+    enabled = _flag(table, "enabled", True, here, problems)
     values = {name: problems.attempt(_fraction, table, name, here,
                                      getattr(Protection, name))
               for name in ("stall_load", "stall_torque")}
@@ -652,6 +650,15 @@ def _parse_protection(table: Any, where: str) -> Protection:
                                                  Protection.max_temperature)
     problems.raise_any()
     return Protection(enabled=enabled, **values)
+
+
+def _flag(table: dict[str, Any], key: str, default: bool, here: str, problems: _Problems) -> bool:
+    """``table[key]`` as true or false (``default`` when absent; a problem noted if neither)."""
+    value = table.get(key, default)
+    if not isinstance(value, bool):
+        problems.note(f"{here}: {key} must be true or false, got {value!r}")
+        return default
+    return value
 
 
 def _fraction(table: dict[str, Any], key: str, here: str, default: float) -> float:
@@ -682,9 +689,7 @@ def _parse_policies(table: Any, joints: tuple[Joint, ...], where: str) -> Polici
     speed = table.get("park_speed", 0.3)
     if not _is_number(speed) or not 0 < speed <= 1:
         problems.note(f"{here}: park_speed must be in (0, 1], got {speed!r}")
-    torque_off = table.get("torque_off_when_parked", False)
-    if not isinstance(torque_off, bool):
-        problems.note(f"{here}: torque_off_when_parked must be true or false")
+    torque_off = _flag(table, "torque_off_when_parked", False, here, problems)
     problems.raise_any()
     return Policies(table.get("on_client_loss", "decelerate"),
                     table.get("on_shutdown", "decelerate"), table.get("on_fault", "hold"), park,
@@ -733,9 +738,7 @@ def _parse_bus(table: Any, joints: list[str], where: str) -> Bus | None:
                 numbers[name] = kind(value)
     from armd.bus import feetech  # here: armd.bus imports this module
 
-    read_ahead = table.get("read_ahead", False)
-    if not isinstance(read_ahead, bool):
-        problems.note(f"{here}: read_ahead must be true or false, got {read_ahead!r}")
+    read_ahead = _flag(table, "read_ahead", False, here, problems)
     model = table.get("model")
     if model is not None and model not in feetech.MODELS.values():
         problems.note(f"{here}: model must be one of {', '.join(feetech.MODELS.values())}, "

@@ -81,10 +81,9 @@ class _Line:
         Raises:
             BusError: the port went away.
         """
-        ready = timeout > 0
-        if ready and not select.select([self.fd], [], [], timeout)[0]:
+        if not select.select([self.fd], [], [], timeout)[0]:
             return False
-        return self._read(ready) > 0
+        return self._read(True) > 0
 
     def drain(self) -> None:
         """Append what has arrived, without waiting (reads until one comes back short)."""
@@ -92,7 +91,11 @@ class _Line:
             pass
 
     def _read(self, ready: bool) -> int:
-        """One read of what is there: the bytes appended (0 when none)."""
+        """One read of what is there: the bytes appended (0 when none).
+
+        Args:
+            ready: ``select`` said the port is readable (so no bytes means unplugged).
+        """
         try:
             data = os.read(self.fd, CHUNK)
         except BlockingIOError:

@@ -243,11 +243,7 @@ class _Servo:
         at = register.address
         raw = (self.memory[at] if register.size == 1
                else int.from_bytes(self.memory[at:at + 2], self.protocol.byteorder))
-        bit = register.sign_bit
-        if bit is None:
-            return raw
-        magnitude = raw & ((1 << bit) - 1)
-        return -magnitude if raw >> bit & 1 else magnitude
+        return feetech.from_sign_magnitude(raw, register.sign_bit)
 
     def set(self, name: str, value: int) -> None:
         """Store ``value`` in register ``name``, bypassing lock and read-only rules.

@@ -253,11 +253,16 @@ def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> i
     """The value held in the register's ``data`` bytes."""
     if len(data) != register.size:
         raise PacketError(f"{register.name} takes {register.size} bytes, got {len(data)}")
-    raw = int.from_bytes(data, _order(protocol, register.size))
-    if register.sign_bit is None:
+    return from_sign_magnitude(int.from_bytes(data, _order(protocol, register.size)),
+                               register.sign_bit)
+
+
+def from_sign_magnitude(raw: int, sign_bit: int | None) -> int:
+    """A register's value from its raw bits: bit ``sign_bit`` (if any) is the sign."""
+    if sign_bit is None:
         return raw
-    magnitude = raw & ((1 << register.sign_bit) - 1)
-    return -magnitude if raw & (1 << register.sign_bit) else magnitude
+    magnitude = raw & ((1 << sign_bit) - 1)
+    return -magnitude if raw >> sign_bit & 1 else magnitude
 
 
 def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict[str, int]:
@@ -269,9 +274,7 @@ def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict
     layout, names, sign_bits = _layout(protocol, first.address, len(data))
     values = dict(zip(names, layout.unpack_from(data), strict=True))
     for name, bit in sign_bits:
-        raw = values[name]
-        magnitude = raw & ((1 << bit) - 1)
-        values[name] = -magnitude if raw >> bit & 1 else magnitude
+        values[name] = from_sign_magnitude(values[name], bit)
     return values
 
 

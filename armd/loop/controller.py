@@ -58,7 +58,7 @@ from armd.loop.commands import (
 from armd.loop.follow import TrackingMotion
 from armd.loop.gripper import GripperChannel
 from armd.loop.inbox import Inbox
-from armd.loop.protection import Protector
+from armd.loop.protection import Protector, temperature_of
 from armd.loop.stats import LoopReport, LoopStats
 from armd.loop.stream import (
     StreamCommand,
@@ -747,7 +747,7 @@ class ControlLoop:
         self.sink.event({"kind": "protection", "t": t, "status": "stalled",
                          "joint": self.robot.joint_names[joint],
                          "load": round(abs(float(measured.load[joint])), 3),
-                         "temperature": _degrees(measured, joint), "message": reason})
+                         "temperature": temperature_of(measured, joint), "message": reason})
         mask: BoolArray = np.arange(self.robot.dof) == joint
         if self._arm_in_motion():
             self._end_arm_motion(t, reason, anchor=mask)
@@ -758,7 +758,7 @@ class ControlLoop:
 
     def _overheated(self, t: float, joint: int) -> None:
         """A servo at its temperature limit: the goals that drive it end."""
-        degrees = _degrees(self._measured, joint) or math.nan
+        degrees = temperature_of(self._measured, joint) or math.nan
         name = self.robot.joint_names[joint]
         reason = (f"joint {name}'s servo is at {degrees:.0f} °C, at or over max_temperature "
                   f"{self.robot.protection.max_temperature:g} °C")
@@ -1210,14 +1210,6 @@ class ControlLoop:
                 t, self._twist.dropped),
             stops=self._applied_epoch, protection=self._protector.report(),
         ))
-
-
-def _degrees(measured: JointState, joint: int) -> float | None:
-    """A joint's servo temperature [°C], or None where not measured."""
-    temperature = measured.temperature
-    if temperature is None or math.isnan(temperature[joint]):
-        return None
-    return float(temperature[joint])
 
 
 def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:

@@ -136,8 +136,10 @@ class Protector:
     def stall_reason(self, joint: int, measured: JointState) -> str:
         """Why ``joint`` was released: its load, temperature and for how long."""
         assert measured.load is not None
+        degrees = temperature_of(measured, joint)
+        where = "" if degrees is None else f", {degrees:.0f} °C"
         return (f"joint {self.names[joint]} stalled: held still at "
-                f"{abs(measured.load[joint]):.0%} load{self._degrees(joint, measured)} for "
+                f"{abs(measured.load[joint]):.0%} load{where} for "
                 f"{self.config.stall_time:g} s (stall_load {self.config.stall_load:.0%}); "
                 f"commanded where it is")
 
@@ -212,8 +214,10 @@ class Protector:
                 "hot": [self.names[j] for j in sorted(self._hot)],
                 "holding": self.holding}
 
-    def _degrees(self, joint: int, measured: JointState) -> str:
-        temperature = measured.temperature
-        if temperature is None or math.isnan(temperature[joint]):
-            return ""
-        return f", {temperature[joint]:.0f} °C"
+
+def temperature_of(measured: JointState, joint: int) -> float | None:
+    """A joint's servo temperature [°C], or None where not measured."""
+    temperature = measured.temperature
+    if temperature is None or math.isnan(temperature[joint]):
+        return None
+    return float(temperature[joint])
