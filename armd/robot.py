@@ -177,6 +177,10 @@ class Policies:
 BUS_PROTOCOLS = ("sts", "scs", "pwm")
 
 
+#: When a bus cycle's SYNC_READ goes out: before its tick, with the goals a tick before, in it.
+READ_AHEAD = ("lead", "tick", "off")
+
+
 @dataclass(frozen=True)
 class Bus:
     """How the robot's servos hang on a serial bus (the ``[bus]`` table).
@@ -189,9 +193,12 @@ class Bus:
         latency: allowance per reply for return delay and adapter latency [s].
         retries: attempts after the first for a failed transaction.
         health_every: read temperature and voltage every this many bus cycles.
-        read_ahead: send each cycle's SYNC_READ right after the previous cycle's
-            goals, so its answers wait in the port's buffer and a tick spends no
-            time waiting for them; the reading is then as old as a tick.
+        read_ahead: when each cycle's SYNC_READ goes out (:data:`READ_AHEAD`):
+            ``lead``, shortly before its tick, so its answers wait in the port's
+            buffer and the tick spends no time waiting for them (the reading is
+            as old as the lead, about twice the bus's round trip); ``tick``,
+            with the previous cycle's goals (as old as a tick, one write fewer);
+            ``off``, in the tick (the freshest reading; the tick waits for it).
         model: the servo model every joint needs (``STS3215``), or None for any.
         settings: register values (``return_delay``: 0) ``armd setup-servos``
             writes into every servo, as ``(name, value)`` pairs.
@@ -204,7 +211,7 @@ class Bus:
     latency: float = 0.005
     retries: int = 2
     health_every: int = 25
-    read_ahead: bool = False
+    read_ahead: str = "lead"
     model: str | None = None
     settings: tuple[tuple[str, int], ...] = ()
     joint_settings: tuple[tuple[str, tuple[tuple[str, int], ...]], ...] = ()
@@ -738,7 +745,12 @@ def _parse_bus(table: Any, joints: list[str], where: str) -> Bus | None:
                 numbers[name] = kind(value)
     from armd.bus import feetech  # here: armd.bus imports this module
 
-    read_ahead = _flag(table, "read_ahead", False, here, problems)
+    read_ahead = table.get("read_ahead", "lead")
+    if isinstance(read_ahead, bool):  # as it began: a flag
+        read_ahead = "tick" if read_ahead else "off"
+    if read_ahead not in READ_AHEAD:
+        problems.note(f"{here}: read_ahead must be one of {', '.join(READ_AHEAD)}, "
+                      f"got {table['read_ahead']!r}")
     model = table.get("model")
     if model is not None and model not in feetech.MODELS.values():
         problems.note(f"{here}: model must be one of {', '.join(feetech.MODELS.values())}, "

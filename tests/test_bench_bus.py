@@ -1,4 +1,4 @@
-"""``armd bench bus``: it runs both clients on the emulated bus and counts every byte."""
+"""``armd bench bus``: it runs armd's three read-ahead modes and the SDK, and counts every byte."""
 
 from __future__ import annotations
 
@@ -19,17 +19,20 @@ def test_bench_bus_runs_armd_and_the_sdk_and_armd_sends_no_byte_too_many() -> No
                             cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     out = result.stdout
+    armd = ("armd", "armd-in-tick", "armd-tick-ahead")
     rows = {line.split()[0]: line.split() for line in out.splitlines()
-            if line.startswith(("armd ", "armd-ahead ", "sdk "))}
-    assert set(rows) == {"armd", "armd-ahead", "sdk"}
-    for client in ("armd", "armd-ahead"):
-        bytes_per_cycle, minimum = float(rows[client][5]), float(rows[client][6])
+            if line.startswith(tuple(f"{client} " for client in (*armd, "sdk")))}
+    assert set(rows) == {*armd, "sdk"}
+    for client in armd:
+        bytes_per_cycle, minimum = float(rows[client][6]), float(rows[client][7])
         if f"{client} bytes" in out and "late replies asked again" in out:
             assert bytes_per_cycle >= minimum  # a stalled host: retries, and said so
         else:
             assert bytes_per_cycle == minimum, out  # accounting: exact
+    assert float(rows["armd-in-tick"][5]) == 0  # asked in the tick: its reading has no age
+    assert 0 < float(rows["armd"][5]) < float(rows["armd-tick-ahead"][5])  # asked ahead
     # the SDK's bytes are the emulator's count too, but on a loaded host a reply it gave up
     # on can spill into its next cycle: only armd's are held to the minimum here
-    assert float(rows["sdk"][5]) > 0
-    assert "armd bytes" in out and "sdk/armd cycle p50:" in out
-    assert "sdk/armd-ahead cycle p50:" in out
+    assert float(rows["sdk"][6]) > 0
+    for client in armd:
+        assert f"{client} bytes" in out and f"sdk/{client} cycle p50:" in out

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from armd.backends.serial import BusBackend, nominal_calibration
+from armd.backends.serial import MIN_LEAD, BusBackend, nominal_calibration
 from armd.bus.emulator import VirtualBus
 from armd.bus.feetech import ServoError
 from armd.client import Arm, ArmState
@@ -262,7 +262,7 @@ def test_a_hot_servo_ends_the_goal_driving_it(serial: SerialDaemon) -> None:
 
 def test_read_ahead_readings_are_the_answers_to_the_request_sent_with_the_goals(
         tmp_path: Path) -> None:
-    robot = dataclasses.replace(SO101, bus=dataclasses.replace(SO101.bus, read_ahead=True))
+    robot = dataclasses.replace(SO101, bus=dataclasses.replace(SO101.bus, read_ahead="tick"))
     zero = np.zeros(robot.dof)
 
     async def cycles(bus: VirtualBus) -> None:
@@ -290,3 +290,68 @@ def test_read_ahead_readings_are_the_answers_to_the_request_sent_with_the_goals(
 
     with VirtualBus(IDS, initial_ticks=START_TICKS, link=tmp_path / "ttyAHEAD") as bus:
         asyncio.run(cycles(bus))
+
+
+def test_read_ahead_lead_asks_before_each_tick_and_the_tick_takes_answers_already_in(
+        tmp_path: Path) -> None:
+    """The default: each cycle's SYNC_READ goes out shortly before its tick, by a timer."""
+    assert SO101.bus is not None and SO101.bus.read_ahead == "lead"
+    zero = np.zeros(SO101.dof)
+    period = 0.004
+
+    async def cycles(bus: VirtualBus) -> None:
+        backend = BusBackend(SO101, bus.port, nominal_calibration(SO101))
+        state = await backend.connect()
+        goal = state.q + 0.1
+        grid = time.monotonic()
+        asked_in_tick, ages = 0, []
+        try:
+            for k in range(1, 151):
+                await asyncio.sleep(max(0.0, grid + k * period - time.monotonic()))
+                pending, requests = backend.asked_ahead, bus.requests
+                state = await backend.read(grid + k * period)
+                asked_in_tick += bus.requests != requests
+                if pending is not None:
+                    ages.append(time.monotonic() - pending.sent)
+                await backend.write(goal, zero)
+            np.testing.assert_allclose(state.q, goal, atol=2 * TICK)  # it got there, and says so
+            assert asked_in_tick <= 15  # the first (its period unknown yet), and late ticks
+            assert len(ages) >= 140
+            lead = backend.report()["lead_us"] * 1e-6
+            assert MIN_LEAD <= lead <= period / 2
+            assert float(np.median(ages)) < period  # fresher than a tick ahead
+            bus.drop_replies(3, count=1)  # the reply to the request asked next is lost...
+            await asyncio.sleep(max(0.0, grid + 151 * period - time.monotonic()) + 0.001)
+            assert backend.asked_ahead is not None
+            timeouts = backend.client.timeouts
+            state = await backend.read(grid + 151 * period)  # ...so servo 3 is asked again
+            assert backend.client.timeouts == timeouts + 1
+            np.testing.assert_allclose(state.q, goal, atol=2 * TICK)
+        finally:
+            backend.close()
+        assert backend.asked_ahead is None or backend._asking is None  # no timer left behind
+
+    with VirtualBus(IDS, initial_ticks=START_TICKS, link=tmp_path / "ttyLEAD") as bus:
+        asyncio.run(cycles(bus))
+
+
+def test_a_write_while_servos_answer_a_read_asked_ahead_waits_for_their_answers(
+        tmp_path: Path) -> None:
+    """The bus is half duplex: bytes sent over the servos' answers would garble both."""
+
+    async def run(bus: VirtualBus) -> None:
+        backend = BusBackend(SO101, bus.port, nominal_calibration(SO101))
+        await backend.connect()
+        try:
+            bus.reply_delay(0.003)  # the servos take 3 ms to answer (within the latency allowed)
+            pending = backend.client.sync_read_request("present_position", 6, IDS)
+            started = time.monotonic()
+            backend.stop()  # a SYNC_WRITE of where the arm is
+            assert time.monotonic() - started >= 0.002  # it waited for the answers...
+            block = await backend.client.sync_read_block(pending)
+            assert block is not None and len(block.errors) == len(IDS)  # ...which are whole
+        finally:
+            backend.close()
+
+    with VirtualBus(IDS, initial_ticks=START_TICKS, link=tmp_path / "ttyDUPLEX") as bus:
+        asyncio.run(run(bus))

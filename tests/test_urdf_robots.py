@@ -141,7 +141,7 @@ def test_every_problem_inside_a_table_is_reported_at_once(tmp_path: Path) -> Non
               '[cartesian]\nspeed = -1\njerk = "x"\n'
               '[servo]\nkp = 0\ntorque = -2\n'
               '[policies]\non_fault = "explode"\npark_speed = 2\n'
-              '[bus]\nprotocol = "can"\nids = [1, 1, 2]\nbaud = -9\n')
+              '[bus]\nprotocol = "can"\nids = [1, 1, 2]\nbaud = -9\nread_ahead = "soon"\n')
     with pytest.raises(ConfigError) as caught:
         load_robot(str(write_robot(tmp_path, arm_urdf(), extra=tables)))
     message = str(caught.value)
@@ -150,10 +150,21 @@ def test_every_problem_inside_a_table_is_reported_at_once(tmp_path: Path) -> Non
                 "[cartesian]: 'jerk' must be", "[servo]: 'kp' must be", "[servo]: 'torque' must be",
                 "[policies]: on_fault must be one of", "[policies]: park_speed must be in",
                 "[bus]: protocol must be one of", "[bus]: ids must be 3 distinct",
-                "[bus]: baud must be a number >= 0"]
+                "[bus]: baud must be a number >= 0",
+                "[bus]: read_ahead must be one of lead, tick, off, got 'soon'"]
     for text in expected:
         assert text in message, (text, message)
     assert message.startswith(f"{tmp_path / 'robot.toml'}: {len(expected)} problems:")
+
+
+@pytest.mark.parametrize(("value", "mode"), [(None, "lead"), ('"off"', "off"), ("true", "tick"),
+                                             ("false", "off")])
+def test_bus_read_ahead_is_a_mode_or_as_it_began_a_flag(tmp_path: Path, value: str | None,
+                                                        mode: str) -> None:
+    line = "" if value is None else f"read_ahead = {value}\n"
+    robot = load_robot(str(write_robot(
+        tmp_path, arm_urdf(), extra=f'[bus]\nprotocol = "sts"\nids = [1, 2, 3]\n{line}')))
+    assert robot.bus is not None and robot.bus.read_ahead == mode
 
 
 def test_ik_turns_a_full_turn_joint_round_instead_of_stopping_at_its_limit(

@@ -33,9 +33,10 @@ from typing import Any
 import numpy as np
 
 from armd.backends.base import Backend, JointState
+from armd.bus import feetech
 from armd.bus.calibration import Calibration, TickMap
 from armd.bus.client import BusClient, PendingRead
-from armd.bus.feetech import PROTOCOLS, ServoError, table
+from armd.bus.feetech import ERROR_FLAGS, PROTOCOLS, Block, table
 from armd.errors import BackendError, BusError, ConfigError, ServoAlarm
 from armd.robot import Bus, FloatArray, Robot
 
@@ -49,39 +50,69 @@ BUS_SHARE = 0.8
 FAST_READ = 6
 #: ... and with voltage and temperature.
 HEALTH_READ = 8
+#: ``read_ahead = "lead"``: the least time a cycle's SYNC_READ goes out before its tick [s].
+MIN_LEAD = 0.0005
+#: ... and by how much of itself it shrinks in a cycle whose answers were in (2 s to 1/e at 250 Hz).
+LEAD_DECAY = 0.002
 #: Full scale of ``present_load`` and ``torque_limit`` [0.1 % of the servo's maximum torque].
 FULL_SCALE = 1000
 
 
 class ServoHealth:
-    """What state reports about one servo.
+    """What state reports about the servos, in joint order, as last read.
 
     Attributes:
-        id: bus id.
-        joint: joint name.
-        temperature: [°C], None until read.
-        voltage: [V], None until read.
-        load: signed fraction of full load [-1, 1].
-        errors: error bits last reported (``none`` when fine).
-        timeouts: replies that did not come.
+        ids: bus ids.
+        joints: joint names.
+        load: each servo's ``present_load``, signed [0.1 % of its maximum torque].
+        voltage: [V], NaN until read.
+        temperature: [°C], NaN until read.
+        errors: error bits last reported.
+        timeouts: replies that did not come, per servo.
     """
 
-    __slots__ = ("errors", "id", "joint", "load", "temperature", "timeouts", "voltage")
+    def __init__(self, ids: tuple[int, ...], joints: tuple[str, ...]) -> None:
+        self.ids = ids
+        self.joints = joints
+        self.load = np.zeros(len(ids))
+        self.voltage = np.full(len(ids), math.nan)
+        self.temperature = np.full(len(ids), math.nan)
+        self.errors = [0] * len(ids)
+        self.timeouts = [0] * len(ids)
 
-    def __init__(self, servo_id: int, joint: str) -> None:
-        self.id = servo_id
-        self.joint = joint
-        self.temperature: float | None = None
-        self.voltage: float | None = None
-        self.load = 0.0
-        self.errors = "none"
-        self.timeouts = 0
+    def note(self, block: Block) -> None:
+        """Take one cycle's readings.
 
-    def to_wire(self) -> dict[str, Any]:
-        """The servo's map in state."""
-        return {"id": self.id, "joint": self.joint, "temperature": self.temperature,
-                "voltage": self.voltage, "load": self.load, "errors": self.errors,
-                "timeouts": self.timeouts}
+        Raises:
+            ServoAlarm: a servo reported error bits (the first such, named).
+        """
+        values = block.values
+        if "present_load" in values:
+            self.load = np.array(values["present_load"], dtype=float)
+        if "present_voltage" in values:
+            self.voltage = np.array(values["present_voltage"], dtype=float) / 10.0
+        if "present_temperature" in values:
+            self.temperature = np.array(values["present_temperature"], dtype=float)
+        self.errors = block.errors
+        if any(block.errors):
+            joint = next(k for k, error in enumerate(block.errors) if error)
+            error = ERROR_FLAGS[block.errors[joint]]
+            raise ServoAlarm(f"servo {self.ids[joint]} ({self.joints[joint]}) reports "
+                             f"{error.describe()}", self.ids[joint], int(error))
+
+    def to_wire(self) -> list[dict[str, Any]]:
+        """Each servo's map in state."""
+        return [{"id": servo_id, "joint": joint, "temperature": _number(temperature),
+                 "voltage": _number(voltage), "load": load / FULL_SCALE,
+                 "errors": ERROR_FLAGS[error].describe(), "timeouts": timeouts}
+                for servo_id, joint, temperature, voltage, load, error, timeouts in zip(
+                    self.ids, self.joints, self.temperature.tolist(), self.voltage.tolist(),
+                    self.load.tolist(), self.errors, self.timeouts, strict=True)]
+
+
+def _number(value: float) -> float | None:
+    """A reading for the wire: None until read."""
+    return None if math.isnan(value) else value
 
 
 class BusBackend(Backend):
@@ -106,8 +137,7 @@ class BusBackend(Backend):
         self.calibration = calibration
         self.map = _checked_map(robot, bus, calibration)
         self.client = BusClient(port, bus.baud, PROTOCOLS[bus.protocol], bus.latency, bus.retries)
-        self.health = [ServoHealth(i, name) for i, name in zip(self.map.ids, robot.joint_names,
-                                                                  strict=True)]
+        self.health = ServoHealth(self.map.ids, tuple(robot.joint_names))
         self._cycle = 0  # bus cycles (reads) done
         self._ticks = 0  # read() calls
         self.every = 1  # bus cycles happen every this many ticks
@@ -121,10 +151,12 @@ class BusBackend(Backend):
         # Torque switched off (parked): on an STS servo a goal write would switch it on again.
         self._relaxed = False
         self._ahead: PendingRead | None = None  # the next cycle's SYNC_READ, if sent
+        self._asking: asyncio.TimerHandle | None = None  # read_ahead "lead": when it is sent
+        self._lead = MIN_LEAD  # read_ahead "lead": how long before its tick [s]
         self._can_limit = "torque_limit" in table(PROTOCOLS[bus.protocol])
+        self._goal_register = feetech.register_of(PROTOCOLS[bus.protocol], "goal_position")
         self._torque_limit = [1.0] * robot.dof  # per joint, of its maximum torque, as last asked
-        self._max_torque = [FULL_SCALE] * robot.dof  # each servo's max_torque [0.1 % of stall]
-        self._temperature = np.full(robot.dof, math.nan)  # [°C], as last read
+        self._max_torque = np.full(robot.dof, float(FULL_SCALE))  # each servo's [0.1 % of stall]
 
     # -- Backend ---------------------------------------------------------------
 
@@ -144,22 +176,24 @@ class BusBackend(Backend):
         started = time.monotonic()
         self._cycle += 1
         ahead, self._ahead = self._ahead, None
-        values = await self._read_all(self._read_length(self._cycle), ahead)
-        ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
-        speed = np.array([values[i]["present_speed"] for i in self.map.ids], dtype=float)
+        values = (await self._read_all(self._read_length(self._cycle), ahead)).values
+        ticks = np.array(values["present_position"], dtype=float)
+        speed = np.array(values["present_speed"], dtype=float)
         self._last_ticks = ticks
         self._last = JointState(self.map.to_radians(ticks), self.map.speed_to_radians(speed),
                                 self._loads(), self._temperatures())
         self._note_cycle(time.monotonic() - started)
+        if self.bus.read_ahead == "lead":
+            self._ask_before_next_tick(t, ahead is not None)
         return self._last
 
     async def write(self, q: FloatArray, dq: FloatArray) -> None:  # noqa: D102
         if self._ticks % self.every or self._relaxed:
             return  # between bus cycles, or limp on purpose
-        goals = self.client.sync_write_packet(
-            "goal_position", dict(zip(self.map.ids, self._goal_ticks(q), strict=True)))
+        goals = feetech.sync_write_values(self._goal_register, self.map.ids,
+                                          self._goal_ticks(q), self.client.protocol)
         try:
-            if self.bus.read_ahead:  # with the next cycle's reading, answered meanwhile
+            if self.bus.read_ahead == "tick":  # with the next cycle's reading
                 self._ahead = self.client.sync_read_request(
                     "present_position", self._read_length(self._cycle + 1), self.map.ids,
                     preceding=goals)
@@ -196,18 +230,26 @@ class BusBackend(Backend):
         return True
 
     def close(self) -> None:  # noqa: D102
+        self._cancel_asking()
         if self._reopening is not None:
             self._reopening.cancel()
             self._reopening = None
         self.client.close()
+
+    @property
+    def asked_ahead(self) -> PendingRead | None:
+        """The next bus cycle's SYNC_READ, sent ahead and not yet collected, if any."""
+        return self._ahead
 
     def report(self) -> dict[str, Any]:
         """Bus and per-servo health for state."""
         rate = 0.0 if self._period <= 0 else 1.0 / (self._period * self.every)
         return {"port": self.client.port, "baud": self.bus.baud, "open": self.client.is_open,
                 "rate": round(rate, 1), "every": self.every,
-                "cycle_us": round(self._cycle_time * 1e6, 1), **self.client.stats(),
-                "servos": [h.to_wire() for h in self.health]}
+                "cycle_us": round(self._cycle_time * 1e6, 1), "read_ahead": self.bus.read_ahead,
+                "lead_us": round(self._lead * 1e6, 1) if self.bus.read_ahead == "lead" else None,
+                **self.client.stats(),
+                "servos": self.health.to_wire()}
 
     def _note_period(self, t: float) -> None:
         if self._last_t is not None and t > self._last_t:
@@ -231,19 +273,57 @@ class BusBackend(Backend):
                         100 * self._cycle_time / self._period, every,
                         1 / (self._period * every))
 
+    def _ask_before_next_tick(self, t: float, asked_ahead: bool) -> None:
+        """``read_ahead = "lead"``: send the next bus cycle's SYNC_READ shortly before its tick.
+
+        The lead starts at :data:`MIN_LEAD` and grows by what a tick had to wait
+        for answers asked ahead that were not all in (the bus's round trip,
+        found out), to half the time between bus cycles at most, and shrinks
+        by :data:`LEAD_DECAY` a cycle while none waits: it follows the longest
+        round trips (a tick that waits is a tick of ``read_ahead = "off"``).
+
+        Args:
+            t: this tick's time on the loop's grid [s, monotonic].
+            asked_ahead: this tick's reading was asked ahead (so its wait counts).
+        """
+        if self._period <= 0 or self._asking is not None:
+            return  # the first tick: its period is not known yet
+        between = self.every * self._period
+        if asked_ahead and self.client.waited > 0:
+            self._lead = min(self._lead + self.client.waited, between / 2)
+        elif asked_ahead:
+            self._lead = max(MIN_LEAD, self._lead * (1 - LEAD_DECAY))
+        delay = t + between - min(self._lead, between / 2) - time.monotonic()
+        self._asking = asyncio.get_running_loop().call_later(max(0.0, delay), self._ask)
+
+    def _ask(self) -> None:
+        """Send the next bus cycle's SYNC_READ (its tick collects the answers)."""
+        self._asking = None
+        if self._ahead is not None or not self._ready or not self.client.is_open:
+            return
+        with contextlib.suppress(BusError):  # the tick finds the port gone and says so
+            self._ahead = self.client.sync_read_request(
+                "present_position", self._read_length(self._cycle + 1), self.map.ids)
+
+    def _cancel_asking(self) -> None:
+        if self._asking is not None:
+            self._asking.cancel()
+            self._asking = None
+
     # -- start-up and recovery -------------------------------------------------
 
     async def _open(self) -> None:
         """Open the port, find every servo, read them, command them where they are."""
         self._ahead = None  # asked on a port that is gone
+        self._cancel_asking()
         try:
             await self.client.open()
         except BusError as exc:
             raise BackendError(f"{exc}; `armd scan` lists the ports and what answers") from exc
         try:
             await self._check_servos()
-            values = await self._read_all(HEALTH_READ)
-            ticks = np.array([values[i]["present_position"] for i in self.map.ids], dtype=float)
+            ticks = np.array((await self._read_all(HEALTH_READ)).values["present_position"],
+                             dtype=float)
             self._last_ticks = ticks
             self._last = JointState(self.map.to_radians(ticks), np.zeros(self.robot.dof),
                                     self._loads(), self._temperatures())
@@ -261,22 +341,23 @@ class BusBackend(Backend):
 
     async def _check_servos(self) -> None:
         """Ping every servo; read its maximum torque; check a LeRobot calibration's offsets."""
-        for joint, health in enumerate(self.health):
+        for joint, (servo, name) in enumerate(zip(self.health.ids, self.health.joints,
+                                                   strict=True)):
             try:
-                await self.client.ping(health.id)
+                await self.client.ping(servo)
             except BusError as exc:
                 raise BackendError(
-                    f"servo {health.id} ({health.joint}) does not answer on {self.client.port} "
+                    f"servo {servo} ({name}) does not answer on {self.client.port} "
                     f"at {self.bus.baud} baud: check its power and cable, the baud rate and "
                     f"its id (`armd scan`)") from exc
-            values, _ = await self.client.read(health.id, "max_torque", 2)
+            values, _ = await self.client.read(servo, "max_torque", 2)
             self._max_torque[joint] = max(1, values["max_torque"])
-            expected = self.calibration.joints[health.joint].homing_offset
+            expected = self.calibration.joints[name].homing_offset
             if expected is not None:
-                values, _ = await self.client.read(health.id, "homing_offset", 2)
+                values, _ = await self.client.read(servo, "homing_offset", 2)
                 if values["homing_offset"] != expected:
                     raise ConfigError(
-                        f"servo {health.id} ({health.joint}) has homing offset "
+                        f"servo {servo} ({name}) has homing offset "
                         f"{values['homing_offset']}, the calibration expects {expected}: this "
                         f"calibration was made for another arm or the servo was re-homed")
 
@@ -312,8 +393,7 @@ class BusBackend(Backend):
         """Bytes bus cycle ``cycle`` reads: with voltage and temperature every ``health_every``."""
         return HEALTH_READ if cycle % self.bus.health_every == 0 else FAST_READ
 
-    async def _read_all(self, length: int, ahead: PendingRead | None = None
-                        ) -> dict[int, dict[str, int]]:
+    async def _read_all(self, length: int, ahead: PendingRead | None = None) -> Block:
         """Present state of every servo: one SYNC_READ, then single reads for the missing.
 
         Args:
@@ -327,52 +407,43 @@ class BusBackend(Backend):
         try:
             if ahead is None or ahead.length != length:
                 ahead = self.client.sync_read_request("present_position", length, self.map.ids)
-            answers = await self.client.sync_read_answers(ahead)
-            for health in self.health:
-                if health.id not in answers:
-                    health.timeouts += 1
-                    answers[health.id] = await self._read_one(health, length)
+            block = await self.client.sync_read_block(ahead)
+            if block is None:
+                block = await self._read_each(ahead)
         except BusError as exc:
             raise BackendError(str(exc)) from exc
-        values = {}
+        self.health.note(block)
+        return block
+
+    async def _read_each(self, pending: PendingRead) -> Block:
+        """What came of a SYNC_READ, and a single read of each servo missing from it."""
+        answers = await self.client.sync_read_answers(pending)
         for joint, servo in enumerate(self.map.ids):
-            registers, status = answers[servo]
-            self._note(joint, registers, status.error)
-            values[servo] = registers
-        return values
-
-    async def _read_one(self, health: ServoHealth, length: int) -> tuple[dict[str, int], Any]:
-        try:
-            return await self.client.read(health.id, "present_position", length)
-        except BusError as exc:
-            raise BackendError(f"servo {health.id} ({health.joint}) did not answer: {exc}") from exc
-
-    def _note(self, joint: int, registers: dict[str, int], error: ServoError) -> None:
-        health = self.health[joint]
-        health.errors = error.describe()
-        if "present_load" in registers:
-            health.load = registers["present_load"] / FULL_SCALE
-        if "present_voltage" in registers:
-            health.voltage = registers["present_voltage"] / 10.0
-        if "present_temperature" in registers:
-            health.temperature = float(registers["present_temperature"])
-            self._temperature[joint] = health.temperature
-        if error:
-            raise ServoAlarm(f"servo {health.id} ({health.joint}) reports {health.errors}",
-                             health.id, int(error))
+            if servo not in answers:
+                self.health.timeouts[joint] += 1
+                try:
+                    values, status = await self.client.read(servo, "present_position",
+                                                            pending.length)
+                except BusError as exc:
+                    raise BackendError(f"servo {servo} ({self.health.joints[joint]}) did not "
+                                       f"answer: {exc}") from exc
+                answers[servo] = (values, status.error)
+        names = answers[self.map.ids[0]][0]
+        return Block({name: [answers[i][0][name] for i in self.map.ids] for name in names},
+                     [int(answers[i][1]) for i in self.map.ids])
 
     def _limit_register(self, joint: int) -> int:
         """``torque_limit`` for ``joint``'s limit [0.1 % of stall torque]."""
-        return round(self._torque_limit[joint] * self._max_torque[joint])
+        return round(self._torque_limit[joint] * float(self._max_torque[joint]))
 
     def _loads(self) -> FloatArray:
         """Each joint's load, signed, as a fraction of its servo's maximum torque."""
-        return np.array([h.load * FULL_SCALE / m for h, m in zip(self.health, self._max_torque,
-                                                                  strict=True)])
+        loads: FloatArray = self.health.load / self._max_torque
+        return loads
 
     def _temperatures(self) -> FloatArray:
         """Each joint's servo temperature [°C], NaN before the first health read."""
-        return self._temperature.copy()
+        return self.health.temperature
 
     def _goal_ticks(self, q: FloatArray) -> list[int]:
         """Goal positions [ticks], never beyond the calibrated range."""

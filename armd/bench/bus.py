@@ -10,15 +10,21 @@ on the robot's tick grid (250 Hz for so101; ``--rate 0``: back to back), as the
 loop runs them, so the cycle time is what a tick spends on the bus.
 
 - armd: :class:`~armd.backends.serial.BusBackend` itself, ``read()`` then
-  ``write()`` (so encode, decode, unit conversion and its bookkeeping count).
-- armd-ahead: the same with ``[bus] read_ahead``: ``write()`` sends the next
-  cycle's SYNC_READ, whose answers wait in the port's buffer for ``read()``
-  (the reading is then as old as the time between the two).
+  ``write()`` (so encode, decode, unit conversion and its bookkeeping count),
+  as robot.toml's default ``[bus] read_ahead = "lead"`` runs it: the backend
+  sends each cycle's SYNC_READ shortly before its tick (a timer of the event
+  loop), and the tick collects the answers waiting.  Its software time adds
+  that send's CPU time to the tick's.
+- armd-in-tick: ``read_ahead = "off"``: the SYNC_READ goes out in the tick,
+  which waits for its answers.
+- armd-tick-ahead: ``read_ahead = "tick"``: ``write()`` sends the next cycle's
+  SYNC_READ with the goals.
 - SDK: ``scservo_sdk``'s ``GroupSyncRead`` and ``GroupSyncWrite``, used as
   Feetech's examples use them (``txRxPacket``, ``getData`` per servo, then
   ``addParam`` per servo, ``txPacket``, ``clearParam``).
 
-Per cycle it measures the wall time, the software time (the CPU time of the
+Per cycle it measures the wall time, the age of the reading (from its
+request to the tick that takes it), the software time (the CPU time of the
 calling thread: encoding, decoding and bookkeeping, and any busy polling, but
 not the wait for bytes nor the emulator, which runs in a thread of its own),
 and the bytes on the wire as the emulator counts them, against the least the
@@ -44,7 +50,7 @@ import numpy as np
 from armd.backends.serial import FAST_READ, HEALTH_READ, BusBackend, nominal_calibration
 from armd.bus import feetech
 from armd.bus.emulator import VirtualBus
-from armd.robot import FloatArray, Robot, load_robot
+from armd.robot import READ_AHEAD, FloatArray, Robot, load_robot
 
 #: Goals: software time per cycle [s], and the SDK's cycle time over armd's.
 SOFTWARE_GOAL = 150e-6
@@ -89,13 +95,15 @@ class BusRow:
     """One client's measured cycles.
 
     Attributes:
-        client: ``armd``, ``armd-ahead`` or ``sdk``.
+        client: ``armd`` (``read_ahead`` lead), ``armd-in-tick``, ``armd-tick-ahead`` or ``sdk``.
         wall: each cycle's wall time [s].
         software: each cycle's CPU time on the calling thread [s].
         wire_bytes: bytes on the wire over all measured cycles, both ways.
         minimum_bytes: the least the protocol needs for the same reads and writes.
         late: replies that missed their deadline: armd asks again (bytes beyond the
             minimum), the SDK's cycle fails.
+        age: each cycle's reading's age when the cycle took it: from its request
+            to the cycle's start (0: asked in the cycle) [s].
     """
 
     client: str
@@ -103,10 +111,11 @@ class BusRow:
     software: FloatArray
     wire_bytes: int
     minimum_bytes: int
-    late: int = 0
+    late: int
+    age: FloatArray
 
     def percentile_us(self, series: str, q: float) -> float:
-        """Percentile ``q`` of ``wall`` or ``software`` [µs]."""
+        """Percentile ``q`` of ``wall``, ``software`` or ``age`` [µs]."""
         values: FloatArray = getattr(self, series)
         return float(np.percentile(values, q) * 1e6)
 
@@ -153,9 +162,9 @@ def run_bus_bench(options: BusBenchOptions, stream: TextIO = sys.stdout) -> list
     rows = []
     period = 0.0 if options.rate == 0 else 1.0 / (options.rate or robot.rate)
     with EmulatorProcess(ids) as bus:
-        rows.append(asyncio.run(_armd_cycles(bus, robot, options, period)))
-        ahead = replace(robot, bus=replace(robot.bus, read_ahead=True))
-        rows.append(asyncio.run(_armd_cycles(bus, ahead, options, period)))
+        for mode in READ_AHEAD:
+            mode_robot = replace(robot, bus=replace(robot.bus, read_ahead=mode))
+            rows.append(asyncio.run(_armd_cycles(bus, mode_robot, options, period)))
         sdk = _sdk_cycles(bus, ids, options, period)
     notes = [] if isinstance(sdk, BusRow) else [sdk]
     rows += [sdk] if isinstance(sdk, BusRow) else []
@@ -169,41 +178,79 @@ def _goals(robot: Robot, cycle: int) -> FloatArray:
     return goals
 
 
+#: Each ``[bus] read_ahead`` mode's row.
+CLIENTS = {"lead": "armd", "off": "armd-in-tick", "tick": "armd-tick-ahead"}
+
+
 async def _armd_cycles(bus: EmulatorProcess, robot: Robot, options: BusBenchOptions,
                        period: float) -> BusRow:
     backend = BusBackend(robot, bus.port, nominal_calibration(robot))
     await backend.connect()
+    asking = _timed(backend)
     zero = np.zeros(robot.dof)
-    wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
-    reads = {FAST_READ: 0, HEALTH_READ: 0}
+    wall, cpu, age = (np.empty(options.cycles) for _ in range(3))
     assert robot.bus is not None
-    health_every, ahead = robot.bus.health_every, robot.bus.read_ahead
-    grid = time.perf_counter()
+    grid = time.monotonic()
     try:
         for k in range(options.warmup + options.cycles):
             await asyncio.sleep(_until(grid, k, period))
             if k == options.warmup:
                 await asyncio.sleep(SETTLE_S)  # a read asked ahead is answered: counted before
                 before, timeouts = sum(bus.traffic()), backend.client.timeouts
-            started, spent = time.perf_counter(), time.thread_time()
-            await backend.read(k * 0.004)
+            started, spent = time.monotonic(), time.thread_time()
+            ahead = backend.asked_ahead
+            await backend.read(grid + k * period)
             await backend.write(_goals(robot, k), zero)
             if k >= options.warmup:
                 i = k - options.warmup
-                cpu[i], wall[i] = time.thread_time() - spent, time.perf_counter() - started
+                cpu[i] = time.thread_time() - spent + asking.take()
+                wall[i] = time.monotonic() - started
+                age[i] = 0.0 if ahead is None else started - ahead.sent
+            asking.take()
         await asyncio.sleep(SETTLE_S)  # the last cycle's read asked ahead: counted
         wire = sum(bus.traffic()) - before
         late = backend.client.timeouts - timeouts
     finally:
         backend.close()
+    minimum = _minimum_bytes(robot, options, robot.bus.read_ahead != "off" and period > 0)
+    return BusRow(CLIENTS[robot.bus.read_ahead], wall, cpu, wire, minimum, late, age)
+
+
+class _AskTimer:
+    """The CPU time of the backend's sends of SYNC_READs ahead of their ticks."""
+
+    def __init__(self) -> None:
+        self.spent = 0.0
+
+    def take(self) -> float:
+        """The CPU time since the last take [s]."""
+        spent, self.spent = self.spent, 0.0
+        return spent
+
+
+def _timed(backend: BusBackend) -> _AskTimer:
+    """Count the CPU time of ``backend``'s ``read_ahead = "lead"`` sends (its timer's callback)."""
+    timer, ask = _AskTimer(), backend._ask
+
+    def timed_ask() -> None:
+        started = time.thread_time()
+        ask()
+        timer.spent += time.thread_time() - started
+
+    backend._ask = timed_ask  # type: ignore[method-assign]
+    return timer
+
+
+def _minimum_bytes(robot: Robot, options: BusBenchOptions, ahead: bool) -> int:
+    """The least bytes of the measured cycles, health reads counted where they fall."""
+    assert robot.bus is not None
+    reads = {FAST_READ: 0, HEALTH_READ: 0}
     # the backend counts its bus cycles from 1 and reads health every health_every of them;
     # asked ahead, the reads counted are each one cycle later
     first = options.warmup + 1 + ahead
     for cycle in range(first, first + options.cycles):
-        reads[HEALTH_READ if cycle % health_every == 0 else FAST_READ] += 1
-    servos = robot.dof
-    minimum = sum(n * minimum_cycle_bytes(servos, length) for length, n in reads.items())
-    return BusRow("armd-ahead" if ahead else "armd", wall, cpu, wire, minimum, late)
+        reads[HEALTH_READ if cycle % robot.bus.health_every == 0 else FAST_READ] += 1
+    return sum(n * minimum_cycle_bytes(robot.dof, length) for length, n in reads.items())
 
 
 class EmulatorProcess:
@@ -245,8 +292,8 @@ def _serve_bus(ids: list[int], pipe: Any) -> None:
 
 
 def _until(grid: float, k: int, period: float) -> float:
-    """Time left until cycle ``k``'s start on the grid from ``grid`` [s] (0 when late)."""
-    return max(0.0, grid + k * period - time.perf_counter())
+    """Time left until cycle ``k``'s start on the grid from ``grid`` [s, monotonic] (0: late)."""
+    return max(0.0, grid + k * period - time.monotonic())
 
 
 def _sdk_cycles(bus: EmulatorProcess, ids: list[int], options: BusBenchOptions,
@@ -268,23 +315,23 @@ def _sdk_cycles(bus: EmulatorProcess, ids: list[int], options: BusBenchOptions,
     writer = scs.GroupSyncWrite(port, packets, goal, GOAL_BYTES)
     wall, cpu = np.empty(options.cycles), np.empty(options.cycles)
     failed = 0
-    grid = time.perf_counter()
+    grid = time.monotonic()
     try:
         for k in range(options.warmup + options.cycles):
             time.sleep(_until(grid, k, period))
             if k == options.warmup:
                 before, failed = sum(bus.traffic()), 0
-            started, spent = time.perf_counter(), time.thread_time()
+            started, spent = time.monotonic(), time.thread_time()
             target = 2048 + round(200 * math.sin(k * 0.01))
             failed += not _sdk_cycle(scs, reader, writer, ids, position, target)
             if k >= options.warmup:
                 i = k - options.warmup
-                cpu[i], wall[i] = time.thread_time() - spent, time.perf_counter() - started
+                cpu[i], wall[i] = time.thread_time() - spent, time.monotonic() - started
         wire = sum(bus.traffic()) - before
     finally:
         port.closePort()
     minimum = options.cycles * minimum_cycle_bytes(len(ids), FAST_READ)
-    return BusRow("sdk", wall, cpu, wire, minimum, failed)
+    return BusRow("sdk", wall, cpu, wire, minimum, failed, np.zeros(options.cycles))
 
 
 def _sdk_cycle(scs: Any, reader: Any, writer: Any, ids: list[int], position: int,
@@ -321,22 +368,22 @@ def _pace(options: BusBenchOptions, robot: Robot) -> str:
 
 def format_report(rows: list[BusRow], servos: int, notes: list[str]) -> str:
     """The table, the byte counts, the ratio and the goals."""
-    header = (f"{'client':<12}{'cycle p50':>11}{'p99':>9}{'software p50':>14}{'p99':>9}"
-              f"{'bytes/cycle':>13}{'minimum':>9}")
-    units = f"{'':<12}{'[us]':>11}{'[us]':>9}{'[us]':>14}{'[us]':>9}"
+    header = (f"{'client':<16}{'cycle p50':>11}{'p99':>9}{'software p50':>14}{'p99':>9}"
+              f"{'age p50':>9}{'bytes/cycle':>13}{'minimum':>9}")
+    units = f"{'':<16}{'[us]':>11}{'[us]':>9}{'[us]':>14}{'[us]':>9}{'[us]':>9}"
     lines = ["", header, units, "-" * len(header)]
     for r in rows:
         n = len(r.wall)
         if r.late:
             notes = [*notes, f"{r.client}: {r.late} replies missed their deadline"]
-        lines.append(f"{r.client:<12}{r.percentile_us('wall', 50):>11.1f}"
+        lines.append(f"{r.client:<16}{r.percentile_us('wall', 50):>11.1f}"
                      f"{r.percentile_us('wall', 99):>9.1f}{r.percentile_us('software', 50):>14.1f}"
-                     f"{r.percentile_us('software', 99):>9.1f}{r.wire_bytes / n:>13.1f}"
-                     f"{r.minimum_bytes / n:>9.1f}")
+                     f"{r.percentile_us('software', 99):>9.1f}{r.percentile_us('age', 50):>9.0f}"
+                     f"{r.wire_bytes / n:>13.1f}{r.minimum_bytes / n:>9.1f}")
     lines += ["", *notes] if notes else []
     by = {r.client: r for r in rows}
     verdicts = []
-    for name in ("armd", "armd-ahead"):
+    for name in CLIENTS.values():
         armd = by.get(name)
         if armd is None:
             continue

@@ -39,8 +39,6 @@ DEFAULT_LATENCY = 0.005
 CHUNK = 4096
 #: Longest wait for the port to take a request's bytes [s].
 WRITE_TIMEOUT = 0.05
-#: Every error byte's flags, made once (an enum call per status packet costs a tick's µs).
-_ERRORS = tuple(feetech.ServoError(bits) for bits in range(256))
 
 
 class _Line:
@@ -56,6 +54,7 @@ class _Line:
         os.set_blocking(self.fd, False)
         self.buffer = bytearray()  # received, not yet framed
         self.lost: str | None = None  # why the port went away
+        self.owed = True  # answers asked for may still come (so, before a request: drain)
 
     def write(self, data: bytes) -> None:
         """Write all of ``data`` (waiting at most :data:`WRITE_TIMEOUT` for room).
@@ -110,8 +109,13 @@ class _Line:
         return len(data)
 
     def discard(self) -> None:
-        """Drop what has arrived unasked for (a late answer to an earlier request)."""
-        self.drain()
+        """Drop what has arrived unasked for (a late answer to an earlier request).
+
+        Once every answer asked for was taken there is nothing to drain (a
+        read fewer per cycle); noise that comes anyway is framed away later.
+        """
+        if self.owed:
+            self.drain()
         self.buffer.clear()
 
     def _lose(self, exc: OSError | None) -> None:
@@ -130,13 +134,23 @@ class PendingRead:
         register: the first register read.
         length: bytes read from it per servo.
         ids: the servos asked.
-        deadline: when its last reply is due [s, monotonic].
+        sent: when it went out [s, monotonic].
+        due: when its replies are through on the wire [s, monotonic].
+        deadline: when its last reply is due at the latest [s, monotonic]:
+            ``due`` plus the allowance for return delays and the adapter.
     """
 
     register: feetech.Register
     length: int
     ids: tuple[int, ...]
+    sent: float
+    due: float
     deadline: float
+
+    @property
+    def size(self) -> int:
+        """Bytes of all its answers."""
+        return len(self.ids) * (feetech.MIN_PACKET + self.length)
 
 
 class BusClient:
@@ -159,7 +173,9 @@ class BusClient:
         self.retries = retries
         self.timeouts = 0  # replies that did not come in time
         self.corrupted = 0  # packets dropped for a bad checksum or length
+        self.waited = 0.0  # how long the last sync_read_block waited for answers not there [s]
         self._line: _Line | None = None
+        self._pending: PendingRead | None = None  # the SYNC_READ sent and not yet collected
 
     # -- the port --------------------------------------------------------------
 
@@ -189,10 +205,17 @@ class BusClient:
     def send(self, data: bytes) -> None:
         """Write bytes to the port without waiting for any answer (safe from a stop path).
 
+        While servos may still be answering a SYNC_READ asked ahead, it waits
+        for them first (at most until that read's deadline): the bus is half
+        duplex, and bytes sent over their answers would garble both.
+
         Raises:
             BusError: the port is not open, went away or takes no bytes.
         """
-        self._open_line().write(data)
+        line = self._open_line()
+        if self._pending is not None:
+            self._receive_all(line, self._pending)
+        line.write(data)
 
     def _open_line(self) -> _Line:
         line = self._line
@@ -215,15 +238,17 @@ class BusClient:
         Raises:
             BusError: the port is closed or went away.
         """
-        return self._collect(replies, self._request(request, replies, reply_size))
+        due = self._request(request, replies, reply_size)
+        return self._collect(replies, due + self.latency)
 
     def _request(self, request: bytes, replies: int, reply_size: int) -> float:
-        """Send ``request``; the deadline of its replies [s, monotonic]."""
+        """Send ``request``; when its replies are through on the wire [s, monotonic]."""
         line = self._open_line()
         line.discard()  # a late answer to an earlier request is not this one's
+        self._pending = None  # ... nor one to a SYNC_READ sent ahead
         line.write(request)
-        return time.monotonic() + self.wire_time(len(request) + replies * reply_size) \
-            + self.latency
+        line.owed = replies > 0
+        return time.monotonic() + self.wire_time(len(request) + replies * reply_size)
 
     def _collect(self, replies: int, deadline: float) -> list[Status]:
         """The status packets that have come or come before ``deadline``, up to ``replies``.
@@ -256,7 +281,7 @@ class BusClient:
             if packet is None:
                 break
             servo_id, error, params = packet
-            found.append(Status(servo_id, _ERRORS[error], params))
+            found.append(Status(servo_id, feetech.ERROR_FLAGS[error], params))
         return found
 
     async def _one(self, servo_id: int, request: bytes, reply_size: int, what: str) -> Status:
@@ -316,16 +341,16 @@ class BusClient:
     def sync_write_packet(self, name: str, values: Mapping[int, int]) -> bytes:
         """The SYNC_WRITE of :meth:`sync_write`, to send with a request (``sync_read_request``)."""
         register = feetech.register_of(self.protocol, name)
-        data = {i: feetech.encode_value(register, v, self.protocol) for i, v in values.items()}
-        return feetech.sync_write(register.address, register.size, data)
+        return feetech.sync_write_values(register, list(values), list(values.values()),
+                                         self.protocol)
 
     async def sync_read(self, first: str, length: int, ids: Iterable[int]
-                        ) -> dict[int, tuple[dict[str, int], Status]]:
+                        ) -> dict[int, tuple[dict[str, int], feetech.ServoError]]:
         """SYNC_READ ``length`` bytes from register ``first`` of each servo in ``ids``.
 
         Returns:
             For each servo that answered with the right size: (its registers,
-            its status).  Servos missing from the answer are for the caller to
+            its error bits).  Servos missing from the answer are for the caller to
             retry or report.
         """
         return await self.sync_read_answers(self.sync_read_request(first, length, ids))
@@ -351,11 +376,49 @@ class BusClient:
         register = feetech.register_of(self.protocol, first)
         wanted = tuple(ids)
         request = feetech.sync_read(register.address, length, wanted)
-        deadline = self._request(preceding + request, len(wanted), feetech.MIN_PACKET + length)
-        return PendingRead(register, length, wanted, deadline)
+        sent = time.monotonic()
+        due = self._request(preceding + request, len(wanted), feetech.MIN_PACKET + length)
+        self._pending = PendingRead(register, length, wanted, sent, due, due + self.latency)
+        return self._pending
+
+    async def sync_read_block(self, pending: PendingRead) -> feetech.Block | None:
+        """Every servo's answer to a :meth:`sync_read_request`, or None.
+
+        Waits until its deadline at most for all of them (and notes how long
+        in :attr:`waited`).  None when any is missing, late or garbled:
+        :meth:`sync_read_answers` then takes what came, servo by servo.
+
+        Raises:
+            BusError: the port is closed or went away.
+        """
+        line = self._open_line()
+        self.waited = self._receive_all(line, pending)
+        block = feetech.unpack_block(line.buffer, pending.register, pending.length,
+                                     pending.ids, self.protocol)
+        if block is not None:
+            line.buffer.clear()
+            line.owed = False
+            self._pending = None
+        return block
+
+    def _receive_all(self, line: _Line, pending: PendingRead) -> float:
+        """Take in ``pending``'s answers: until they are all there, or its deadline passes.
+
+        Returns:
+            How long it waited for answers not yet there [s] (0 when all were).
+        """
+        started = time.monotonic()
+        if started >= pending.due:  # through on the wire: there already, most likely
+            line.drain()
+            if len(line.buffer) >= pending.size:
+                return 0.0
+        while len(line.buffer) < pending.size and line.receive(
+                max(0.0, pending.deadline - time.monotonic())):
+            pass
+        return time.monotonic() - started
 
     async def sync_read_answers(self, pending: PendingRead
-                                ) -> dict[int, tuple[dict[str, int], Status]]:
+                                ) -> dict[int, tuple[dict[str, int], feetech.ServoError]]:
         """The answers to a :meth:`sync_read_request`, waiting until its deadline at most.
 
         Returns:
@@ -365,11 +428,13 @@ class BusClient:
             BusError: the port is closed or went away.
         """
         wanted, length = pending.ids, pending.length
-        answers: dict[int, tuple[dict[str, int], Status]] = {}
+        answers = {}
+        self._pending = None
         for status in self._collect(len(wanted), pending.deadline):
             if status.servo_id in wanted and len(status.params) == length:
                 answers[status.servo_id] = (
-                    feetech.decode_block(pending.register, status.params, self.protocol), status)
+                    feetech.decode_block(pending.register, status.params, self.protocol),
+                    status.error)
         self.timeouts += len(set(wanted) - set(answers))
         return answers
 

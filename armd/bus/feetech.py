@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import functools
 import struct
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from armd.errors import PacketError
 
@@ -65,6 +65,10 @@ class ServoError(IntFlag):
         if unknown:
             names.append(f"unknown bits 0x{unknown:02x}")
         return ", ".join(names) or "none"
+
+
+#: Every error byte's flags, made once (an enum call per status packet costs a tick's µs).
+ERROR_FLAGS = tuple(ServoError(bits) for bits in range(256))
 
 
 @dataclass(frozen=True)
@@ -271,27 +275,96 @@ def decode_block(first: Register, data: bytes, protocol: Protocol = STS) -> dict
     One precompiled unpack per block (a bus cycle decodes the same block for
     every servo, every tick), then the sign-magnitude registers' signs.
     """
-    layout, names, sign_bits = _layout(protocol, first.address, len(data))
-    values = dict(zip(names, layout.unpack_from(data), strict=True))
-    for name, bit in sign_bits:
-        values[name] = from_sign_magnitude(values[name], bit)
-    return values
+    layout, names, signs = _layout(protocol.name, first.address, len(data))
+    values = list(layout.unpack_from(data))
+    for i, bit in signs:
+        values[i] = from_sign_magnitude(values[i], bit)
+    return dict(zip(names, values, strict=True))
+
+
+class Block(NamedTuple):
+    """One SYNC_READ's answers by register, each in the order of the servos asked.
+
+    Attributes:
+        values: {register name: one value per servo}.
+        errors: each servo's error byte.
+    """
+
+    values: dict[str, list[int]]
+    errors: list[int]
+
+
+def unpack_block(data: bytes | bytearray, first: Register, length: int,
+                 ids: tuple[int, ...], protocol: Protocol = STS) -> Block | None:
+    """A SYNC_READ's answers when ``data`` is exactly them: one valid status per id, in order.
+
+    The case of every bus cycle but a bad one, decoded with one precompiled
+    unpack of the whole block: framing and decoding each packet on its own
+    costs 55 µs for six servos, this 6 µs.
+
+    Args:
+        data: the bytes received.
+        first: the first register read.
+        length: bytes read from it per servo.
+        ids: the servos asked, in the order they answer.
+        protocol: the servos' family.
+
+    Returns:
+        The registers wholly inside the bytes read, or None when ``data`` is
+        anything else (a servo missing, noise, a bad checksum): frame it packet
+        by packet then.
+    """
+    size, n = MIN_PACKET + length, len(ids)
+    if len(data) != size * n:
+        return None
+    layout, names, signs = _layout(protocol.name, first.address, length, n)
+    fields = layout.unpack(data)
+    step = len(names) + MIN_PACKET
+    if (fields[0::step].count(0xFF) + fields[1::step].count(0xFF) != 2 * n
+            or fields[2::step] != ids or fields[3::step].count(length + 2) != n):
+        return None
+    for k, expected in enumerate(fields[step - 1::step]):
+        if ~sum(data[k * size + 2:(k + 1) * size - 1]) & 0xFF != expected:
+            return None
+    values = {name: list(fields[5 + i::step]) for i, name in enumerate(names)}
+    for i, bit in signs:
+        column, sign = values[names[i]], 1 << bit
+        if max(column) >= sign:  # a negative value (or stray high bits): as from_sign_magnitude
+            values[names[i]] = [-(v & (sign - 1)) if v & sign else v & (sign - 1)
+                                for v in column]
+    return Block(values, list(fields[4::step]))
 
 
 @functools.cache
-def _layout(protocol: Protocol, address: int, length: int
-            ) -> tuple[struct.Struct, tuple[str, ...], tuple[tuple[str, int], ...]]:
-    """How to unpack ``length`` bytes read from ``address``: a struct, names, sign bits."""
-    order = "<" if protocol.byteorder == "little" else ">"
-    fields, names, signs, at = [order], [], [], 0
-    for register, offset in sorted(_inside(protocol.name, address, length),
+def _layout(family: str, address: int, length: int, packets: int = 0
+            ) -> tuple[struct.Struct, tuple[str, ...], tuple[tuple[int, int], ...]]:
+    """How to unpack ``length`` bytes read from ``address``.
+
+    Args:
+        family: the protocol's name (a str hashes faster than the protocol, per tick).
+        address: the block's first register.
+        length: the block's bytes.
+        packets: 0: the block alone; else that many whole status packets, each
+            header (2), id, length, error, the block, checksum.
+
+    Returns:
+        The struct, the registers' names, and (index among the names, sign bit)
+        of each sign-magnitude register.
+    """
+    order = "<" if PROTOCOLS[family].byteorder == "little" else ">"
+    fields, signs, at = [], [], 0
+    names: list[str] = []
+    for register, offset in sorted(_inside(family, address, length),
                                    key=lambda entry: entry[1]):
         fields.append("x" * (offset - at) + {1: "B", 2: "H"}[register.size])
-        names.append(register.name)
         if register.sign_bit is not None:
-            signs.append((register.name, register.sign_bit))
+            signs.append((len(names), register.sign_bit))
+        names.append(register.name)
         at = offset + register.size
-    return struct.Struct("".join(fields)), tuple(names), tuple(signs)
+    block = "".join(fields)
+    if packets:
+        block = ("5B" + block + "x" * (length - at) + "B") * packets
+    return struct.Struct(order + block), tuple(names), tuple(signs)
 
 
 @functools.cache
@@ -350,6 +423,34 @@ def sync_write(address: int, length: int, data: Mapping[int, bytes]) -> bytes:
         params.append(servo_id)
         params += chunk
     return packet(BROADCAST_ID, Instruction.SYNC_WRITE, bytes(params))
+
+
+def sync_write_values(register: Register, ids: Sequence[int], values: Sequence[int],
+                      protocol: Protocol = STS) -> bytes:
+    """SYNC_WRITE of one register: ``values[k]`` to servo ``ids[k]``, encoded in one pack.
+
+    Raises:
+        ValueError: a value does not fit the register.
+    """
+    low, high = register.limits
+    if values and not (low <= min(values) and max(values) <= high):
+        bad = next(v for v in values if not low <= v <= high)
+        raise ValueError(f"{register.name} = {bad} does not fit [{low}, {high}]")
+    bit = register.sign_bit
+    raw = values if bit is None or min(values, default=0) >= 0 else \
+        [-v | (1 << bit) if v < 0 else v for v in values]
+    layout = _sync_write_layout(protocol.name, register.size, len(ids))
+    interleaved = [x for pair in zip(ids, raw, strict=True) for x in pair]
+    body = layout.pack(BROADCAST_ID, 4 + len(ids) * (1 + register.size), Instruction.SYNC_WRITE,
+                       register.address, register.size, *interleaved)
+    return HEADER + body + bytes((checksum(body),))
+
+
+@functools.cache
+def _sync_write_layout(family: str, size: int, servos: int) -> struct.Struct:
+    """A SYNC_WRITE's body (id to the last parameter) for ``servos`` values of ``size`` bytes."""
+    order = "<" if PROTOCOLS[family].byteorder == "little" else ">"
+    return struct.Struct(order + "5B" + ("B" + {1: "B", 2: "H"}[size]) * servos)
 
 
 def sync_read(address: int, length: int, ids: Iterable[int]) -> bytes:

@@ -274,8 +274,8 @@ class LeaderArm:
         absent = [f"{i} ({self.names[i]})" for i in ids if i not in answers]
         if absent:
             raise BusError(f"leader servo {', '.join(absent)} did not answer")
-        for servo_id, (_, status) in answers.items():
-            self._note_alarm(servo_id, status.error)
+        for servo_id, (_, error) in answers.items():
+            self._note_alarm(servo_id, error)
         ticks = np.array([answers[i][0]["present_position"] for i in ids], dtype=float)
         return self.map.to_radians(ticks), read_at
 
