@@ -19,7 +19,7 @@ def test_bench_bus_runs_armd_and_the_sdk_and_armd_sends_no_byte_too_many() -> No
                             cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     out = result.stdout
-    armd = ("armd", "armd-in-tick", "armd-tick-ahead")
+    armd = ("armd", "armd-in-tick", "armd-tick-ahead", "armd-warm")
     rows = {line.split()[0]: line.split() for line in out.splitlines()
             if line.startswith(tuple(f"{client} " for client in (*armd, "sdk")))}
     assert set(rows) == {*armd, "sdk"}
@@ -34,5 +34,6 @@ def test_bench_bus_runs_armd_and_the_sdk_and_armd_sends_no_byte_too_many() -> No
     # the SDK's bytes are the emulator's count too, but on a loaded host a reply it gave up
     # on can spill into its next cycle: only armd's are held to the minimum here
     assert float(rows["sdk"][6]) > 0
-    for client in armd:
+    for client in armd[:3]:
         assert f"{client} bytes" in out and f"sdk/{client} cycle p50:" in out
+    assert "armd-warm software p50" in out and "right after 4 ms idle" in out

@@ -447,9 +447,11 @@ class BusBackend(Backend):
 
     def _goal_ticks(self, q: FloatArray) -> list[int]:
         """Goal positions [ticks], never beyond the calibrated range."""
-        ticks: list[int] = np.rint(self.map.to_ticks(q)).clip(
-            self.map.low, self.map.high).astype(int).tolist()
-        return ticks
+        ticks = np.rint(self.map.to_ticks(q))
+        np.maximum(ticks, self.map.low, out=ticks)  # np.clip costs twice these two
+        np.minimum(ticks, self.map.high, out=ticks)
+        goals: list[int] = ticks.astype(int).tolist()
+        return goals
 
 
 def nominal_calibration(robot: Robot) -> Calibration:

@@ -455,6 +455,12 @@ def _sync_write_layout(family: str, size: int, servos: int) -> struct.Struct:
 
 def sync_read(address: int, length: int, ids: Iterable[int]) -> bytes:
     """SYNC_READ: each servo in ``ids`` answers in turn with ``length`` bytes from ``address``."""
+    return _sync_read(address, length, tuple(ids))
+
+
+@functools.lru_cache(maxsize=64)
+def _sync_read(address: int, length: int, ids: tuple[int, ...]) -> bytes:
+    """:func:`sync_read`, made once: a bus cycle sends the same request every tick."""
     return packet(BROADCAST_ID, Instruction.SYNC_READ, bytes((address, length, *ids)))
 
 
