@@ -16,6 +16,7 @@ import pytest
 from armd.client import Arm
 from armd.errors import ArmdTimeout, RequestError
 from armd.kinematics import Kinematics
+from armd.kinematics.service import KinematicsService, plan_line
 from armd.robot import load_robot
 from tests.conftest import Daemon
 
@@ -60,6 +61,27 @@ def test_a_newer_goal_wins_over_an_older_one_still_being_planned(arm: Arm) -> No
         pending.result(timeout=10)
     assert refused.value.code == "canceled"
     assert arm.state().goal["id"] == newer.id
+
+
+def test_a_plan_no_longer_wanted_is_abandoned_in_the_worker_which_then_plans_the_next() -> None:
+    service = KinematicsService("desk6")
+    line = (tuple(ROBOT.home), (0.0, 0.0, -0.1), None, "position", True, "base", 0.03,
+            float(ROBOT.rate))
+    asked: list[float] = []
+
+    def unwanted() -> bool:  # the goal's caller was answered (canceled, or past plan_timeout)
+        asked.append(time.monotonic())
+        return True
+
+    try:
+        service.warm_up().result(timeout=60)
+        plan = service.run(plan_line, *line, check=unwanted)
+        assert "abandoned" in plan["error"], plan  # it stopped at a sample, not at the end
+        assert len(asked) == 1  # told once; the worker's next sample ended it
+        again = service.run(plan_line, *line)  # the next call is wanted: planned whole
+        assert "error" not in again and len(again["q"]) > 100
+    finally:
+        service.close()
 
 
 def test_a_goal_planned_for_longer_than_its_plan_timeout_is_not_started(arm: Arm) -> None:

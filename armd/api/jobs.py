@@ -159,15 +159,20 @@ class PlanJob:
         reply_error(self._query, {"error": "unavailable",
                                   "message": f"the {self._goal.type} goal was not planned: {why}"})
 
-    def _answer_if_unwanted(self) -> None:
-        """While the worker plans: answer at once when the goal will not be started."""
+    def _answer_if_unwanted(self) -> bool:
+        """While the worker plans: answer at once when the goal will not be started.
+
+        Returns:
+            True once answered so (the worker may abandon the plan).
+        """
         if self._answered:
-            return
+            return True
         try:
             self._check_still_wanted()
         except RequestError as exc:
             self._answered = True
             reply_error(self._query, {**exc.to_wire(), **exc.details})
+        return self._answered
 
     def _check_still_wanted(self) -> None:
         arrival, control = self._arrival, self._control

@@ -126,16 +126,19 @@ def plan_linear(
     kinematics: Kinematics, start_q: FloatArray, goal_p: FloatArray,
     goal_rotation: FloatArray | None, mode: Mode, limits: CartesianLimits, speed: float,
     rate: float, workspace: Workspace, frame_id: int | None = None,
+    abandoned: Callable[[], bool] = lambda: False,
 ) -> LinearPlan:
     """Plan a straight-line move of a frame (default the tool) from ``start_q`` [rad].
 
     A line too fast for a joint's velocity, acceleration or jerk limit is
-    slowed down until it fits (see :attr:`LinearPlan.slowed`).
+    slowed down until it fits (see :attr:`LinearPlan.slowed`).  ``abandoned``
+    is asked before each sample's IK: True when the plan is no longer wanted
+    (its goal was canceled), and planning ends there.
 
     Raises:
         PathError: a sample is unreachable, outside the workspace or near a
-            singularity, or the line slowed down to fit the joint limits would
-            take longer than :data:`MAX_DURATION`.
+            singularity, the line slowed down to fit the joint limits would
+            take longer than :data:`MAX_DURATION`, or the plan was abandoned.
     """
     frame = kinematics.tool_id if frame_id is None else frame_id
     p0, r0 = kinematics.placement(start_q, frame)
@@ -161,7 +164,7 @@ def plan_linear(
     slowed = 1.0
     for retimings in range(MAX_RETIMINGS + 1):
         s = _samples(law, dt)
-        path = _follow(kinematics, solver, start_q, s, target, workspace)
+        path = _follow(kinematics, solver, start_q, s, target, workspace, abandoned)
         excess = _joint_excess(path, dt, robot)
         if excess.factor <= 1.0 or (slowed > 1.0 and _within_slack(excess)):
             return LinearPlan(path, dt, length, angle, slowed)
@@ -209,12 +212,15 @@ def _joint_excess(q: FloatArray, dt: float, robot: Robot) -> _Excess:
 
 
 def _follow(kinematics: Kinematics, solver: IkSolver, start_q: FloatArray, s: FloatArray,
-            target: Callable[[float], IkTarget], workspace: Workspace) -> FloatArray:
+            target: Callable[[float], IkTarget], workspace: Workspace,
+            abandoned: Callable[[], bool]) -> FloatArray:
     """The joint path through the line's samples ``s``, each solved from the previous one."""
     path = np.empty((len(s), len(start_q)))
     path[0] = start_q
     for k in range(1, len(s)):
         where = f"at {100 * s[k]:.0f} % of the path"
+        if abandoned():
+            raise PathError(f"{where}: planning was abandoned (the goal is no longer wanted)")
         goal = target(float(s[k]))
         outside = workspace.violation(goal.p, "the path")
         if outside:

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
+from multiprocessing.synchronize import Event as EventType
 from typing import Any, TypeVar
 
 import numpy as np
@@ -126,8 +127,9 @@ class KinematicsService:
         happens to submit first.
         """
         context = multiprocessing.get_context("spawn")  # no fork of a threaded process
+        self._abandon = context.Event()
         pool = ProcessPoolExecutor(1, mp_context=context, initializer=_init_worker,
-                                   initargs=(self._robot_path, os.getpid()))
+                                   initargs=(self._robot_path, os.getpid(), self._abandon))
         self._started = pool.submit(_ping)
         return pool
 
@@ -136,7 +138,7 @@ class KinematicsService:
         return self._started
 
     def run(self, function: Callable[..., T], *args: Any,
-            check: Callable[[], None] | None = None) -> T:
+            check: Callable[[], bool] | None = None) -> T:
         """Run ``function(*args)`` in the worker and wait for its result (blocking).
 
         ``function`` must be a module-level function (it is pickled by name).
@@ -145,8 +147,10 @@ class KinematicsService:
         Args:
             function: what to run.
             args: its arguments.
-            check: called every :data:`CHECK_INTERVAL` while waiting (to answer
-                a caller who no longer wants the result at once); it must not
+            check: called every :data:`CHECK_INTERVAL` while waiting; True when
+                the result is no longer wanted (the caller was answered): the
+                worker is then told to abandon the work (:func:`abandoned`;
+                a line's planning stops at its next sample).  It must not
                 raise.  The wait still lasts until the worker is done, so the
                 worker is never handed a second call while busy.
 
@@ -155,6 +159,7 @@ class KinematicsService:
                 worker is started, so the request may simply be sent again.
         """
         pool = self._pool
+        self._abandon.clear()  # the last call is done: this one is wanted
         try:
             future = pool.submit(function, *args)
         except BrokenProcessPool:
@@ -165,7 +170,9 @@ class KinematicsService:
                 try:
                     return future.result(timeout=CHECK_INTERVAL)
                 except TimeoutError:
-                    check()
+                    if check():
+                        self._abandon.set()
+                        check = None
             return future.result()
         except BrokenProcessPool as exc:
             self._restart(pool)
@@ -189,6 +196,7 @@ class KinematicsService:
 # -- in the worker process ------------------------------------------------------
 
 _solvers: dict[str, IkSolver] = {}  # frame -> solver ("" is the tool's)
+_abandon: list[EventType] = []  # set by the daemon when the call running is no longer wanted
 
 
 #: How often the worker checks that its parent is alive [s].
@@ -197,7 +205,7 @@ PARENT_POLL = 0.5
 PR_SET_PDEATHSIG = 1
 
 
-def _init_worker(robot_path: str, parent: int) -> None:
+def _init_worker(robot_path: str, parent: int, abandon: EventType) -> None:
     """Tie the worker's life to the daemon ``parent`` (a pid), yield to it, build the solvers.
 
     The worker runs at :data:`WORKER_NICENESS`: a batch of hard IK keeps a core
@@ -212,6 +220,12 @@ def _init_worker(robot_path: str, parent: int) -> None:
         log.warning("armd: the kinematics worker could not lower its priority: %s", exc)
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
+    _abandon[:] = [abandon]
+
+
+def abandoned() -> bool:
+    """True when the daemon no longer wants the call running (call in the worker only)."""
+    return bool(_abandon) and _abandon[0].is_set()
 
 
 def _end_with_parent(parent: int) -> None:
@@ -328,7 +342,7 @@ def plan_line(start_q: tuple[float, ...], p: tuple[float, ...],
         goal_p, goal_r = p0 + step, turn @ r0
     try:
         plan = plan_linear(kinematics, q0, goal_p, None if mode == "position" else goal_r, mode,
-                           robot.cartesian, speed, rate, robot.workspace)
+                           robot.cartesian, speed, rate, robot.workspace, abandoned=abandoned)
     except PathError as exc:
         return {"error": str(exc)}
     return {"q": plan.q, "dt": plan.dt, "duration": plan.duration, "length": plan.length,
