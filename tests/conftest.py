@@ -7,6 +7,7 @@ sessions never find each other.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import signal
@@ -64,9 +65,24 @@ class Daemon:
         return self.process.returncode, err
 
 
+# The emulated servo buses run in this process, beside the tests' clients: hand the GIL
+# over every 0.5 ms (Python's default, 5 ms, can leave an emulator that has bytes to
+# answer waiting past its reply's deadline, which real servos never do).
+sys.setswitchinterval(0.0005)
+
 #: Every daemon the tests started: any still running when the session ends is killed,
-#: so a test that failed before stopping its daemon leaves no process behind.
+#: so a test that failed before stopping its daemon leaves no process behind.  A test
+#: module that imports this one as ``tests.conftest`` gets a second copy of this module
+#: (pytest loads it as ``conftest``): each copy kills its own at exit too.
 _STARTED: list[subprocess.Popen[str]] = []
+
+
+@atexit.register
+def _kill_started() -> None:
+    for process in _STARTED:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
 
 
 def _name_taken(name: str) -> bool:
@@ -81,10 +97,7 @@ def _name_taken(name: str) -> bool:
 @pytest.fixture(scope="session", autouse=True)
 def _no_daemon_left_behind() -> Iterator[None]:
     yield
-    for process in _STARTED:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+    _kill_started()
 
 
 def armd_command(*args: str) -> list[str]:

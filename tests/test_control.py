@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -125,9 +126,13 @@ def test_on_sigterm_the_arm_parks_and_only_then_the_torque_goes_off(
     bus, toml = emulated_so101
     daemon = start_daemon("--robot", str(toml), "--backend", "serial", "--port", bus.port,
                           "--calibration", "nominal", name="so101")
-    with daemon.arm() as arm:
-        arm.move_joints([0.3, 0.2, -0.2, 0.1, 0.4, 0.2], speed=0.8, timeout=20)
-    assert all(bus.read_register(i, "torque_enable") == 1 for i in range(1, 7))
+    try:
+        with daemon.arm() as arm:
+            arm.move_joints([0.3, 0.2, -0.2, 0.1, 0.4, 0.2], speed=0.8, timeout=20)
+        assert all(bus.read_register(i, "torque_enable") == 1 for i in range(1, 7))
+    except BaseException:
+        daemon.stop(signal.SIGKILL)  # not left holding the arm's name for the next tests
+        raise
     code, err = daemon.stop(timeout=40)
     assert code == 0, err
     park = np.array([0.0, -1.2, 1.2, 0.8, 0.0, 0.0])
