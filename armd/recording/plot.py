@@ -98,7 +98,7 @@ def _tool_figure(recording: Recording) -> Figure:
     p = np.array([sample["ee"]["p"] for sample in recording.states], dtype=float)
     figure = plt.figure(figsize=SIZE, layout="constrained")
     figure.suptitle(f"{recording.arm}: tool path (measured)")
-    space = figure.add_subplot(1, 3, 1, projection="3d")
+    space = figure.add_subplot(2, 2, (1, 3), projection="3d")  # the left half; planes right
     space.plot(p[:, 0], p[:, 1], p[:, 2], color=MEASURED)
     space.scatter(*p[0], color="green", label="start")
     space.scatter(*p[-1], color="black", label="end")
@@ -106,8 +106,8 @@ def _tool_figure(recording: Recording) -> Figure:
     space.set_ylabel("y [m]")
     space.set_zlabel("z [m]")
     space.legend()
-    for column, (first, second) in enumerate(((0, 1), (0, 2)), start=2):
-        plane = figure.add_subplot(1, 3, column)
+    for cell, (first, second) in ((2, (0, 1)), (4, (0, 2))):
+        plane = figure.add_subplot(2, 2, cell)
         plane.plot(p[:, first], p[:, second], color=MEASURED)
         plane.plot(*p[0, [first, second]], "o", color="green")
         plane.plot(*p[-1, [first, second]], "o", color="black")
