@@ -1,0 +1,31 @@
+"""The view's robot geometry: the simulator's own model, posed by its own kinematics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from armd.robot import load_robot
+from armd.view.geometry import RobotGeometry
+
+
+@pytest.mark.parametrize("name", ["desk6", "so101"])
+def test_every_visible_geom_is_a_mesh_that_follows_its_joints(name: str) -> None:
+    robot = load_robot(name)
+    geometry = RobotGeometry(robot)
+    assert len(geometry.parts) >= robot.dof  # the base and every moving link
+    for part in geometry.parts:
+        assert part.vertices.shape[1] == 3 and len(part.faces) > 0
+        assert part.faces.max() < len(part.vertices)
+    home = np.array(robot.home)
+    at_home = geometry.poses(home)
+    turned = home.copy()
+    turned[0] += 0.5  # the first joint carries every part after the base
+    moved = [float(np.linalg.norm(a[0] - b[0])) + float(np.linalg.norm(a[1] - b[1]))
+             for a, b in zip(at_home, geometry.poses(turned), strict=True)]
+    assert moved[0] == 0.0  # the base stays
+    assert sum(m > 1e-6 for m in moved) >= robot.dof - 1
+    again = geometry.poses(home)  # the same joints, the same places
+    for (p, wxyz), (p2, wxyz2) in zip(at_home, again, strict=True):
+        np.testing.assert_allclose(p, p2)
+        np.testing.assert_allclose(wxyz, wxyz2)
