@@ -166,8 +166,10 @@ class Fuzz:
         """The daemon is up, answers, kept its rate, and no limit was exceeded."""
         assert self.daemon.process.poll() is None, "the daemon died"
         assert self.query("info", None)[0] == "ok"
-        # a few more samples after the last request, and at least 1.2 s to measure the rate
-        time.sleep(max(0.3, started + 1.2 - time.monotonic()))
+        # a few more samples after the last request, and at least 2.5 s to measure the rate:
+        # five windows, so one whose samples arrived late at this (loaded) client does not
+        # decide the median
+        time.sleep(max(0.3, started + 2.5 - time.monotonic()))
         samples = self.monitor.since(started)
         assert len(samples) > 10, f"{label}: {len(samples)} state samples"
         windows = _windows(samples, 0.5)
