@@ -226,3 +226,13 @@ def test_plot_writes_every_figure_with_its_axes(
     axes = {name: len(figure.axes) for name, figure in make_figures(read_recording(path)).items()}
     assert axes == {**{f"joint_{j.name}": 4 for j in DESK6.joints}, "tool_path": 3,
                     "tracking": 1, "loop": 2}
+
+
+def test_a_recording_reads_past_anything_a_client_sent_on_stream(tmp_path: Path) -> None:
+    path = tmp_path / "garbage.mcap"
+    writer = RecordingWriter(path, "desk6", _info())
+    writer.write("stream", b"\xc1 not msgpack", 1)  # anyone may put anything on stream
+    writer.write("stream", msgpack.packb({"type": "joint", "q": [0.0] * 6}), 2)
+    writer.close()
+    recording = read_recording(path)
+    assert [m["type"] for m in recording.messages["stream"]] == ["joint"]

@@ -193,7 +193,7 @@ def read_recording(path: Path) -> Recording:
             elif isinstance(record, Channel) and record.message_encoding == MSGPACK:
                 topics[record.id] = record.topic.rsplit("/", 1)[-1]
             elif isinstance(record, Message) and record.channel_id in topics:
-                sample = msgpack.unpackb(record.data)
+                sample = _decoded(record.data)
                 if isinstance(sample, dict):
                     sample["_log"] = record.log_time * 1e-9
                     messages.setdefault(topics[record.channel_id], []).append(sample)
@@ -203,6 +203,14 @@ def read_recording(path: Path) -> Recording:
         raise ValueError(truncated or f"{path} is not a recording of armd's (no "
                          f"{METADATA!r} metadata)")
     return Recording(arm, info, messages, truncated)
+
+
+def _decoded(data: bytes) -> Any:
+    """A message's msgpack map, or None (a client may have sent anything on stream or stop)."""
+    try:
+        return msgpack.unpackb(data)
+    except (ValueError, msgpack.UnpackException):
+        return None
 
 
 class _Truncated(Exception):

@@ -133,15 +133,17 @@ class Recorder:
                             self.overflow, self.untrusted, seconds,
                             self.writer.path.stat().st_size)
 
-    def _write_waiting(self, timeout: float) -> None:
-        """Write every message waiting (waiting ``timeout`` [s] for the first)."""
+    def _write_waiting(self, timeout: float, most: int = QUEUE_LIMIT) -> None:
+        """Write the messages waiting, ``most`` at most (waiting ``timeout`` [s] for the first)."""
         try:
             item = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
-            while True:
+            for _ in range(most):
                 self.writer.write(*item)
                 item = self._queue.get_nowait()
+            self.writer.write(*item)
         except queue.Empty:
-            self.writer.flush()  # the chunks filled meanwhile: on disk, whatever happens next
+            pass
+        self.writer.flush()  # the chunks filled meanwhile: on disk, whatever happens next
 
     def _progress(self, seconds: float) -> str:
         counts = self.writer.counts
