@@ -204,6 +204,7 @@ def plain_session(endpoint: str, mode: str = "peer", listen: bool = False) -> ze
 
 def assert_within_limits(states: list[ArmState], robot: Robot) -> None:
     """Commanded velocity, acceleration and jerk within the joint limits at every tick."""
+    states = list(states)  # a recorder's list grows on zenoh's thread meanwhile: one snapshot
     t = np.array([s.t for s in states])
     dq = np.array([s.dq_cmd for s in states])
     ddq = np.array([s.raw["ddq_cmd"] for s in states])
