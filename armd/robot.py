@@ -196,7 +196,7 @@ class Bus:
         read_ahead: when each cycle's SYNC_READ goes out (:data:`READ_AHEAD`):
             ``lead``, shortly before its tick, so its answers wait in the port's
             buffer and the tick spends no time waiting for them (the reading is
-            as old as the lead, about twice the bus's round trip); ``tick``,
+            as old as the lead, which follows the bus's longest round trips); ``tick``,
             with the previous cycle's goals (as old as a tick, one write fewer);
             ``off``, in the tick (the freshest reading; the tick waits for it).
         model: the servo model every joint needs (``STS3215``), or None for any.

@@ -336,13 +336,9 @@ class BusClient:
 
     def sync_write(self, name: str, values: Mapping[int, int]) -> None:
         """SYNC_WRITE one register of several servos (no reply, so no wait)."""
-        self.send(self.sync_write_packet(name, values))
-
-    def sync_write_packet(self, name: str, values: Mapping[int, int]) -> bytes:
-        """The SYNC_WRITE of :meth:`sync_write`, to send with a request (``sync_read_request``)."""
         register = feetech.register_of(self.protocol, name)
-        return feetech.sync_write_values(register, list(values), list(values.values()),
-                                         self.protocol)
+        self.send(feetech.sync_write_values(register, list(values), list(values.values()),
+                                            self.protocol))
 
     async def sync_read(self, first: str, length: int, ids: Iterable[int]
                         ) -> dict[int, tuple[dict[str, int], feetech.ServoError]]:

@@ -247,10 +247,13 @@ def encode_value(register: Register, value: int, protocol: Protocol = STS) -> by
     low, high = register.limits
     if not low <= value <= high:
         raise ValueError(f"{register.name} = {value} does not fit [{low}, {high}]")
-    raw = value
-    if register.sign_bit is not None and value < 0:
-        raw = -value | (1 << register.sign_bit)
-    return raw.to_bytes(register.size, _order(protocol, register.size))
+    return to_sign_magnitude(value, register.sign_bit).to_bytes(
+        register.size, _order(protocol, register.size))
+
+
+def to_sign_magnitude(value: int, sign_bit: int | None) -> int:
+    """A register's raw bits for ``value``: a negative one sets bit ``sign_bit`` (if any)."""
+    return -value | (1 << sign_bit) if sign_bit is not None and value < 0 else value
 
 
 def decode_value(register: Register, data: bytes, protocol: Protocol = STS) -> int:
@@ -324,15 +327,23 @@ def unpack_block(data: bytes | bytearray, first: Register, length: int,
             or fields[2::step] != ids or fields[3::step].count(length + 2) != n):
         return None
     for k, expected in enumerate(fields[step - 1::step]):
-        if ~sum(data[k * size + 2:(k + 1) * size - 1]) & 0xFF != expected:
+        if checksum(data[k * size + 2:(k + 1) * size - 1]) != expected:
             return None
     values = {name: list(fields[5 + i::step]) for i, name in enumerate(names)}
     for i, bit in signs:
-        column, sign = values[names[i]], 1 << bit
-        if max(column) >= sign:  # a negative value (or stray high bits): as from_sign_magnitude
-            values[names[i]] = [-(v & (sign - 1)) if v & sign else v & (sign - 1)
-                                for v in column]
+        column = values[names[i]]
+        if max(column) >> bit:  # a sign bit set somewhere (else every value is its raw bits)
+            values[names[i]] = [from_sign_magnitude(v, bit) for v in column]
     return Block(values, list(fields[4::step]))
+
+
+#: struct's format of a register of each size [bytes].
+_FORMATS = {1: "B", 2: "H"}
+
+
+def _endian(family: str) -> str:
+    """The byte-order mark of ``struct`` formats for ``family``'s two-byte registers."""
+    return "<" if PROTOCOLS[family].byteorder == "little" else ">"
 
 
 @functools.cache
@@ -351,12 +362,11 @@ def _layout(family: str, address: int, length: int, packets: int = 0
         The struct, the registers' names, and (index among the names, sign bit)
         of each sign-magnitude register.
     """
-    order = "<" if PROTOCOLS[family].byteorder == "little" else ">"
     fields, signs, at = [], [], 0
     names: list[str] = []
     for register, offset in sorted(_inside(family, address, length),
                                    key=lambda entry: entry[1]):
-        fields.append("x" * (offset - at) + {1: "B", 2: "H"}[register.size])
+        fields.append("x" * (offset - at) + _FORMATS[register.size])
         if register.sign_bit is not None:
             signs.append((len(names), register.sign_bit))
         names.append(register.name)
@@ -364,7 +374,7 @@ def _layout(family: str, address: int, length: int, packets: int = 0
     block = "".join(fields)
     if packets:
         block = ("5B" + block + "x" * (length - at) + "B") * packets
-    return struct.Struct(order + block), tuple(names), tuple(signs)
+    return struct.Struct(_endian(family) + block), tuple(names), tuple(signs)
 
 
 @functools.cache
@@ -384,7 +394,7 @@ def _order(protocol: Protocol, size: int) -> Literal["little", "big"]:
 # -- packets -------------------------------------------------------------------
 
 
-def checksum(body: bytes) -> int:
+def checksum(body: bytes | bytearray) -> int:
     """Low byte of the inverted sum of id, length, instruction/error and parameters."""
     return ~sum(body) & 0xFF
 
@@ -438,7 +448,7 @@ def sync_write_values(register: Register, ids: Sequence[int], values: Sequence[i
         raise ValueError(f"{register.name} = {bad} does not fit [{low}, {high}]")
     bit = register.sign_bit
     raw = values if bit is None or min(values, default=0) >= 0 else \
-        [-v | (1 << bit) if v < 0 else v for v in values]
+        [to_sign_magnitude(v, bit) for v in values]
     layout = _sync_write_layout(protocol.name, register.size, len(ids))
     interleaved = [x for pair in zip(ids, raw, strict=True) for x in pair]
     body = layout.pack(BROADCAST_ID, 4 + len(ids) * (1 + register.size), Instruction.SYNC_WRITE,
@@ -449,8 +459,8 @@ def sync_write_values(register: Register, ids: Sequence[int], values: Sequence[i
 @functools.cache
 def _sync_write_layout(family: str, size: int, servos: int) -> struct.Struct:
     """A SYNC_WRITE's body (id to the last parameter) for ``servos`` values of ``size`` bytes."""
-    order = "<" if PROTOCOLS[family].byteorder == "little" else ">"
-    return struct.Struct(order + "5B" + ("B" + {1: "B", 2: "H"}[size]) * servos)
+    return struct.Struct(_endian(family) + "5B" + ("B" + _FORMATS[size]) * servos)
+
 
 
 def sync_read(address: int, length: int, ids: Iterable[int]) -> bytes:

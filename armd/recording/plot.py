@@ -176,7 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     if recording.truncated:
         print(f"armd plot: {recording.truncated}", file=sys.stderr)
-    axes = {name: len(figure.axes) for name, figure in figures.items()}
-    for path in save_figures(figures, args.out or args.recording.parent, args.recording.stem):
-        print(f"{path} ({axes[path.stem.removeprefix(args.recording.stem + '_')]} axes)")
+    axes = [len(figure.axes) for figure in figures.values()]  # saving closes the figures
+    paths = save_figures(figures, args.out or args.recording.parent, args.recording.stem)
+    for path, count in zip(paths, axes, strict=True):
+        print(f"{path} ({count} axes)")
     return 0
