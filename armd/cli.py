@@ -41,6 +41,7 @@ SUBCOMMANDS = {
     "record": "armd.recording.record",
     "replay": "armd.recording.replay",
     "plot": "armd.recording.plot",
+    "view": "armd.view.app",
     "doctor": "armd.doctor",
     "echo": "armd.api.browse:echo_main",
     "list": "armd.api.browse:list_main",

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from armd.robot import load_robot
 from armd.view.geometry import RobotGeometry
+from tests.test_urdf import collada, urdf_robot_with_meshes
 
 
 @pytest.mark.parametrize("name", ["desk6", "so101"])
@@ -29,3 +32,12 @@ def test_every_visible_geom_is_a_mesh_that_follows_its_joints(name: str) -> None
     for (p, wxyz), (p2, wxyz2) in zip(at_home, again, strict=True):
         np.testing.assert_allclose(p, p2)
         np.testing.assert_allclose(wxyz, wxyz2)
+
+
+def test_a_users_urdf_with_collada_visuals_is_drawn_with_them(tmp_path: Path) -> None:
+    robot = load_robot(str(urdf_robot_with_meshes(tmp_path, collada(0.001, 10.0))))
+    parts = RobotGeometry(robot).parts
+    tips = [part for part in parts if len(part.faces) == 4]  # the .dae tetrahedron
+    assert len(tips) == 1
+    edges = np.linalg.norm(tips[0].vertices[:, None] - tips[0].vertices[None], axis=2)
+    np.testing.assert_allclose(edges.max(), 0.01 * np.sqrt(2), rtol=1e-5)  # 10 mm, in metres

@@ -636,7 +636,8 @@ class ControlLoop:
         self._replace_goal(record, GoalStatus.PREEMPTED, f"preempted by goal {record.id}")
         self._motion = motion
         record.target = motion.target
-        self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6))
+        self._set_status(record, GoalStatus.ACTIVE, duration=round(motion.duration, 6),
+                         target=[round(float(x), 6) for x in motion.target])
         self._set_mode(t, Mode.MOVING)
 
     def _begin_stop(self, t: float, record: _GoalRecord | None, reason: str,

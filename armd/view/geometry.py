@@ -1,12 +1,15 @@
 """The robot's shapes, from the very model the simulator compiles, posed at any joints.
 
-Every geom of the robot's MuJoCo model (:func:`armd.backends.model.compile_model`:
-MJCF as written, a URDF with its meshes, COLLADA ones included) becomes a
-triangle mesh in its own frame: meshes as they are, boxes, spheres, capsules,
-cylinders and ellipsoids tessellated with trimesh.  Planes (a floor) are left
-out: a viewer draws its own.  :meth:`RobotGeometry.poses` places every part
-at given joint positions with MuJoCo's forward kinematics, so what a viewer
-shows is what the simulator simulates.
+Every drawn geom of the robot's MuJoCo model
+(:func:`armd.backends.model.compile_model`: MJCF as written, a URDF with its
+meshes, COLLADA ones included) becomes a triangle mesh in its own frame:
+meshes as they are, boxes, spheres, capsules, cylinders and ellipsoids
+tessellated with trimesh.  Drawn are a URDF link's visuals (its collision
+shapes when it has none) and an MJCF's geoms of groups 0-2, as MuJoCo's
+viewer shows them.  Planes (a floor) are left out: a viewer draws its own.
+:meth:`RobotGeometry.poses` places every part at given joint positions with
+MuJoCo's forward kinematics, so what a viewer shows is what the simulator
+simulates.
 """
 
 from __future__ import annotations
@@ -54,10 +57,14 @@ class RobotGeometry:
         self.robot = robot
         self._model = compile_model(robot)
         self._data = mujoco.MjData(self._model)
-        self._qpos = np.array([self._model.joint(name).qposadr[0] for name in robot.joint_names])
+        joints = [self._model.joint(name) for name in robot.joint_names]
+        self._qpos = np.array([joint.qposadr[0] for joint in joints])
+        #: Per joint: True for a sliding joint (metres), False for a hinge (radians).
+        self.linear = tuple(int(joint.type[0]) == mujoco.mjtJoint.mjJNT_SLIDE for joint in joints)
         self._geoms: list[int] = []
         self.parts: list[Part] = []
-        for geom in range(self._model.ngeom):
+        urdf = robot.model_path.suffix.lower() == ".urdf"
+        for geom in _drawn_geoms(self._model, urdf):
             mesh = _mesh(self._model, geom)
             if mesh is None:
                 continue
@@ -71,6 +78,13 @@ class RobotGeometry:
                                    float(rgba[3])))
             self._geoms.append(geom)
 
+    def bounds(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The corners (lowest, highest x, y, z) [m] of the box around every part at ``q``."""
+        corners = [_placed(part.vertices, p, wxyz) for part, (p, wxyz)
+                   in zip(self.parts, self.poses(q), strict=True)]
+        points = np.concatenate(corners)
+        return points.min(axis=0), points.max(axis=0)
+
     def poses(self, q: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
         """Each part's place at joints ``q`` [rad]: (position [m], quaternion wxyz), in order."""
         data = self._data
@@ -82,6 +96,24 @@ class RobotGeometry:
             mujoco.mju_mat2Quat(wxyz, data.geom_xmat[geom])
             placed.append((data.geom_xpos[geom].copy(), wxyz))
         return placed
+
+
+#: MuJoCo's group of the geoms it makes from a URDF's ``<visual>`` (``<collision>``: group 0).
+URDF_VISUAL_GROUP = 1
+#: The geom groups MuJoCo's own viewer draws by default (MJCF files put collision-only
+#: geoms in higher ones).
+SHOWN_GROUPS = 3
+
+
+def _drawn_geoms(model: mujoco.MjModel, urdf: bool) -> list[int]:
+    """The geoms a viewer draws: a URDF link's visuals (its collision shapes if it has none)."""
+    groups, bodies = model.geom_group, model.geom_bodyid
+    if not urdf:
+        return [geom for geom in range(model.ngeom) if groups[geom] < SHOWN_GROUPS]
+    with_visuals = {bodies[geom] for geom in range(model.ngeom)
+                    if groups[geom] == URDF_VISUAL_GROUP}
+    return [geom for geom in range(model.ngeom)
+            if groups[geom] == URDF_VISUAL_GROUP or bodies[geom] not in with_visuals]
 
 
 def _mesh(model: mujoco.MjModel, geom: int) -> trimesh.Trimesh | None:
@@ -109,3 +141,10 @@ def _mesh(model: mujoco.MjModel, geom: int) -> trimesh.Trimesh | None:
     else:
         return None
     return shape
+
+
+def _placed(vertices: FloatArray, p: FloatArray, wxyz: FloatArray) -> FloatArray:
+    """``vertices`` [m] moved by the rotation ``wxyz`` and then by ``p`` [m]."""
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, wxyz)
+    return np.asarray(vertices @ rotation.reshape(3, 3).T + p)
