@@ -29,6 +29,7 @@ from armd.view.app import robot_for
 from armd.view.geometry import RobotGeometry
 from armd.view.scene import GHOST_AFTER, UNREACHABLE, ArmScene
 from tests.conftest import REPO, Daemon, armd_command, free_port, start_daemon, wait_for_state
+from tests.test_serial import IDS, SerialDaemon
 from tests.viewpage import Page, screenshot
 
 DEG = math.pi / 180
@@ -81,7 +82,8 @@ def start_view(arm: str, endpoint: str) -> View:
 
 @pytest.fixture(scope="module")
 def so101() -> Iterator[Daemon]:
-    daemon = start_daemon("--robot", "so101", "--backend", "sim", name="so101")
+    daemon = start_daemon("--robot", "so101", "--backend", "sim", "--name", "so101-view",
+                          name="so101-view")
     yield daemon
     daemon.stop()
 
@@ -142,7 +144,7 @@ def test_the_page_shows_the_arm_and_moving_the_arm_changes_it(sim_daemon: Daemon
 def test_the_panel_says_what_state_says(so101_view: View, so101: Daemon) -> None:
     page = so101_view.page()
     page.wait_for(lambda p: "mode **idle**" in p.markdown, what="the panel's mode")
-    assert "**so101** · so101 · sim" in page.markdown
+    assert "**so101-view** · so101 · sim" in page.markdown
     with so101.arm() as arm:
         rate = arm.info()["rate"]
     assert "faults: none" in page.markdown and f"loop {rate:g} Hz" in page.markdown
@@ -217,6 +219,30 @@ def test_the_tool_handle_sends_a_pose_goal_and_turns_red_where_ik_cannot_reach(
         page.wait_for(lambda p: "pose refused" in p.markdown, what="the refusal in the panel")
         assert arm.state().goal == reached.goal  # nothing was sent
     page.close()
+
+
+def test_on_a_servo_bus_the_panel_shows_each_servos_temperature_voltage_and_load(
+        tmp_path: Path) -> None:
+    serial = SerialDaemon(tmp_path)
+    try:
+        serial.bus.set_temperature(3, 47.0)
+        view = start_view("so101", serial.endpoint)
+        try:
+            page = view.page()
+            page.wait_for(lambda p: "| 3 | elbow_flex | 4" in p.markdown, what="the servo table")
+            rows = [line.split("|")[1:-1] for line in page.markdown.splitlines()
+                    if line.startswith("| ") and line[2].isdigit()]
+            assert [int(row[0]) for row in rows] == IDS
+            by_id = {int(row[0]): row for row in rows}
+            assert 44 <= float(by_id[3][2]) <= 47  # it cools from 47 °C
+            assert all(float(row[3]) == 12.0 for row in rows)  # the emulator's 12 V supply
+            assert all(row[4].strip().endswith("%") for row in rows)
+            page.close()
+        finally:
+            view.stop()
+    finally:
+        code, err = serial.close()
+        assert code == 0, err
 
 
 # -- the daemon going away ---------------------------------------------------------------
