@@ -20,7 +20,10 @@ comes back (restarted), the view carries on.  Ctrl-C or SIGTERM ends it.
 from __future__ import annotations
 
 import argparse
+import ipaddress
+import logging
 import signal
+import socket
 import sys
 import threading
 import time
@@ -187,12 +190,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
+    logging.getLogger("websockets").setLevel(logging.WARNING)  # not a line per page opened
     server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
     try:
         viewer = Viewer(server, args.arm, client_endpoints(args), args.zenoh_config,
                         args.robot, args.fps)
         print(f"armd view: arm {args.arm!r} at http://{args.host}:{server.get_port()}/ "
               "(Ctrl-C to stop)", file=sys.stderr, flush=True)
+        if not ipaddress.ip_address(socket.gethostbyname(args.host)).is_loopback:
+            print(f"armd view: warning: served on {args.host}: anyone who reaches port "
+                  f"{server.get_port()} can drive the arm", file=sys.stderr, flush=True)
         viewer.run(stop)
     except ArmdError as exc:
         print(f"armd view: error: {exc}", file=sys.stderr)

@@ -116,6 +116,7 @@ class Controls:
         self._touched = 0.0  # when a person last moved a slider or the handle [s, monotonic]
         self._dragging = False
         self._unreachable_until = 0.0
+        self._lock = threading.Lock()  # the joint targets: viser's threads and the drawing one
         gui = server.gui
         self.stop_button = gui.add_button("Stop", color="red", icon=viser.Icon.PLAYER_STOP,
                                           hint="stop now (jerk-limited); always works")
@@ -144,9 +145,10 @@ class Controls:
         now = time.monotonic()
         if self._dragging or now - self._touched < FOLLOW_AFTER or now < self._unreachable_until:
             return
-        self._q = [float(q) for q in state.q_cmd]
-        for slider, q, scale in zip(self.sliders, self._q, self._scales, strict=True):
-            slider.value = round(q * scale, 1)  # type: ignore[misc]  # viser's setter: T | array
+        with self._lock:
+            self._q = [float(q) for q in state.q_cmd]
+        for slider, q, scale in zip(self.sliders, state.q_cmd, self._scales, strict=True):
+            slider.value = round(float(q) * scale, 1)  # type: ignore[misc]  # viser's setter: T | array
         self.handle.position = state.ee_p
         self.handle.wxyz = _wxyz(state.ee_quat_xyzw)
         self._handle_ball.color = REACHABLE
@@ -212,8 +214,10 @@ class Controls:
             return
         self._touched = time.monotonic()
         k = self.sliders.index(event.target)
-        self._q[k] = event.target.value / self._scales[k]  # the others as commanded, not rounded
-        q, speed = list(self._q), self.speed.value
+        with self._lock:  # the others as commanded, not as rounded on their sliders
+            self._q[k] = event.target.value / self._scales[k]
+            q = list(self._q)
+        speed = self.speed.value
         self.commands.submit("goal", lambda: _sent(self._arm.move_joints(q, speed=speed,
                                                                          wait=False)))
 
