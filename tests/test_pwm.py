@@ -4,19 +4,23 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
 import threading
+import time
 import tty
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import serial
 
 from armd.bus import pwm
 from armd.bus.calibration import Calibration, JointCalibration, save
+from armd.bus.pwm_emulator import PwmController
 from armd.errors import PacketError
 from armd.robot import load_robot
-from tests.conftest import Daemon, start_daemon
+from tests.conftest import REPO, Daemon, armd_command, start_daemon
 
 DESK6 = load_robot("desk6")
 US_PER_RAD = 4000 / (2 * math.pi)
@@ -116,3 +120,45 @@ def test_pwm_codec_vectors_and_bad_packets() -> None:
     for channel, pulse in zip(rng.integers(0, 255, 200), rng.integers(500, 2501, 200),
                               strict=True):
         assert pwm.decode(pwm.encode(int(channel), int(pulse))) == (channel, pulse)
+
+
+def test_the_emulated_controller_keeps_each_channels_pulse_and_skips_bad_packets() -> None:
+    with PwmController(range(6)) as controller, serial.Serial(controller.port, 115200) as line:
+        line.write(pwm.encode(0, 1500) + pwm.encode(3, 2100))
+        line.write(b"\x42\x17")  # line noise
+        line.write(bytes([0xFF, 0x01, 0x05, 0xDC, 0x00]))  # a bad checksum
+        line.write(pwm.encode(3, 900))  # a later pulse replaces the earlier one
+        assert controller.wait_for_packets(3)
+        line.write(pwm.encode(9, 1000))  # nothing is plugged into channel 9
+        assert controller.wait_for_packets(4)
+    assert controller.pulses() == {0: 1500, 3: 900, 9: 1000}
+    assert controller.unknown_channels == {9}
+    assert controller.bad == 2 and "bad checksum for servo 1" in controller.last_error
+    assert controller.summary().startswith("pulses [µs] 0:1500 1:- 2:- 3:900 4:- 5:-")
+
+
+def test_armd_emulate_desk6_is_a_pwm_controller_that_prints_the_daemons_pulses(
+        tmp_path: Path) -> None:
+    link = tmp_path / "ttyPWM"
+    emulator = subprocess.Popen(armd_command("emulate", "--robot", "desk6", "--link", str(link)),
+                                cwd=REPO, text=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert emulator.stdout is not None
+        first = emulator.stdout.readline()
+        assert "PWM-serial controller with channels [0, 1, 2, 3, 4, 5]" in first, first
+        daemon = start_daemon("--backend", "serial", "--port", str(link),
+                              "--calibration", "nominal")
+        goal = np.array([0.3, 0.5, -0.4, 0.9, 0.5, -0.2])  # within ±90° of 1500 µs
+        with daemon.arm() as arm:
+            assert arm.move_joints(goal, timeout=20).status == "succeeded"
+        time.sleep(2.5)  # a report a second, once the pulses changed
+        assert daemon.stop()[0] == 0
+    finally:
+        emulator.terminate()
+        out, err = emulator.communicate(timeout=10)
+    assert emulator.returncode == 0, err
+    expected = np.rint(1500 + goal * US_PER_RAD).astype(int)
+    last = [line for line in out.splitlines() if "pulses [µs]" in line][-1]
+    assert " ".join(f"{c}:{p}" for c, p in enumerate(expected)) in last, last
+    assert "0 bad" in last

@@ -98,6 +98,8 @@ STEP_S = 0.002
 POLL_S = 0.02
 #: An incomplete request older than this is dropped (a servo's receive timeout) [s].
 STALE_S = 0.25
+#: How often ``armd emulate`` prints a PWM-serial controller's pulses, when they changed [s].
+PWM_REPORT_EVERY = 1.0
 #: Addresses below this are EEPROM (kept across power cycles, guarded by ``lock``).
 EEPROM_END = 40
 #: Addresses of the read-only firmware version and model number.
@@ -1024,22 +1026,21 @@ def _write_all(fd: int, data: bytes, timeout: float = 0.2) -> None:
 # -- command line ---------------------------------------------------------------
 
 
-def _robot_ids(name: str) -> list[int]:
-    """Servo ids of a robot: its bus map if it has one, else 1..dof."""
+def _robot_bus(name: str) -> tuple[list[int], str]:
+    """Servo ids and protocol of a robot: its bus map if it has one, else 1..dof on STS."""
     from armd.robot import load_robot  # numpy and friends only when a robot is named
 
     robot = load_robot(name)
-    bus = getattr(robot, "bus", None)
-    ids = getattr(bus, "ids", None) if bus is not None else None
-    if ids:
-        return [int(i) for i in ids]
-    return list(range(1, robot.dof + 1))
+    if robot.bus is not None and robot.bus.ids:
+        return [int(i) for i in robot.bus.ids], robot.bus.protocol
+    return list(range(1, robot.dof + 1)), "sts"
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="armd emulate",
-        description="Serve an emulated Feetech STS servo bus on a pseudo-terminal.")
+        description="Serve an emulated servo bus on a pseudo-terminal: Feetech STS servos, or "
+                    "the PWM-serial controller of a robot whose [bus] protocol is pwm (desk6).")
     parser.add_argument("--robot", default="so101",
                         help="robot NAME or PATH whose joints get servos (default so101)")
     parser.add_argument("--ids", type=int, nargs="+", help="servo ids (override the robot's)")
@@ -1078,7 +1079,10 @@ def main(argv: list[str] | None = None) -> int:
         temporary = Path(tempfile.gettempdir()) / f"armd-emulator-{os.getpid()}"
         link = temporary / "ttyARM"
     try:
-        ids = args.ids or _robot_ids(args.robot)
+        ids, protocol = _robot_bus(args.robot)
+        ids = args.ids or ids
+        if protocol == "pwm":
+            return _serve_pwm(ids, link, temporary)
         bus = VirtualBus(ids, link=link, return_delay=args.return_delay)
     except (ValueError, OSError) as exc:  # ConfigError is a ValueError
         print(f"armd emulate: {exc}", file=sys.stderr)
@@ -1090,6 +1094,25 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         while not done.wait(0.5):
             pass
+    if temporary is not None:
+        with contextlib.suppress(OSError):
+            temporary.rmdir()
+    return 0
+
+
+def _serve_pwm(channels: list[int], link: Path, temporary: Path | None) -> int:
+    """``armd emulate`` for a robot on a PWM-serial controller: print the pulses it gets."""
+    from armd.bus.pwm_emulator import PwmController
+
+    with _signals() as done, PwmController(channels, link=link) as controller:
+        print(f"armd emulate: PWM-serial controller with channels {channels} on "
+              f"{controller.port} (115200 baud; it answers nothing)", flush=True)
+        shown = controller.summary()  # printed once something arrived
+        while not done.wait(PWM_REPORT_EVERY):
+            summary = controller.summary()
+            if summary != shown:
+                print(f"armd emulate: {summary}", flush=True)
+                shown = summary
     if temporary is not None:
         with contextlib.suppress(OSError):
             temporary.rmdir()
