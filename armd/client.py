@@ -370,7 +370,7 @@ class Arm:
         """Call ``callback(event)`` for every event: goal status, mode change, fault.
 
         Events are maps with ``kind`` (``goal``, ``mode``, ``fault``, ``fault_cleared``)
-        and ``t``; see the README for their fields.
+        and ``t``; docs/api.md lists their fields.
 
         Returns:
             A function that unsubscribes.

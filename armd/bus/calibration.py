@@ -281,7 +281,7 @@ def _why(exc: OSError) -> str:
 MAKE_ONE = {
     "bus": "run `armd calibrate` or pass --calibration FILE (an armd or LeRobot JSON file)",
     "pwm": ("pass --calibration nominal (1500 us at each joint's zero, 500-2500 us) or a "
-            "file you write with each joint's pulse at zero (the README's 'The real arm': its "
+            "file you write with each joint's pulse at zero (docs/real-arm.md: its "
             "ticks are us); `armd calibrate` measures bus servos only"),
 }
 
