@@ -1067,7 +1067,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run a virtual bus until SIGINT or SIGTERM (``armd emulate``).
 
     Prints ``armd emulate: STS bus with servos [...] on PATH`` once the port
-    can be opened.
+    can be opened; for a robot on a PWM-serial controller (desk6), ``armd
+    emulate: PWM-serial controller with channels [...] on PATH``, then the
+    pulses it got, each second they changed.
 
     Returns:
         Exit code: 0 after a signal, 2 for a bad robot or id.
@@ -1082,26 +1084,32 @@ def main(argv: list[str] | None = None) -> int:
         ids, protocol = _robot_bus(args.robot)
         ids = args.ids or ids
         if protocol == "pwm":
-            return _serve_pwm(ids, link, temporary)
-        bus = VirtualBus(ids, link=link, return_delay=args.return_delay)
+            _serve_pwm(ids, link)
+        else:
+            _serve_bus(VirtualBus(ids, link=link, return_delay=args.return_delay),
+                       args.return_delay * RETURN_DELAY_UNIT * 1e6)
     except (ValueError, OSError) as exc:  # ConfigError is a ValueError
         print(f"armd emulate: {exc}", file=sys.stderr)
         return 2
-    with _signals() as done, bus:
-        delay = f", return delay {args.return_delay * RETURN_DELAY_UNIT * 1e6:g} us"
-        print(f"armd emulate: {bus.protocol.name.upper()} bus with servos "
-              f"{list(bus.servo_ids)} on {bus.port}{delay if args.return_delay else ''}",
-              flush=True)
-        while not done.wait(0.5):
-            pass
-    if temporary is not None:
-        with contextlib.suppress(OSError):
-            temporary.rmdir()
+    finally:
+        if temporary is not None:
+            with contextlib.suppress(OSError):
+                temporary.rmdir()
     return 0
 
 
-def _serve_pwm(channels: list[int], link: Path, temporary: Path | None) -> int:
-    """``armd emulate`` for a robot on a PWM-serial controller: print the pulses it gets."""
+def _serve_bus(bus: VirtualBus, delay: float) -> None:
+    """Serve ``bus`` (its servos' return delay: ``delay`` [µs]) until a signal."""
+    with _signals() as done, bus:
+        print(f"armd emulate: {bus.protocol.name.upper()} bus with servos "
+              f"{list(bus.servo_ids)} on {bus.port}"
+              f"{f', return delay {delay:g} us' if delay else ''}", flush=True)
+        while not done.wait(0.5):
+            pass
+
+
+def _serve_pwm(channels: list[int], link: Path) -> None:
+    """A PWM-serial controller until a signal, printing the pulses it gets when they change."""
     from armd.bus.pwm_emulator import PwmController
 
     with _signals() as done, PwmController(channels, link=link) as controller:
@@ -1113,10 +1121,6 @@ def _serve_pwm(channels: list[int], link: Path, temporary: Path | None) -> int:
             if summary != shown:
                 print(f"armd emulate: {summary}", flush=True)
                 shown = summary
-    if temporary is not None:
-        with contextlib.suppress(OSError):
-            temporary.rmdir()
-    return 0
 
 
 @contextlib.contextmanager
