@@ -243,6 +243,25 @@ class Gripper:
 
 
 @dataclass(frozen=True)
+class Collision:
+    """Collision checking (the ``[collision]`` table).
+
+    Attributes:
+        enabled: on by default.
+        margin: the least distance kept between two bodies, or a body and the
+            floor or a scene object [m]: goals coming closer are refused,
+            streams slowed to a stop there.
+        allow: body pairs never checked, besides those found unable to touch.
+        check: body pairs checked even where they were found unable to touch.
+    """
+
+    enabled: bool = True
+    margin: float = 0.01
+    allow: tuple[tuple[str, str], ...] = ()
+    check: tuple[tuple[str, str], ...] = ()
+
+
+@dataclass(frozen=True)
 class Protection:
     """Stall and temperature protection of the servos (the ``[protection]`` table).
 
@@ -292,6 +311,7 @@ class Robot:
         bus: its servo bus map, if it can run on real servos.
         policies: what it does when its controller goes away.
         protection: stall and temperature protection of its servos.
+        collision: its collision checking (margin, body pairs).
         package_dirs: folders holding the ``package://`` packages a URDF names.
         source: the ``robot.toml`` it was loaded from.
     """
@@ -314,6 +334,7 @@ class Robot:
     bus: Bus | None = None
     policies: Policies = Policies()
     protection: Protection = Protection()
+    collision: Collision = Collision()
     package_dirs: tuple[Path, ...] = ()
     source: Path = Path()
 
@@ -414,7 +435,7 @@ def load_robot(name_or_path: str) -> Robot:
 #: The keys robot.toml may have at its top level.
 TOP_LEVEL_KEYS = ("name", "model", "tool_frame", "rate", "home", "goal_tolerance", "settle_time",
                   "following_tolerance", "package_dirs", "joints", "workspace", "cartesian",
-                  "servo", "gripper", "bus", "policies", "protection")
+                  "servo", "gripper", "bus", "policies", "protection", "collision")
 
 
 class _Problems:
@@ -481,6 +502,8 @@ def _parse_robot(raw: dict[str, Any], toml_path: Path) -> Robot:
         "cartesian": problems.attempt(_parse_cartesian, raw.get("cartesian", {}), where),
         "protection": problems.attempt(_parse_protection, raw.get("protection", {}), where,
                                        default=Protection()),
+        "collision": problems.attempt(_parse_collision, raw.get("collision", {}), where,
+                                      default=Collision()),
         "package_dirs": problems.attempt(_get_package_dirs, raw, root, where, default=()),
     }
     model_path = problems.attempt(_get_model, raw, root, where)
@@ -657,6 +680,31 @@ def _parse_protection(table: Any, where: str) -> Protection:
                                                  Protection.max_temperature)
     problems.raise_any()
     return Protection(enabled=enabled, **values)
+
+
+def _parse_collision(table: Any, where: str) -> Collision:
+    here = f"{where}: [collision]"
+    if not isinstance(table, dict):
+        raise ConfigError(f"{here} must be a table")
+    problems = _Problems(where)
+    _unknown_keys(table, sorted(Collision.__dataclass_fields__), here, problems)
+    enabled = _flag(table, "enabled", True, here, problems)
+    margin = problems.attempt(_positive, table, "margin", here, Collision.margin)
+    pairs = {key: problems.attempt(_body_pairs, table, key, here, default=())
+             for key in ("allow", "check")}
+    problems.raise_any()
+    return Collision(enabled=enabled, margin=margin, **pairs)
+
+
+def _body_pairs(table: dict[str, Any], key: str, here: str) -> tuple[tuple[str, str], ...]:
+    """``table[key]``: a list of two-name lists (body names of the model)."""
+    value = table.get(key, [])
+    if not isinstance(value, list) or not all(
+            isinstance(pair, list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)
+            for pair in value):
+        raise ConfigError(f"{here}: {key} must be a list of body pairs like "
+                          f"[[\"upper_arm\", \"wrist\"]], got {value!r}")
+    return tuple((a, b) for a, b in value)
 
 
 def _flag(table: dict[str, Any], key: str, default: bool, here: str, problems: _Problems) -> bool:

@@ -87,14 +87,14 @@ class Kinematics:
     def fk(self, q: FloatArray, frame: str | None = None) -> Pose:
         """Pose of ``frame`` (default: the tool frame) at joint positions ``q`` [rad]."""
         frame_id = self._tool_id if frame is None else self.frame_id(frame)
-        pin.forwardKinematics(self.model, self.data, self._configuration(q))
+        pin.forwardKinematics(self.model, self.data, self.configuration(q))
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
         xyz_quat = pin.SE3ToXYZQUAT(placement)  # (x, y, z, qx, qy, qz, qw)
         return Pose(xyz_quat[:3], xyz_quat[3:])
 
     def placement(self, q: FloatArray, frame_id: int) -> tuple[FloatArray, FloatArray]:
         """Position [m] and rotation matrix of a frame at joint positions ``q`` [rad]."""
-        pin.forwardKinematics(self.model, self.data, self._configuration(q))
+        pin.forwardKinematics(self.model, self.data, self.configuration(q))
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
         return placement.translation.copy(), placement.rotation.copy()
 
@@ -103,7 +103,7 @@ class Kinematics:
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Position [m], rotation and Jacobian (see :meth:`jacobian`) in one pass."""
         full = pin.computeFrameJacobian(
-            self.model, self.data, self._configuration(q), frame_id,
+            self.model, self.data, self.configuration(q), frame_id,
             pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
         )  # also updates the joint placements
         placement = pin.updateFramePlacement(self.model, self.data, frame_id)
@@ -118,7 +118,8 @@ class Kinematics:
         """
         return self.placement_and_jacobian(q, frame_id)[2]
 
-    def _configuration(self, q: FloatArray) -> FloatArray:
+    def configuration(self, q: FloatArray) -> FloatArray:
+        """Pinocchio's configuration vector for joints ``q`` [rad] (a view; do not keep it)."""
         if self._identity_order:
             return q
         self._q[self._q_slot] = q

@@ -1,0 +1,1 @@
+"""Collision checking: the robot's bodies, a floor and a scene, as Coal shapes."""
