@@ -1,0 +1,159 @@
+"""The collision model: shapes where the simulator has them, pairs left out for a reason, contacts.
+
+Distances are checked against Coal called directly on the shapes placed by
+MuJoCo's own kinematics, not through the model's Pinocchio placement.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import coal
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from armd.backends.model import compile_model
+from armd.collision.model import FLOOR, CollisionModel
+from armd.collision.pairs import CACHE_NAME, collision_model, excluded_pairs
+from armd.errors import ConfigError
+from armd.robot import Robot, load_robot
+from tests.conftest import REPO
+
+ROBOTS = ["desk6", "so101"]
+
+
+def _mujoco_placements(robot: Robot, model: CollisionModel, q: np.ndarray) -> list[pin.SE3]:
+    """Each of the model's robot shapes placed by MuJoCo's kinematics (in the model's order)."""
+    mj = compile_model(robot)
+    data = mujoco.MjData(mj)
+    for name, value in zip(robot.joint_names, q, strict=True):
+        data.qpos[mj.joint(name).qposadr[0]] = value
+    mujoco.mj_kinematics(mj, data)
+    placements = []
+    for shape in model.shapes:
+        if shape.body == FLOOR:
+            continue
+        body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, shape.body)
+        body_pose = pin.SE3(data.xmat[body].reshape(3, 3).copy(), data.xpos[body].copy())
+        placements.append(body_pose * shape.placement)
+    return placements
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_shapes_ride_where_the_simulator_has_its_geoms(name: str) -> None:
+    robot = load_robot(name)
+    model = CollisionModel(robot)
+    rng = np.random.default_rng(1)
+    data = model.kinematics.model.createData()
+    geometry_data = pin.GeometryData(model.geometry)
+    for _ in range(5):
+        q = rng.uniform(robot.lower, robot.upper)
+        pin.updateGeometryPlacements(model.kinematics.model, data, model.geometry, geometry_data,
+                                     model.kinematics.configuration(q))
+        theirs_all = _mujoco_placements(robot, model, q)  # the floor (last) is not MuJoCo's
+        for ours, theirs in zip(list(geometry_data.oMg)[:len(theirs_all)], theirs_all,
+                                strict=True):
+            np.testing.assert_allclose(ours.translation, theirs.translation, atol=1e-9)
+            np.testing.assert_allclose(ours.rotation, theirs.rotation, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_distances_are_coals_on_the_simulators_placements(name: str) -> None:
+    robot = load_robot(name)
+    model = collision_model(robot)
+    rng = np.random.default_rng(2)
+    by_name = {shape.name: shape for shape in model.shapes}
+    for _ in range(10):
+        q = rng.uniform(robot.lower, robot.upper)
+        placed = dict(zip((s.name for s in model.shapes if s.body != FLOOR),
+                          _mujoco_placements(robot, model, q), strict=True))
+        expected = {}
+        for pair in model.geometry.collisionPairs:
+            a = model.shapes[pair.first]
+            b = model.shapes[pair.second]
+            result = coal.DistanceResult()
+            coal.distance(by_name[a.name].geometry, _transform(placed.get(a.name)),
+                          by_name[b.name].geometry, _transform(placed.get(b.name)),
+                          coal.DistanceRequest(), result)
+            key = frozenset((a.body, b.body))
+            expected[key] = min(result.min_distance, expected.get(key, np.inf))
+        ours = model.distances(q)
+        assert ours.keys() == expected.keys()
+        for key, distance in expected.items():
+            assert ours[key] == pytest.approx(distance, abs=1e-5), sorted(key)  # GJK: 1e-6
+        nearest = model.nearest(q)
+        assert nearest is not None
+        assert nearest.distance == pytest.approx(min(expected.values()), abs=1e-5)
+
+
+def _transform(placement: pin.SE3 | None) -> coal.Transform3s:
+    if placement is None:  # the floor: fixed at the origin
+        return coal.Transform3s()
+    return coal.Transform3s(placement.rotation, placement.translation)
+
+
+def test_pairs_left_out_are_joined_touching_or_never_near() -> None:
+    robot = load_robot("desk6")
+    left_out = excluded_pairs(robot, cache=False)
+    for a, b in (("link1", "link2"), ("link2", "link3"), ("link5", "link6"), ("world", "link1")):
+        assert left_out[frozenset((a, b))] == "adjacent"
+    assert left_out[frozenset((FLOOR, "link1"))] == "always"  # the turret stands on the floor
+    model = collision_model(robot)
+    for pair in (("link2", "link6"), (FLOOR, "link6"), ("world", "link6")):
+        assert frozenset(pair) in model.pairs  # the forearm and the tool can hit the base
+    assert not set(model.pairs) & set(left_out)
+
+
+def test_pairs_are_cached_beside_the_robot_and_found_again_when_it_changes(
+        tmp_path: Path) -> None:
+    folder = tmp_path / "desk6"
+    shutil.copytree(REPO / "robots" / "desk6", folder)
+    robot = load_robot(str(folder))
+    first = excluded_pairs(robot)
+    cache = folder / CACHE_NAME
+    stored = json.loads(cache.read_text())
+    assert stored["robot"] == "desk6" and len(stored["excluded"]) == len(first)
+    stored["excluded"] = [["link1", "link3", "never"]]  # the cache, not the sampling, answers
+    cache.write_text(json.dumps(stored))
+    assert excluded_pairs(robot) == {frozenset(("link1", "link3")): "never"}
+    toml = folder / "robot.toml"
+    toml.write_text(toml.read_text().replace("floor = 0.02", "floor = 0.03"))
+    assert excluded_pairs(load_robot(str(folder))) == first  # a new digest: sampled again
+
+
+def test_allow_and_check_move_pairs_and_unknown_bodies_are_named(tmp_path: Path) -> None:
+    folder = tmp_path / "desk6"
+    shutil.copytree(REPO / "robots" / "desk6", folder)
+    toml = folder / "robot.toml"
+    toml.write_text(toml.read_text() + '\n[collision]\nmargin = 0.02\n'
+                    'allow = [["link2", "link6"]]\ncheck = [["link1", "link5"]]\n')
+    robot = load_robot(str(folder))
+    assert robot.collision.margin == 0.02
+    model = collision_model(robot)
+    assert frozenset(("link2", "link6")) not in model.pairs
+    assert frozenset(("link1", "link5")) in model.pairs  # "never" near, checked all the same
+    toml.write_text(toml.read_text().replace('"link5"]]', '"wrist"]]'))
+    with pytest.raises(ConfigError, match=r"\[collision\] names bod\(ies\) wrist"):
+        excluded_pairs(load_robot(str(folder)))
+    toml.write_text(toml.read_text().replace("margin = 0.02", "margin = -1"))
+    with pytest.raises(ConfigError, match=r"\[collision\].*margin"):
+        load_robot(str(folder))
+
+
+def test_a_path_into_the_floor_stops_at_the_margin_and_one_out_of_contact_goes_on() -> None:
+    robot = load_robot("so101")
+    model = collision_model(robot)
+    home = np.array(robot.home)
+    down = home.copy()
+    down[1] = robot.upper[1]  # the shoulder tips the arm forward, down to the table
+    contact = model.first_contact(np.linspace(home, down, 20))
+    assert contact is not None and FLOOR in contact.nearest.bodies
+    assert 0 < contact.nearest.distance < model.margin
+    near = model.nearest(contact.q)
+    assert near is not None and near.distance == pytest.approx(contact.nearest.distance)
+    # from there, back up: allowed although it starts inside the margin
+    assert model.first_contact(np.linspace(contact.q, home, 20)) is None
