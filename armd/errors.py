@@ -83,6 +83,7 @@ ERROR_CODES = (
     "unavailable",  # the arm cannot take goals now (fault, shutting down)
     "unreachable",  # no joint positions reach a pose goal (the reply says why)
     "canceled",  # a stop or a newer goal arrived while the goal was being planned
+    "collision",  # the goal's motion would come within the collision margin (the reply says where)
     "internal",  # the daemon failed on a valid request (a bug: please report it)
 )
 

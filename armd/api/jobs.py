@@ -14,12 +14,14 @@ from collections.abc import Callable
 from typing import Any
 
 import msgpack
+import numpy as np
 import zenoh
 
 from armd.api import worker
 from armd.api.codec import ENCODING, show
 from armd.api.ingest import Arrival
-from armd.api.validate import LinearGoal, PoseGoal
+from armd.api.validate import DEFAULT_PLAN_TIMEOUT, LinearGoal, PoseGoal
+from armd.collision.checks import check_motion, check_path, describe
 from armd.errors import RequestError
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
 from armd.loop import ControlLoop, Goal, JointGoal, Mode, PathGoal
@@ -107,7 +109,12 @@ GoalStarter = Callable[[zenoh.Query, Goal, Arrival, dict[str, Any]], None]
 
 
 class PlanJob:
-    """A pose or linear goal: planned in the worker, then started if still wanted.
+    """A goal planned or checked in the worker, then started if still wanted.
+
+    A pose goal is solved (IK), a linear goal planned; with collision
+    checking on, a joint goal's motion, a pose goal's and a linear goal's path
+    are checked for contacts too (:mod:`armd.collision.checks`), and a goal
+    that would come within the margin is refused with ``collision``.
 
     It is not started when a stop or a goal that arrived after it has reached
     the loop meanwhile (the caller changed its mind), nor once its
@@ -127,10 +134,12 @@ class PlanJob:
 
     is_goal = True
 
-    def __init__(self, client: str, goal: PoseGoal | LinearGoal, query: zenoh.Query,
+    def __init__(self, client: str, goal: PoseGoal | LinearGoal | JointGoal, query: zenoh.Query,
                  service: KinematicsService, control: ControlLoop,
-                 newest_goal: Callable[[], int], start: GoalStarter, arrival: Arrival) -> None:
+                 newest_goal: Callable[[], int], start: GoalStarter, arrival: Arrival,
+                 collisions: bool = False) -> None:
         self.client = client
+        self._collisions = collisions
         self.received = arrival.received
         self._goal, self._query, self._service, self._control = goal, query, service, control
         self._newest_goal, self._start, self._arrival = newest_goal, start, arrival
@@ -139,8 +148,14 @@ class PlanJob:
     def step(self) -> bool:  # noqa: D102
         goal = self._goal
         try:
-            planned, extra = self._plan_pose(goal) if isinstance(goal, PoseGoal) \
-                else self._plan_line(goal)
+            if isinstance(goal, PoseGoal):
+                planned, extra = self._plan_pose(goal)
+            elif isinstance(goal, LinearGoal):
+                planned, extra = self._plan_line(goal)
+            else:
+                planned, extra = goal, {}
+            if self._collisions and not self._answered:
+                self._check_clear(planned)
             if self._answered:
                 return True
             self._check_still_wanted()
@@ -180,10 +195,10 @@ class PlanJob:
             raise RequestError("canceled", f"a stop or a newer goal arrived while this "
                                f"{self._goal.type} goal was planned; it was not started")
         took = time.monotonic() - arrival.received
-        if took > self._goal.plan_timeout:
+        timeout = getattr(self._goal, "plan_timeout", DEFAULT_PLAN_TIMEOUT)  # a joint goal: none
+        if took > timeout:
             raise RequestError("unavailable", f"planning took {took:.2f} s, longer than "
-                               f"plan_timeout ({self._goal.plan_timeout:g} s); the goal was not "
-                               f"started")
+                               f"plan_timeout ({timeout:g} s); the goal was not started")
 
     def _plan_pose(self, goal: PoseGoal) -> tuple[Goal, dict[str, Any]]:
         """IK from the commanded pose; the joint goal that reaches the pose."""
@@ -197,6 +212,25 @@ class PlanJob:
                 {key: result[key] for key in ("reason", "q", "position_error",
                                               "orientation_error")})
         return JointGoal(tuple(result["q"]), goal.speed, type="pose"), {"q": result["q"]}
+
+    def _check_clear(self, planned: Goal) -> None:
+        """Refuse ``planned`` if its motion comes within the collision margin.
+
+        Raises:
+            RequestError: ``collision``, naming the bodies, the distance and where.
+        """
+        if isinstance(planned, PathGoal):
+            times = np.arange(len(planned.q)) * planned.dt
+            contact = self._service.run(check_path, planned.q, times,
+                                        check=self._answer_if_unwanted)
+        else:
+            assert isinstance(planned, JointGoal)
+            start = self._control.commanded
+            contact = self._service.run(check_motion, tuple(tuple(map(float, x)) for x in start),
+                                        planned.q, planned.speed, check=self._answer_if_unwanted)
+        if contact is not None:
+            raise RequestError("collision", f"{describe(contact)}; the goal was refused",
+                               contact)
 
     def _plan_line(self, goal: LinearGoal) -> tuple[Goal, dict[str, Any]]:
         """The whole line, planned and checked from the commanded pose at rest."""

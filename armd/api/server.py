@@ -418,8 +418,9 @@ class ApiServer:
                 arrival = dataclasses.replace(arrival, epoch=self._control.stop_epoch)
             else:
                 self.arbiter.check(client, f"a {goal.type} goal", sender)
-            if isinstance(goal, PoseGoal | LinearGoal):  # planned in the worker; the job replies
-                self._plan(sender, goal, query, arrival)
+            if isinstance(goal, PoseGoal | LinearGoal) or (  # planned or checked in the worker
+                    isinstance(goal, JointGoal) and self._robot.collision.enabled):
+                self._plan(sender, goal, query, arrival)  # the job replies
                 return
             self._start(query, goal, arrival, {})
         except RequestError as exc:
@@ -429,12 +430,13 @@ class ApiServer:
             reply_error(query, {"error": "internal",
                                 "message": f"the daemon failed on this goal: {show(exc)}"})
 
-    def _plan(self, sender: str, goal: PoseGoal | LinearGoal, query: zenoh.Query,
+    def _plan(self, sender: str, goal: PoseGoal | LinearGoal | JointGoal, query: zenoh.Query,
               arrival: Arrival) -> None:
         assert self._scheduler is not None and self._kinematics is not None
-        assert self._control is not None
+        assert self._control is not None and self._robot is not None
         self._scheduler.add(PlanJob(sender, goal, query, self._kinematics, self._control,
-                                    lambda: self._newest_goal, self._start, arrival))
+                                    lambda: self._newest_goal, self._start, arrival,
+                                    collisions=self._robot.collision.enabled))
 
     def _start(self, query: zenoh.Query, goal: Goal, arrival: Arrival,
                extra: dict[str, Any]) -> None:

@@ -9,6 +9,9 @@ Each shape rides on its body's Pinocchio frame, so one
 :func:`pinocchio.computeDistances` places them all and measures every pair
 checked.
 
+The floor is the half-space below ``[workspace] floor`` less the margin: kept
+the margin away, every body stays above the floor, as the tool's goals do.
+
 Pairs never checked (MoveIt's "allowed collision matrix"), found once from
 sampled configurations and cached (:mod:`armd.collision.pairs`): bodies a
 joint joins, bodies touching in nearly every configuration (by design), and
@@ -120,8 +123,8 @@ class CollisionModel:
         self.kinematics = kinematics or Kinematics(robot)
         self.margin = robot.collision.margin
         self.shapes = robot_shapes(robot)
-        floor = robot.workspace.floor
-        if np.isfinite(floor):
+        floor = robot.workspace.floor - self.margin  # kept a margin away: bodies stay above
+        if np.isfinite(floor):                           # [workspace] floor, as the tool does
             self.shapes.append(Shape(FLOOR, FLOOR, coal.Halfspace(np.array([0.0, 0.0, 1.0]),
                                                                  float(floor)), pin.SE3.Identity()))
         self.bodies = sorted({shape.body for shape in self.shapes})

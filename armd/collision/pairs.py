@@ -126,6 +126,7 @@ def _digest(robot: Robot) -> str:
     """What the pairs depend on: the model file, the joints' limits, the floor, the rules."""
     facts = hashlib.sha256(robot.model_path.read_bytes())
     facts.update(json.dumps([RULES, SAMPLES, NEVER_NEAR, robot.workspace.floor,
+                             robot.collision.margin,
                              [(j.name, list(j.position)) for j in robot.joints],
                              list(robot.home)]).encode())
     return facts.hexdigest()

@@ -221,6 +221,10 @@ def _init_worker(robot_path: str, parent: int, abandon: EventType) -> None:
     kinematics = Kinematics(load_robot(robot_path))
     _solvers[""] = IkSolver(kinematics, options=IkOptions())
     _abandon[:] = [abandon]
+    if kinematics.robot.collision.enabled:  # ready before the first goal, not built by it
+        from armd.collision.checks import worker_collision  # it imports this module
+
+        worker_collision()
 
 
 def abandoned() -> bool:

@@ -261,6 +261,11 @@ class ControlLoop:
         self.started = asyncio.Event()
 
     @property
+    def commanded(self) -> Setpoint:
+        """The latest commanded state (positions, velocities, accelerations): a goal's start."""
+        return self._setpoint
+
+    @property
     def commanded_q(self) -> tuple[float, ...]:
         """The latest commanded joint positions [rad] (the default IK seed)."""
         return tuple(float(x) for x in self._setpoint.q)
