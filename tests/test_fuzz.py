@@ -46,7 +46,7 @@ LOWER, UPPER = np.array(ROBOT.lower), np.array(ROBOT.upper)
 VELOCITY, ACCELERATION = np.array(ROBOT.max_velocity), np.array(ROBOT.max_acceleration)
 RATE = ROBOT.rate
 CODES = {"malformed", "invalid", "unknown_type", "out_of_range", "unavailable", "unreachable",
-         "canceled", "internal"}
+         "canceled", "collision", "internal"}
 QUERY_TIMEOUT = 20.0  # [s] generous: a 10,000-pose fk batch takes ~0.2 s here
 MAX_REQUEST_BYTES = 1 << 20
 

@@ -64,7 +64,7 @@ def test_the_wheel_carries_every_package_the_robots_and_the_service_files(wheel:
         assert f"{package}/__init__.py" in names, f"{package} is not in the wheel"
     for folder, installed_as in (("robots", "armd/robots"), ("systemd", "armd/systemd")):
         for file in (REPO / folder).rglob("*"):
-            if file.is_file():
+            if file.is_file() and not file.name.startswith("."):  # not a local cache
                 name = f"{installed_as}/{file.relative_to(REPO / folder)}"
                 assert name in names, f"{name} is not in the wheel"
 

@@ -152,8 +152,8 @@ def test_so101_daemon_takes_pose_and_linear_goals() -> None:
             np.testing.assert_allclose(KIN.fk(arm.state().q_cmd).p, goal_p + np.array([0, 0, 0.03]),
                                        atol=1e-4)
             # (+0.3 rad on every joint would put the gripper into the table: refused)
-            moving = arm.move_joints(np.array(SO101.home) + [0.3, -0.3, 0.3, 0.3, 0.3, 0.3],
-                                     speed=0.3, wait=False)
+            away = np.array([0.3, -0.3, 0.3, 0.3, 0.3, 0.3])
+            moving = arm.move_joints(np.array(SO101.home) + away, speed=0.3, wait=False)
             time.sleep(0.2)
             assert arm.gripper("close").status == "succeeded"  # while the arm moves
             assert arm.state().mode == "moving"  # and the arm's goal went on

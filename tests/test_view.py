@@ -100,9 +100,13 @@ def _joint(page: Page, name: str) -> str:
     return next(label for label in page.gui if label.startswith(f"{name} ("))
 
 
-def _at(arm: Arm, q: np.ndarray, tolerance: float = 0.02, timeout: float = 20.0) -> ArmState:
-    return wait_for_state(arm, lambda s: s.mode == "idle" and np.max(np.abs(s.q - q)) < tolerance,
-                          timeout)
+def _at(arm: Arm, q: np.ndarray, tolerance: float = 0.02, timeout: float = 20.0,
+        page: Page | None = None) -> ArmState:
+    try:
+        return wait_for_state(arm, lambda s: s.mode == "idle"
+                              and np.max(np.abs(s.q - q)) < tolerance, timeout)
+    except AssertionError as exc:  # what the page said of its command
+        raise AssertionError(f"{exc}; panel: {page.markdown if page else '-'}") from exc
 
 
 # -- pixels ------------------------------------------------------------------------------
@@ -128,7 +132,7 @@ def test_the_page_shows_the_arm_and_moving_the_arm_changes_it(sim_daemon: Daemon
             tool = _tool_pixels(home)
             assert len(tool) > 50, "desk6's orange tool is not on the page"
             page.set(_joint(page, "j1"), 70.0)  # the base turns: the whole arm swings
-            _at(arm, np.array([70 * DEG, *arm.info()["home"][1:]]))
+            _at(arm, np.array([70 * DEG, *arm.info()["home"][1:]]), page=page)
             moved = screenshot(view.url, tmp_path / "moved.png", tmp_path / "profile-b")
             moved_tool = _tool_pixels(moved)
             assert len(moved_tool) > 20
@@ -162,7 +166,7 @@ def test_a_slider_sends_a_joint_goal_and_its_target_is_marked(so101_view: View,
         target = np.array(arm.info()["home"])
         target[0] = 30 * DEG
         page.set(_joint(page, "shoulder_pan"), 30.0)
-        reached = _at(arm, target)
+        reached = _at(arm, target, page=page)
         active = [e for e in events if e.get("kind") == "goal" and e["status"] == "active"]
         assert active and active[-1]["type"] == "joint"
         np.testing.assert_allclose(active[-1]["target"], target, atol=1e-6)

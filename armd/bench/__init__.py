@@ -12,15 +12,21 @@ from collections.abc import Sequence
 
 from armd.bench.abuse import AbuseOptions, add_abuse_arguments, run_abuse_bench
 from armd.bench.bus import BusBenchOptions, add_bus_arguments, run_bus_bench
+from armd.bench.collision import (
+    CollisionBenchOptions,
+    add_collision_arguments,
+    run_collision_bench,
+)
 from armd.bench.ik import IkBenchOptions, add_ik_arguments, run_ik_bench
 from armd.bench.loop import LoopBenchOptions, RunResult, add_loop_arguments, run_loop_bench
 from armd.bench.soak import SoakOptions, SoakResult, add_soak_arguments, run_soak
 from armd.bench.stream import StreamBenchOptions, add_stream_arguments, run_stream_bench
 
 __all__ = [
-    "AbuseOptions", "BusBenchOptions", "IkBenchOptions", "LoopBenchOptions", "RunResult",
-    "SoakOptions", "SoakResult", "StreamBenchOptions", "bench_parser", "main", "run_abuse_bench",
-    "run_bus_bench", "run_ik_bench", "run_loop_bench", "run_soak", "run_stream_bench",
+    "AbuseOptions", "BusBenchOptions", "CollisionBenchOptions", "IkBenchOptions",
+    "LoopBenchOptions", "RunResult", "SoakOptions", "SoakResult", "StreamBenchOptions",
+    "bench_parser", "main", "run_abuse_bench", "run_bus_bench", "run_collision_bench",
+    "run_ik_bench", "run_loop_bench", "run_soak", "run_stream_bench",
 ]
 
 
@@ -75,6 +81,13 @@ def bench_parser() -> argparse.ArgumentParser:
         "percentiles, bytes per cycle against the protocol's minimum, the sdk/armd ratio and "
         "the goals.")
     add_bus_arguments(bus)
+    collision = sub.add_parser(
+        "collision", help="one collision query (a tick's) and one goal check, per robot",
+        description="Per robot, time the nearest-distance query over every body pair checked "
+        "(self and floor) at random configurations against the same query over every pair, "
+        "and the check of random 2 s joint goals as the daemon makes it; print p50 and p99, "
+        "the every/checked ratio and the goal (a query at most 50 us p50).")
+    add_collision_arguments(collision)
     return parser
 
 
@@ -103,5 +116,8 @@ def main(argv: Sequence[str]) -> int:
         return 0
     if ns.bench == "bus":
         run_bus_bench(BusBenchOptions.from_namespace(ns))
+        return 0
+    if ns.bench == "collision":
+        run_collision_bench(CollisionBenchOptions.from_namespace(ns))
         return 0
     raise AssertionError(f"unhandled bench {ns.bench!r}")  # pragma: no cover

@@ -136,6 +136,7 @@ class CollisionModel:
         self._data = pin.GeometryData(self.geometry)
         self._model_data = self.kinematics.model.createData()
         self.reach = self._reach()
+        self.queries = 0  # nearest() calls so far
 
     def first_contact(self, path: FloatArray, margin: float | None = None) -> Contact | None:
         """The first place along ``path`` (rows of joints [rad]) closer than ``margin`` [m].
@@ -169,6 +170,7 @@ class CollisionModel:
 
     def nearest(self, q: FloatArray) -> Nearest | None:
         """The closest pair checked at joints ``q`` [rad] (None when no pair is checked)."""
+        self.queries += 1
         if not self.pairs:
             return None
         index = pin.computeDistances(self.kinematics.model, self._model_data, self.geometry,
