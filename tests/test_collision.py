@@ -19,9 +19,9 @@ import pytest
 from armd.backends.model import compile_model
 from armd.collision.model import FLOOR, CollisionModel
 from armd.collision.pairs import CACHE_NAME, collision_model, excluded_pairs
-from armd.errors import ConfigError
+from armd.errors import ConfigError, RequestError
 from armd.robot import Robot, load_robot
-from tests.conftest import REPO
+from tests.conftest import REPO, Recorder, start_daemon
 
 ROBOTS = ["desk6", "so101"]
 
@@ -157,3 +157,60 @@ def test_a_path_into_the_floor_stops_at_the_margin_and_one_out_of_contact_goes_o
     assert near is not None and near.distance == pytest.approx(contact.nearest.distance)
     # from there, back up: allowed although it starts inside the margin
     assert model.first_contact(np.linspace(contact.q, home, 20)) is None
+
+
+# -- through the daemon ----------------------------------------------------------------------
+
+def test_a_goal_into_the_table_is_refused_naming_the_bodies_and_the_arm_stays() -> None:
+    daemon = start_daemon("--robot", "so101", "--backend", "mock", "--name", "so101-collide",
+                          name="so101-collide")
+    try:
+        with daemon.arm() as arm:
+            before = arm.state()
+            down = np.array(arm.info()["home"]) + 0.3  # the gripper would go into the table
+            with pytest.raises(RequestError) as refused:
+                arm.move_joints(down)
+            error = refused.value
+            assert error.code == "collision"
+            assert FLOOR in error.details["bodies"] and "gripper_link" in error.details["bodies"]
+            assert error.details["distance"] < error.details["margin"] == 0.01
+            assert 0 < error.details["fraction"] <= 1 and error.details["time"] > 0
+            assert "gripper_link" in error.message and "floor" in error.message
+            after = arm.state()
+            np.testing.assert_array_equal(after.q_cmd, before.q_cmd)  # nothing moved
+            clear = np.array(arm.info()["home"]) + np.array([0.3, -0.3, 0.3, 0.3, 0.0, 0.0])
+            assert arm.move_joints(clear).status == "succeeded"
+    finally:
+        daemon.stop()
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_seeded_random_goals_never_end_in_collision(name: str) -> None:
+    """Every goal the daemon plays keeps the margin, by Coal on MuJoCo's placements."""
+    robot = load_robot(name)
+    model = CollisionModel(robot)  # every pair, as an independent referee would check them
+    checked = collision_model(robot)
+    daemon = start_daemon("--robot", name, "--backend", "mock", "--name", f"{name}-random",
+                          name=f"{name}-random")
+    rng = np.random.default_rng(7)
+    played = refused = 0
+    try:
+        with daemon.arm() as arm:
+            recorder = Recorder(arm)
+            while played + refused < 12:
+                goal = rng.uniform(robot.lower, robot.upper)
+                try:
+                    arm.move_joints(goal, timeout=30)
+                    played += 1
+                except RequestError as exc:
+                    assert exc.code == "collision", exc
+                    refused += 1
+            states, _ = recorder.snapshot()
+            recorder.close()
+    finally:
+        daemon.stop()
+    assert played >= 3 and refused >= 1  # both kinds happen among random goals
+    for state in states[::5]:
+        distances = model.distances(state.q_cmd)
+        for pair in checked.pairs:  # checked every half margin of motion: never nearer
+            assert distances[pair] >= checked.margin / 2, (sorted(pair), distances[pair])
