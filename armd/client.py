@@ -592,6 +592,52 @@ class Arm:
         lease: dict[str, Any] | None = self._query(self.keys.control, {})["lease"]
         return lease
 
+    # -- the scene ------------------------------------------------------------------
+
+    def scene(self) -> list[dict[str, Any]]:
+        """The objects goals are checked against (besides the robot and the floor)."""
+        objects: list[dict[str, Any]] = self._query(self.keys.scene, {})["objects"]
+        return objects
+
+    def add_object(self, object_id: str, shape: str, size: Sequence[float],
+                   p: Sequence[float], quat_xyzw: Sequence[float] | None = None,
+                   path: str | None = None) -> list[dict[str, Any]]:
+        """Add (or replace) a scene object, in the base frame; the scene after it.
+
+        Args:
+            object_id: its name.
+            shape: ``box`` (size: x, y, z [m]), ``sphere`` (radius), ``cylinder``
+                (radius, length) or ``mesh`` (size: a scale; ``path``: its file on the
+                daemon's machine).
+            size: its sizes [m].
+            p: its centre [m].
+            quat_xyzw: its orientation (default none).
+            path: a mesh's file.
+
+        Raises:
+            RequestError: a bad field, named.
+        """
+        found: dict[str, Any] = {"id": object_id, "shape": shape,
+                                 "size": [float(x) for x in size], "p": [float(x) for x in p]}
+        if quat_xyzw is not None:
+            found["quat_xyzw"] = [float(x) for x in quat_xyzw]
+        if path is not None:
+            found["path"] = path
+        return self._change_scene({"add": found})
+
+    def remove_object(self, object_id: str) -> list[dict[str, Any]]:
+        """Take an object out of the scene; the scene after it."""
+        return self._change_scene({"remove": object_id})
+
+    def clear_scene(self) -> list[dict[str, Any]]:
+        """Empty the scene."""
+        return self._change_scene({"clear": True})
+
+    def _change_scene(self, request: dict[str, Any]) -> list[dict[str, Any]]:
+        objects: list[dict[str, Any]] = self._query(
+            self.keys.scene, {**request, "client": self.client})["objects"]
+        return objects
+
     def stream(self, timeout: float = 0.2, speed: float = 1.0, stop_on_exit: bool = True,
                follow: str = "track", delay: float | None = None,
                max_step: float | None = None, stamped: bool = False) -> Streamer:

@@ -21,7 +21,7 @@ from armd.collision.model import FLOOR, CollisionModel
 from armd.collision.pairs import CACHE_NAME, collision_model, excluded_pairs
 from armd.errors import ConfigError, RequestError
 from armd.robot import Robot, load_robot
-from tests.conftest import REPO, Recorder, start_daemon
+from tests.conftest import REPO, Recorder, free_port, start_daemon
 
 ROBOTS = ["desk6", "so101"]
 
@@ -214,3 +214,53 @@ def test_seeded_random_goals_never_end_in_collision(name: str) -> None:
         distances = model.distances(state.q_cmd)
         for pair in checked.pairs:  # checked every half margin of motion: never nearer
             assert distances[pair] >= checked.margin / 2, (sorted(pair), distances[pair])
+
+
+def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_restart(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))  # where the daemon keeps its scene
+    port = free_port()
+    daemon = start_daemon("--backend", "mock", "--name", "desk6-scene", name="desk6-scene",
+                          port=port)
+    try:
+        with daemon.arm() as arm:
+            home = np.array(arm.info()["home"])
+            turned = home.copy()
+            turned[0] = 1.5  # the base turns the whole arm
+            halfway = home.copy()
+            halfway[0] = 0.75
+            tool = arm.fk(halfway)["p"]  # the tool passes here on the way
+            assert arm.scene() == []
+            objects = arm.add_object("box", "box", [0.06, 0.06, 0.06], tool)
+            assert objects == [{"id": "box", "shape": "box", "size": [0.06, 0.06, 0.06],
+                                "p": tool, "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}]
+            with pytest.raises(RequestError) as refused:
+                arm.move_joints(turned)
+            assert refused.value.code == "collision"
+            assert "scene/box" in refused.value.details["bodies"]
+            assert 0.2 < refused.value.details["fraction"] < 0.8
+            for bad, message in (
+                    ({"id": "x", "shape": "cone", "size": [1.0], "p": [0, 0, 0]}, "shape must"),
+                    ({"id": "x", "shape": "box", "size": [0.1, float("nan"), 0.1],
+                      "p": [0, 0, 0]}, "not finite"),
+                    ({"id": "x", "shape": "sphere", "size": [0.1, 0.2], "p": [0, 0, 0]},
+                     "size must be a list of 1"),
+                    ({"id": "x", "shape": "box", "size": [0.1] * 3, "p": [0, 0, 99]},
+                     "within ±10 m"),
+                    ({"id": "x", "shape": "mesh", "size": [1.0], "p": [0, 0, 0],
+                      "path": str(tmp_path / "none.stl")}, "not a mesh file")):
+                with pytest.raises(RequestError, match=message):
+                    arm._change_scene({"add": bad})
+            with pytest.raises(RequestError, match="no object 'ghost'"):
+                arm.remove_object("ghost")
+        daemon.stop()
+        daemon = start_daemon("--backend", "mock", "--name", "desk6-scene", name="desk6-scene",
+                              port=port)
+        with daemon.arm() as arm:
+            assert [found["id"] for found in arm.scene()] == ["box"]  # kept across the restart
+            with pytest.raises(RequestError, match="scene/box"):
+                arm.move_joints(turned)
+            assert arm.clear_scene() == []
+            assert arm.move_joints(turned).status == "succeeded"
+    finally:
+        daemon.stop()

@@ -22,6 +22,7 @@ from armd.api.codec import ENCODING, show
 from armd.api.ingest import Arrival
 from armd.api.validate import DEFAULT_PLAN_TIMEOUT, LinearGoal, PoseGoal
 from armd.collision.checks import check_motion, check_path, describe
+from armd.collision.scene import SceneObject
 from armd.errors import RequestError
 from armd.kinematics.service import KinematicsService, plan_line, solve_ik
 from armd.loop import ControlLoop, Goal, JointGoal, Mode, PathGoal
@@ -137,9 +138,9 @@ class PlanJob:
     def __init__(self, client: str, goal: PoseGoal | LinearGoal | JointGoal, query: zenoh.Query,
                  service: KinematicsService, control: ControlLoop,
                  newest_goal: Callable[[], int], start: GoalStarter, arrival: Arrival,
-                 collisions: bool = False) -> None:
+                 collisions: bool = False, scene: tuple[SceneObject, ...] = ()) -> None:
         self.client = client
-        self._collisions = collisions
+        self._collisions, self._scene = collisions, scene
         self.received = arrival.received
         self._goal, self._query, self._service, self._control = goal, query, service, control
         self._newest_goal, self._start, self._arrival = newest_goal, start, arrival
@@ -221,13 +222,14 @@ class PlanJob:
         """
         if isinstance(planned, PathGoal):
             times = np.arange(len(planned.q)) * planned.dt
-            contact = self._service.run(check_path, planned.q, times,
+            contact = self._service.run(check_path, planned.q, times, self._scene,
                                         check=self._answer_if_unwanted)
         else:
             assert isinstance(planned, JointGoal)
             start = self._control.commanded
             contact = self._service.run(check_motion, tuple(tuple(map(float, x)) for x in start),
-                                        planned.q, planned.speed, check=self._answer_if_unwanted)
+                                        planned.q, planned.speed, self._scene,
+                                        check=self._answer_if_unwanted)
         if contact is not None:
             raise RequestError("collision", f"{describe(contact)}; the goal was refused",
                                contact)

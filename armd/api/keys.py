@@ -34,6 +34,7 @@ class Keys:
     control: str = field(init=False)  # queryable: take, release or show the control lease
     status: str = field(init=False)  # queryable: a goal's outcome, from the daemon itself
     time: str = field(init=False)  # queryable: the daemon's clock (loop time [s])
+    scene: str = field(init=False)  # queryable: objects beside the arm, for collision checks
     clients: str = field(init=False)  # prefix of the clients' liveliness tokens (<prefix>/<id>)
 
     def __post_init__(self) -> None:

@@ -46,6 +46,7 @@ from armd.api.jobs import PlanJob, QueryJob, pack, reply, reply_error
 from armd.api.keys import PROTOCOL, Keys
 from armd.api.scheduler import KinematicsScheduler, describe
 from armd.api.validate import STREAM_TYPES, LinearGoal, PoseGoal, parse_goal, parse_stream
+from armd.collision.scene import Scene, parse_request, scene_path
 from armd.errors import RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
@@ -191,6 +192,7 @@ class ApiServer:
         self._control: ControlLoop | None = None
         self._kinematics: KinematicsService | None = None
         self._frames: list[str] = []
+        self._scene: Scene | None = None  # the objects collisions are checked against
         self._intake: Intake | None = None
         self._scheduler: KinematicsScheduler | None = None
         self._declared: list[Any] = []
@@ -281,6 +283,7 @@ class ApiServer:
         self._robot = robot
         self._kinematics = kinematics
         self._frames = frames
+        self._scene = Scene(scene_path(self.keys.arm)) if robot.collision.enabled else None
         self._scheduler = KinematicsScheduler()
         self._intake = Intake(lambda: control.stop_epoch, {
             "stream": self._handle_stream, "goal": self._handle_goal,
@@ -289,9 +292,10 @@ class ApiServer:
             "ik": functools.partial(self._handle_kinematics, "ik"),
             "token": self._handle_token, "status": self._handle_status,
             "time": self._handle_time, "state": self._handle_state,
+            "scene": self._handle_scene,
         }, {"stream": self._screen_stream, "goal": self._screen_goal, "control": _sender,
             "info": _sender, "fk": _sender, "ik": _sender, "status": _sender,
-            "time": _sender, "state": _sender}, self._refuse,
+            "time": _sender, "state": _sender, "scene": _sender}, self._refuse,
             self._keep_house)
         keys, session, intake = self.keys, self.session, self._intake
 
@@ -311,6 +315,7 @@ class ApiServer:
             session.declare_queryable(keys.status, knock("status")),
             session.declare_queryable(keys.time, knock("time")),
             session.declare_queryable(keys.state, knock("state")),
+            session.declare_queryable(keys.scene, knock("scene")),
             session.liveliness().declare_subscriber(
                 f"{keys.clients}/*", direct(self._on_client_token), history=True),
             session.liveliness().declare_token(keys.alive),
@@ -434,9 +439,10 @@ class ApiServer:
               arrival: Arrival) -> None:
         assert self._scheduler is not None and self._kinematics is not None
         assert self._control is not None and self._robot is not None
+        scene = () if self._scene is None else tuple(self._scene.objects.values())
         self._scheduler.add(PlanJob(sender, goal, query, self._kinematics, self._control,
                                     lambda: self._newest_goal, self._start, arrival,
-                                    collisions=self._robot.collision.enabled))
+                                    collisions=self._robot.collision.enabled, scene=scene))
 
     def _start(self, query: zenoh.Query, goal: Goal, arrival: Arrival,
                extra: dict[str, Any]) -> None:
@@ -534,6 +540,30 @@ class ApiServer:
         current = self.arbiter.lease
         reply(query, self.keys.control,
               pack({"lease": None if current is None else current.to_wire()}))
+
+    def _handle_scene(self, sender: str, query: zenoh.Query, arrival: Arrival) -> None:
+        """``{"add": OBJECT}``, ``{"remove": ID}``, ``{"clear": true}`` or ``{}``: the scene.
+
+        Changing it is arbitrated like a goal (the control lease) and refused
+        through a wildcard; listing it is not.
+        """
+        try:
+            if self._scene is None:
+                raise RequestError("unavailable", f"collision checking is off for "
+                                   f"{self.keys.arm} ([collision] enabled = false): no scene")
+            message = self._decode(query, "scene request") if query.payload else {}
+            client = parse_client(message.pop("client", None))
+            verb, value = parse_request(message)
+            if verb != "list":
+                self._exact(query, self.keys.scene, "scene change")
+                self.arbiter.check(client, "a scene change", sender)
+            answer = self._scene.apply(verb, value)
+        except RequestError as exc:
+            reply_error(query, exc.to_wire())
+            return
+        if verb != "list":
+            self.event({"kind": "scene", "status": verb, "objects": len(answer["objects"])})
+        reply(query, self.keys.scene, pack(answer))
 
     @staticmethod
     def _client(value: Any) -> Client:

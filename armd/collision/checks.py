@@ -15,6 +15,7 @@ import numpy as np
 
 from armd.collision.model import CollisionModel, Contact
 from armd.collision.pairs import collision_model
+from armd.collision.scene import SceneObject
 from armd.kinematics.service import worker_kinematics, worker_robot
 from armd.robot import FloatArray
 from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
@@ -24,19 +25,27 @@ from armd.trajectory import KinematicLimits, Setpoint, TrajectoryPlanner
 SAMPLE_PERIOD = 0.01
 
 _model: CollisionModel | None = None
+_with_scene: tuple[tuple[SceneObject, ...], CollisionModel] | None = None
 _planner: TrajectoryPlanner | None = None
 
 
-def worker_collision() -> CollisionModel:
-    """The worker's collision model (built on first use; call in the worker only)."""
-    global _model
+def worker_collision(scene: tuple[SceneObject, ...] = ()) -> CollisionModel:
+    """The worker's collision model with ``scene`` (call in the worker only).
+
+    Built on first use; the scene's shapes are added again only when it changed.
+    """
+    global _model, _with_scene
     if _model is None:
         _model = collision_model(worker_robot(), worker_kinematics())
-    return _model
+    if not scene:
+        return _model
+    if _with_scene is None or _with_scene[0] != scene:
+        _with_scene = (scene, _model.with_scene([found.shape_of() for found in scene]))
+    return _with_scene[1]
 
 
 def check_motion(start: tuple[tuple[float, ...], ...], target: tuple[float, ...],
-                 speed: float) -> dict[str, Any] | None:
+                 speed: float, scene: tuple[SceneObject, ...] = ()) -> dict[str, Any] | None:
     """The contact of the motion the loop would plan from ``start`` (q, dq, ddq) to ``target``.
 
     Returns:
@@ -50,12 +59,13 @@ def check_motion(start: tuple[tuple[float, ...], ...], target: tuple[float, ...]
                                   speed)
     times = np.append(np.arange(0.0, motion.duration, SAMPLE_PERIOD), motion.duration)
     rows = np.array([motion.sample(t).q for t in times])
-    return check_path(rows, times)
+    return check_path(rows, times, scene)
 
 
-def check_path(rows: FloatArray, times: FloatArray) -> dict[str, Any] | None:
+def check_path(rows: FloatArray, times: FloatArray,
+               scene: tuple[SceneObject, ...] = ()) -> dict[str, Any] | None:
     """The first contact along joint ``rows`` [rad] reached at ``times`` [s], as a wire map."""
-    model = worker_collision()
+    model = worker_collision(scene)
     contact = model.first_contact(rows)
     return None if contact is None else contact_wire(model, contact, times)
 

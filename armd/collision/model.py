@@ -20,6 +20,7 @@ bodies never near each other; then ``[collision] allow`` and ``check``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import coal
@@ -35,6 +36,8 @@ from armd.robot import FloatArray, Robot
 
 #: The name of the floor's shape (and body).
 FLOOR = "floor"
+#: The prefix of a scene object's body name (``scene/<id>``).
+SCENE = "scene/"
 #: MuJoCo's group of a URDF's ``<collision>`` geoms (its ``<visual>`` ones: 1).
 URDF_COLLISION_GROUP = 0
 #: MJCF files keep collision-only geoms in groups from this one up (MuJoCo Menagerie's habit).
@@ -88,6 +91,11 @@ class Contact:
     nearest: Nearest
 
 
+def fixed(body: str) -> bool:
+    """Whether ``body`` never moves: the robot's base (``world``), the floor, a scene object."""
+    return body in ("world", FLOOR) or body.startswith(SCENE)
+
+
 def robot_shapes(robot: Robot) -> list[Shape]:
     """The robot's bodies as collision shapes, from the model the simulator compiles."""
     model = compile_model(robot)
@@ -118,15 +126,18 @@ class CollisionModel:
     """
 
     def __init__(self, robot: Robot, kinematics: Kinematics | None = None,
-                 excluded: set[frozenset[str]] | None = None) -> None:
+                 excluded: set[frozenset[str]] | None = None, scene: Sequence[Shape] = (),
+                 shapes: Sequence[Shape] | None = None) -> None:
         self.robot = robot
         self.kinematics = kinematics or Kinematics(robot)
         self.margin = robot.collision.margin
-        self.shapes = robot_shapes(robot)
+        self.robot_shapes = list(robot_shapes(robot) if shapes is None else shapes)
+        self.shapes = list(self.robot_shapes)
         floor = robot.workspace.floor - self.margin  # kept a margin away: bodies stay above
         if np.isfinite(floor):                           # [workspace] floor, as the tool does
             self.shapes.append(Shape(FLOOR, FLOOR, coal.Halfspace(np.array([0.0, 0.0, 1.0]),
                                                                  float(floor)), pin.SE3.Identity()))
+        self.shapes.extend(scene)
         self.bodies = sorted({shape.body for shape in self.shapes})
         self.geometry = pin.GeometryModel()
         for shape in self.shapes:
@@ -137,6 +148,11 @@ class CollisionModel:
         self._model_data = self.kinematics.model.createData()
         self.reach = self._reach()
         self.queries = 0  # nearest() calls so far
+
+    def with_scene(self, scene: Sequence[Shape]) -> CollisionModel:
+        """The same robot and floor with the scene's shapes (fixed in the base frame) added."""
+        return CollisionModel(self.robot, self.kinematics, self.excluded, scene,
+                              self.robot_shapes)
 
     def first_contact(self, path: FloatArray, margin: float | None = None) -> Contact | None:
         """The first place along ``path`` (rows of joints [rad]) closer than ``margin`` [m].
@@ -193,9 +209,9 @@ class CollisionModel:
     # -- internals ---------------------------------------------------------------------
 
     def _placed(self, shape: Shape) -> pin.GeometryObject:
-        """``shape`` on its body's Pinocchio frame (the universe for ``world`` and the floor)."""
+        """``shape`` on its body's Pinocchio frame (the universe for the fixed ones)."""
         model = self.kinematics.model
-        if shape.body in ("world", FLOOR):
+        if fixed(shape.body):
             return pin.GeometryObject(shape.name, 0, 0, shape.placement, shape.geometry)
         frame_id = model.getFrameId(shape.body, pin.BODY)
         if frame_id >= len(model.frames):
@@ -211,8 +227,8 @@ class CollisionModel:
         for i, first in enumerate(self.shapes):
             for j in range(i + 1, len(self.shapes)):
                 bodies = frozenset((first.body, self.shapes[j].body))
-                if len(bodies) < 2 or bodies in self.excluded or bodies == {"world", FLOOR}:
-                    continue
+                if len(bodies) < 2 or bodies in self.excluded or all(map(fixed, bodies)):
+                    continue  # the same body, a pair left out, or two that never move
                 self.geometry.addCollisionPair(pin.CollisionPair(i, j))
                 checked.add(bodies)
         return sorted(checked, key=sorted)
@@ -229,7 +245,7 @@ class CollisionModel:
                     for placement in model.jointPlacements)
         farthest = 0.0
         for shape, placed in zip(self.shapes, self.geometry.geometryObjects, strict=True):
-            if shape.body == FLOOR:
+            if fixed(shape.body):
                 continue
             placed.geometry.computeLocalAABB()
             farthest = max(farthest, float(np.linalg.norm(placed.placement.translation))
