@@ -81,6 +81,9 @@ class ArmState:
         protection: the servos' protection (``torque_limit`` per joint as a
             fraction of full torque, ``released`` and ``hot`` joint names,
             ``holding`` a grasp), or None from a daemon that sends none.
+        collision: the closest pair of bodies at the commanded joints
+            (``bodies``, ``distance`` [m], ``margin`` [m]), or None without
+            collision checking.
     """
 
     t: float
@@ -105,6 +108,7 @@ class ArmState:
     stops: int = 0
     intake: dict[str, Any] | None = field(default=None, repr=False)
     protection: dict[str, Any] | None = None
+    collision: dict[str, Any] | None = None
 
     @classmethod
     def from_wire(cls, m: dict[str, Any]) -> ArmState:
@@ -118,7 +122,7 @@ class ArmState:
             ddq_cmd=np.array(m.get("ddq_cmd", [])),
             backend=m.get("backend"), stream=m.get("stream"), control=m.get("control"),
             stops=int(m.get("stops") or 0), intake=m.get("intake"),
-            protection=m.get("protection"),
+            protection=m.get("protection"), collision=m.get("collision"),
         )
 
 

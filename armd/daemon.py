@@ -43,6 +43,7 @@ from armd.api.transport import DEFAULT_ENDPOINT, is_loopback, open_session, zeno
 from armd.api.validate import joint_vector
 from armd.backends import make_backend
 from armd.claim import ArmNameClaim
+from armd.collision.pairs import collision_model
 from armd.errors import ConfigError, RequestError
 from armd.kinematics import Kinematics
 from armd.kinematics.service import KinematicsService
@@ -119,6 +120,8 @@ async def run_daemon(options: DaemonOptions,
         config = LoopConfig(rate=rate, state_decimation=options.state_decimation,
                             clock=options.clock, spin=options.spin)
         control = ControlLoop(robot, backend, kinematics, config, server)
+        if robot.collision.enabled:  # its own Kinematics: the loop's is the loop thread's
+            control.collision = collision_model(robot, Kinematics(robot))
         shutdown.attach(control)
         service = KinematicsService(str(robot.source))
         stack.callback(service.close)

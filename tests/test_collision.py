@@ -21,7 +21,7 @@ from armd.collision.model import FLOOR, CollisionModel
 from armd.collision.pairs import CACHE_NAME, collision_model, excluded_pairs
 from armd.errors import ConfigError, RequestError
 from armd.robot import Robot, load_robot
-from tests.conftest import REPO, Recorder, free_port, start_daemon
+from tests.conftest import REPO, Recorder, free_port, start_daemon, wait_for_state
 
 ROBOTS = ["desk6", "so101"]
 
@@ -231,6 +231,14 @@ def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_resta
             halfway[0] = 0.75
             tool = arm.fk(halfway)["p"]  # the tool passes here on the way
             assert arm.scene() == []
+            nearest = arm.state().collision
+            assert nearest is not None and "scene/box" not in nearest["bodies"]
+            here = arm.state().ee_p + np.array([0.0, 0.0, 0.05])  # 5 cm above the tool
+            arm.add_object("lamp", "sphere", [0.02], here)
+            nearest = wait_for_state(arm, lambda s: s.collision is not None
+                                     and "scene/lamp" in s.collision["bodies"]).collision
+            assert nearest is not None and nearest["distance"] < 0.05  # in state at once
+            arm.remove_object("lamp")
             objects = arm.add_object("box", "box", [0.06, 0.06, 0.06], tool)
             assert objects == [{"id": "box", "shape": "box", "size": [0.06, 0.06, 0.06],
                                 "p": tool, "quat_xyzw": [0.0, 0.0, 0.0, 1.0]}]

@@ -91,6 +91,7 @@ def state_to_wire(sample: StateSample) -> dict[str, Any]:
         "stream": sample.stream,
         "stops": sample.stops,
         "protection": sample.protection,
+        "collision": sample.collision,
         "loop": {
             "rate": loop.rate, "ticks": loop.ticks, "missed": loop.missed,
             "overruns": loop.overruns,
@@ -284,6 +285,7 @@ class ApiServer:
         self._kinematics = kinematics
         self._frames = frames
         self._scene = Scene(scene_path(self.keys.arm)) if robot.collision.enabled else None
+        self._scene_to_loop()
         self._scheduler = KinematicsScheduler()
         self._intake = Intake(lambda: control.stop_epoch, {
             "stream": self._handle_stream, "goal": self._handle_goal,
@@ -562,8 +564,17 @@ class ApiServer:
             reply_error(query, exc.to_wire())
             return
         if verb != "list":
+            self._scene_to_loop()
             self.event({"kind": "scene", "status": verb, "objects": len(answer["objects"])})
         reply(query, self.keys.scene, pack(answer))
+
+    def _scene_to_loop(self) -> None:
+        """Give the loop a collision model with the scene's objects (its nearest pair in state)."""
+        control, scene = self._control, self._scene
+        if control is None or scene is None or control.collision is None:
+            return
+        control.collision = control.collision.with_scene(
+            [found.shape_of() for found in scene.objects.values()])
 
     @staticmethod
     def _client(value: Any) -> Client:

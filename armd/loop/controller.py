@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
+from armd.collision.model import CollisionModel
 from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics, Pose
 from armd.loop.commands import (
@@ -142,6 +143,8 @@ class StateSample(NamedTuple):
         stops: stop requests applied so far (a stop shows here even when a
             later goal of the same tick moves the arm again).
         protection: torque limits, released and hot joints, the grasp held.
+        collision: the closest pair of bodies at the commanded joints (``bodies``,
+            ``distance`` [m], ``margin`` [m]), or None without collision checking.
     """
 
     t: float
@@ -161,6 +164,7 @@ class StateSample(NamedTuple):
     stream: dict[str, Any] | None = None
     stops: int = 0
     protection: dict[str, Any] | None = None
+    collision: dict[str, Any] | None = None
 
 
 class LoopSink(Protocol):
@@ -232,6 +236,9 @@ class ControlLoop:
         self.stream_ignored = 0  # stream messages of no known session that were ignored
         #: called with (lateness, compute) [s] right after each tick (e.g. garbage collection)
         self.after_tick: Callable[[float, float], None] | None = None
+        #: the collision model whose nearest pair state reports (None: not checked); the
+        #: API swaps in another when the scene changes (one reference: no lock)
+        self.collision: CollisionModel | None = None
         self._clock: PeriodicClock | None = None
         self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
         self._applied_epoch = 0  # stops the ticks have applied
@@ -1215,7 +1222,17 @@ class ControlLoop:
             stream=None if self._stream is None else self._stream.to_wire(
                 t, self._twist.dropped),
             stops=self._applied_epoch, protection=self._protector.report(),
+            collision=self._nearest(setpoint.q),
         ))
+
+    def _nearest(self, q: FloatArray) -> dict[str, Any] | None:
+        """State's ``collision``: the closest pair of bodies at the commanded joints ``q``."""
+        model = self.collision
+        nearest = None if model is None else model.nearest(q)
+        if nearest is None:
+            return None
+        return {"bodies": list(nearest.bodies), "distance": round(nearest.distance, 6),
+                "margin": model.margin if model is not None else 0.0}
 
 
 def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:
