@@ -247,6 +247,9 @@ def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_resta
             assert refused.value.code == "collision"
             assert "scene/box" in refused.value.details["bodies"]
             assert 0.2 < refused.value.details["fraction"] < 0.8
+            with pytest.raises(RequestError) as into:  # IK tries other seeds, then refuses
+                arm.move_pose(tool, arm.fk(halfway)["quat_xyzw"])
+            assert into.value.code == "collision" and "scene/box" in into.value.details["bodies"]
             for bad, message in (
                     ({"id": "x", "shape": "cone", "size": [1.0], "p": [0, 0, 0]}, "shape must"),
                     ({"id": "x", "shape": "box", "size": [0.1, float("nan"), 0.1],

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -107,6 +108,8 @@ class QueryJob:
 
 #: Starts a planned goal: (query, goal, arrival, extra reply fields).
 GoalStarter = Callable[[zenoh.Query, Goal, Arrival, dict[str, Any]], None]
+#: Other IK seeds a pose goal tries when its first solution's motion would collide.
+POSE_SEEDS = 4
 
 
 class PlanJob:
@@ -151,6 +154,8 @@ class PlanJob:
         try:
             if isinstance(goal, PoseGoal):
                 planned, extra = self._plan_pose(goal)
+                if self._collisions:
+                    planned, extra = self._clear_pose(goal, planned, extra)
             elif isinstance(goal, LinearGoal):
                 planned, extra = self._plan_line(goal)
             else:
@@ -213,6 +218,37 @@ class PlanJob:
                 {key: result[key] for key in ("reason", "q", "position_error",
                                               "orientation_error")})
         return JointGoal(tuple(result["q"]), goal.speed, type="pose"), {"q": result["q"]}
+
+    def _clear_pose(self, goal: PoseGoal, planned: Goal,
+                    extra: dict[str, Any]) -> tuple[Goal, dict[str, Any]]:
+        """IK prefers a collision-free solution: another from a random seed if the first is not.
+
+        Up to :data:`POSE_SEEDS` other seeds are tried; when none is clear the
+        first solution is kept, and :meth:`_check_clear` refuses it, naming its contact.
+        """
+        try:
+            self._check_clear(planned)
+            return planned, extra
+        except RequestError as exc:
+            if exc.code != "collision":
+                raise
+        robot = self._control.robot
+        rng = np.random.default_rng()
+        for _ in range(POSE_SEEDS):
+            seed = tuple(float(x) for x in rng.uniform(robot.lower, robot.upper))
+            [result] = self._service.run(solve_ik, [replace(goal.target, seed=seed)],
+                                         goal.frame, check=self._answer_if_unwanted)
+            if not result["success"] or self._answered:
+                continue
+            other = JointGoal(tuple(result["q"]), goal.speed, type="pose")
+            try:
+                self._check_clear(other)
+            except RequestError as exc:
+                if exc.code != "collision":
+                    raise
+                continue
+            return other, {"q": result["q"]}
+        return planned, extra
 
     def _check_clear(self, planned: Goal) -> None:
         """Refuse ``planned`` if its motion comes within the collision margin.
