@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -70,6 +71,10 @@ class Daemon:
 # answer waiting past its reply's deadline, which real servos never do).
 sys.setswitchinterval(0.0005)
 
+#: Where the tests' daemons keep their scenes (a test may set ``ARMD_SCENE_DIR`` itself):
+#: never the user's own state folder.
+SCENES = tempfile.mkdtemp(prefix="armd-test-scenes-")
+
 #: Every daemon the tests started: any still running when the session ends is killed,
 #: so a test that failed before stopping its daemon leaves no process behind.  A test
 #: module that imports this one as ``tests.conftest`` gets a second copy of this module
@@ -117,10 +122,9 @@ def start_daemon(*args: str, name: str = "desk6", port: int | None = None) -> Da
     if "--name" not in args and _name_taken(name):
         name = f"{name}-{port}"
         args = (*args, "--name", name)
-    process = subprocess.Popen(
-        armd_command("--listen", endpoint, *args), cwd=REPO, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+    env = {"ARMD_SCENE_DIR": SCENES, **os.environ, "PYTHONUNBUFFERED": "1"}
+    process = subprocess.Popen(armd_command("--listen", endpoint, *args), cwd=REPO, text=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     daemon = Daemon(process, endpoint, name)
     _STARTED.append(process)
     deadline = time.monotonic() + 30

@@ -218,7 +218,7 @@ def test_seeded_random_goals_never_end_in_collision(name: str) -> None:
 
 def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_restart(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))  # where the daemon keeps its scene
+    monkeypatch.setenv("ARMD_SCENE_DIR", str(tmp_path))  # where the daemon keeps its scene
     port = free_port()
     daemon = start_daemon("--backend", "mock", "--name", "desk6-scene", name="desk6-scene",
                           port=port)

@@ -310,3 +310,22 @@ def test_the_view_finds_the_daemons_robot_or_says_how_to_name_it() -> None:
         robot_for({**info, "robot": "my_arm"}, None)
     with pytest.raises(ConfigError, match=r"robot 'desk6' has joints j1.*arm 'lab' has"):
         robot_for(info, "desk6")
+
+
+def test_scene_objects_are_drawn_and_the_nearest_pair_is_in_the_panel(so101_view: View,
+                                                                     so101: Daemon) -> None:
+    page = so101_view.page()
+    with so101.arm() as arm:
+        arm.home(timeout=20)
+        tool = arm.state().ee_p
+        try:
+            arm.add_object("cup", "cylinder", [0.02, 0.05], tool + np.array([0.0, 0.0, 0.06]))
+            page.wait_for(lambda p: "/objects/cup" in p.nodes, what="the cup drawn")
+            page.wait_for(lambda p: "nearest: " in p.markdown, what="the nearest pair")
+            arm.add_object("lamp", "sphere", [0.03], tool + np.array([0.0, 0.0, 0.2]))
+            page.wait_for(lambda p: "/objects/lamp" in p.nodes, what="the lamp drawn")
+            arm.remove_object("cup")
+            page.wait_for(lambda p: "/objects/cup" not in p.nodes, what="the cup removed")
+        finally:
+            arm.clear_scene()
+    page.close()

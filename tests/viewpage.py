@@ -137,6 +137,10 @@ class Page:
         elif kind in ("SetPositionMessage", "SetOrientationMessage"):
             field = "position" if kind == "SetPositionMessage" else "wxyz"
             self.nodes.setdefault(message["name"], {})[field] = message[field]
+        elif kind == "RemoveSceneNodeMessage":
+            for name in [n for n in self.nodes if n == message["name"]
+                         or n.startswith(message["name"] + "/")]:
+                del self.nodes[name]
         elif kind == "SetSceneNodeVisibilityMessage":
             self.nodes.setdefault(message["name"], {})["visible"] = message["visible"]
         elif "props" in message and "name" in message:

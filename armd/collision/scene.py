@@ -207,7 +207,13 @@ class Scene:
 
 
 def scene_path(arm: str) -> Path:
-    """Where arm ``arm``'s scene is kept: ``$STATE_DIRECTORY/scene`` or ``~/.local/state/armd``."""
+    """Where arm ``arm``'s scene is kept: ``<folder>/<arm>.json``.
+
+    The folder is ``$ARMD_SCENE_DIR``, else systemd's ``$STATE_DIRECTORY/scene``,
+    else ``~/.local/state/armd/scene``.
+    """
+    if os.environ.get("ARMD_SCENE_DIR"):
+        return Path(os.environ["ARMD_SCENE_DIR"]) / f"{arm}.json"
     state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
     folder = Path(state) if state else Path.home() / ".local" / "state" / "armd"
     return folder / "scene" / f"{arm}.json"

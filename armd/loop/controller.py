@@ -1232,6 +1232,7 @@ class ControlLoop:
         if nearest is None:
             return None
         return {"bodies": list(nearest.bodies), "distance": round(nearest.distance, 6),
+                "points": [[round(float(x), 5) for x in point] for point in nearest.points],
                 "margin": model.margin if model is not None else 0.0}
 
 

@@ -105,6 +105,7 @@ class Viewer:
             latest = _Latest()
             arm.subscribe(latest.put)
             arm.on_event(self.controls.on_event)
+            self.controls.show_scene()
             try:
                 self._draw(stop, info, latest, scene)
             finally:
@@ -138,6 +139,7 @@ class Viewer:
                     self.controls.follow(state)
             if frame % PANEL_EVERY == 0:
                 scene.draw_trail()
+                scene.show_nearest(None if state is None else state.collision)
                 age = time.monotonic() - latest.arrived
                 self.panel.content = status_markdown(info, state, age, self._notice)
 

@@ -27,7 +27,7 @@ from armd.client import TERMINAL, Arm, ArmState
 from armd.errors import ArmdError, RequestError
 from armd.robot import FloatArray
 from armd.view.geometry import RobotGeometry
-from armd.view.scene import REACHABLE, UNREACHABLE, ArmScene
+from armd.view.scene import REACHABLE, UNREACHABLE, ArmScene, wxyz_of
 
 log = logging.getLogger(__name__)
 
@@ -150,11 +150,13 @@ class Controls:
         for slider, q, scale in zip(self.sliders, state.q_cmd, self._scales, strict=True):
             slider.value = round(float(q) * scale, 1)  # type: ignore[misc]  # viser's setter: T | array
         self.handle.position = state.ee_p
-        self.handle.wxyz = _wxyz(state.ee_quat_xyzw)
+        self.handle.wxyz = wxyz_of(state.ee_quat_xyzw)
         self._handle_ball.color = REACHABLE
 
     def on_event(self, event: dict[str, Any]) -> None:
         """Show an arm goal's target while it runs (events arrive on a zenoh thread)."""
+        if event.get("kind") == "scene":
+            self.show_scene()
         if event.get("kind") != "goal":
             return
         if event.get("status") == "active" and "target" in event:
@@ -163,9 +165,17 @@ class Controls:
         elif event.get("status") in TERMINAL and event.get("type") != "gripper":
             self._scene.goal_target.hide()
 
+    def show_scene(self) -> None:
+        """Draw the scene's objects as the daemon has them now (asked on the worker thread)."""
+        def draw() -> str:
+            self._scene.show_objects(self._arm.scene())
+            return ""
+
+        self.commands.submit("scene", draw)
+
     def _show_goal_target(self, goal: int, target: list[float]) -> str:
         pose = self._arm.fk(target, timeout=COMMAND_TIMEOUT)
-        self._scene.goal_target.place(np.array(pose["p"]), _wxyz(pose["quat_xyzw"]), True,
+        self._scene.goal_target.place(np.array(pose["p"]), wxyz_of(pose["quat_xyzw"]), True,
                                       f"goal {goal}")
         return ""
 
@@ -261,11 +271,6 @@ class Controls:
 
 def _sent(goal: Any) -> str:
     return f"goal {goal.id} ({goal.type}) sent"
-
-
-def _wxyz(quat_xyzw: Any) -> FloatArray:
-    x, y, z, w = (float(c) for c in quat_xyzw)
-    return np.array([w, x, y, z])
 
 
 def _xyzw(wxyz: FloatArray) -> list[float]:

@@ -43,7 +43,7 @@ def status_markdown(info: dict[str, Any], state: ArmState | None, age: float,
     gripper = "" if state.gripper_goal is None else " · " + _goal(state.gripper_goal, "gripper")
     blocks += [f"mode **{state.mode}** · {_goal(state.goal, 'goal')}{gripper}",
                "faults: " + ("; ".join(state.faults) if state.faults else "none"),
-               _loop(state.loop), _stream(state.stream)]
+               _loop(state.loop), _stream(state.stream), _nearest(state.collision)]
     if notice:
         blocks.append(notice)
     if state.backend and state.backend.get("servos"):
@@ -70,6 +70,14 @@ def _stream(stream: dict[str, Any] | None) -> str:
         return (f"stream: **{stream['type']}** from {str(stream['session'])[:8]} · "
                 f"{stream['received']} received · last {1e3 * stream['age']:.0f} ms ago")
     return f"stream: ended ({stream.get('reason') or 'idle'})"
+
+
+def _nearest(collision: dict[str, Any] | None) -> str:
+    if collision is None:
+        return "collisions: not checked"
+    a, b = collision["bodies"]
+    warning = " ⚠" if collision["distance"] < collision["margin"] else ""
+    return f"nearest: {a} – {b}, {1e3 * collision['distance']:.0f} mm{warning}"
 
 
 def _servo_table(servos: list[dict[str, Any]]) -> list[str]:

@@ -8,8 +8,10 @@ pose moved, a trail that grew.
 from __future__ import annotations
 
 from collections import deque
+from typing import Any
 
 import numpy as np
+import trimesh
 import viser
 
 from armd.robot import FloatArray, Robot
@@ -26,6 +28,8 @@ TRAIL_COLOR = (255, 140, 0)
 REACHABLE, UNREACHABLE = (40, 190, 90), (230, 40, 40)
 #: A part is sent again once it moved this much [m, or quaternion units].
 MOVED = 1e-5
+#: Scene objects' colour; the nearest pair's when near (within NEAR_MARGINS margins).
+OBJECT_COLOR, NEAR_COLOR, NEAR_MARGINS = (150, 110, 200), (255, 150, 0), 3.0
 
 
 class _Arm:
@@ -106,6 +110,8 @@ class ArmScene:
         self._server = server
         self._trail: deque[FloatArray] = deque(maxlen=TRAIL_POINTS)
         self._trail_added = self._trail_drawn = 0  # points appended in all, and when last sent
+        self._objects: list[str] = []  # scene objects drawn
+        self._nearest_shown = False
 
     def show_arm(self, q: FloatArray, q_cmd: FloatArray, tool: FloatArray) -> None:
         """The arm as measured at ``q`` [rad], its command ``q_cmd`` (a ghost), the tool [m]."""
@@ -117,6 +123,53 @@ class ArmScene:
         if not self._trail or np.linalg.norm(tool - self._trail[-1]) >= TRAIL_STEP:
             self._trail.append(np.array(tool, dtype=float))
             self._trail_added += 1
+
+    def show_objects(self, objects: list[dict[str, Any]]) -> None:
+        """Draw the scene's objects (boxes, spheres, cylinders; a mesh as its label only)."""
+        for name in self._objects:
+            self._server.scene.remove_by_name(name)
+        self._objects = []
+        for found in objects:
+            name = f"/objects/{found['id']}"
+            wxyz, position = wxyz_of(found["quat_xyzw"]), tuple(found["p"])
+            size = found["size"]
+            if found["shape"] == "box":
+                self._server.scene.add_box(name, OBJECT_COLOR, tuple(size), opacity=0.6,
+                                           wxyz=wxyz, position=position)
+            elif found["shape"] == "sphere":
+                self._server.scene.add_icosphere(name, size[0], OBJECT_COLOR, opacity=0.6,
+                                                 wxyz=wxyz, position=position)
+            elif found["shape"] == "cylinder":
+                cylinder = trimesh.creation.cylinder(radius=size[0], height=size[1])
+                self._server.scene.add_mesh_simple(name, cylinder.vertices, cylinder.faces,
+                                                   color=OBJECT_COLOR, opacity=0.6, wxyz=wxyz,
+                                                   position=position)
+            else:
+                self._server.scene.add_frame(name, axes_length=0.03, wxyz=wxyz,
+                                             position=position)
+            self._server.scene.add_label(f"{name}/label", found["id"], font_screen_scale=0.7)
+            self._objects.append(name)
+
+    def show_nearest(self, collision: dict[str, Any] | None) -> None:
+        """The closest pair of bodies as a line between their closest points, when near.
+
+        Red within the margin, orange within three margins; hidden beyond.
+        """
+        near = collision is not None and collision["distance"] < NEAR_MARGINS * collision["margin"]
+        if not near or collision is None or "points" not in collision:
+            if self._nearest_shown:
+                self._server.scene.remove_by_name("/nearest")
+                self._nearest_shown = False
+            return
+        colour = UNREACHABLE if collision["distance"] < collision["margin"] else NEAR_COLOR
+        segment = np.array([collision["points"]], dtype=float)
+        self._server.scene.add_line_segments("/nearest", segment, colour, thickness=4.0,
+                                             thickness_units="screen")
+        a, b = collision["bodies"]
+        self._server.scene.add_label("/nearest/label", f"{a} – {b}: "
+                                     f"{1e3 * collision['distance']:.0f} mm",
+                                     position=tuple(segment[0, 0]), font_screen_scale=0.8)
+        self._nearest_shown = True
 
     def draw_trail(self) -> None:
         """Send the tool's trail, if it grew since last sent."""
@@ -150,3 +203,9 @@ def _draw_surroundings(server: viser.ViserServer, robot: Robot, size: float) -> 
         server.scene.add_box("/workspace", color=(120, 120, 120), dimensions=tuple(high - low),
                              wireframe=True, position=tuple((low + high) / 2),
                              cast_shadow=False, receive_shadow=False)
+
+
+def wxyz_of(quat_xyzw: Any) -> FloatArray:
+    """A quaternion (x, y, z, w), as viser takes it: (w, x, y, z)."""
+    x, y, z, w = (float(c) for c in quat_xyzw)
+    return np.array([w, x, y, z])
