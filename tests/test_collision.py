@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import coal
@@ -275,3 +276,32 @@ def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_resta
             assert arm.move_joints(turned).status == "succeeded"
     finally:
         daemon.stop()
+
+
+def test_a_twist_into_the_table_stops_at_the_margin_and_one_away_from_it_is_followed() -> None:
+    daemon = start_daemon("--backend", "sim", "--name", "desk6-guard", name="desk6-guard")
+    try:
+        with daemon.arm() as arm:
+            arm.home(timeout=20)
+            recorder = Recorder(arm)
+            with arm.stream(timeout=0.3) as stream:
+                for k in stream.ticks(50):
+                    if k >= 200:  # 4 s down at 0.1 m/s: 0.4 m, far below the table
+                        break
+                    stream.twist([0.0, 0.0, -0.1])
+                for k in stream.ticks(50):  # then back up
+                    if k >= 50:
+                        break
+                    stream.twist([0.0, 0.0, 0.1])
+                time.sleep(0.3)
+            states, events = recorder.snapshot()
+            recorder.close()
+    finally:
+        daemon.stop()
+    distances = [s.collision["distance"] for s in states if s.collision is not None]
+    margin = states[-1].collision["margin"] if states[-1].collision else 0.01
+    assert min(distances) >= 0.8 * margin, min(distances)  # stopped at the margin, not in it
+    assert any("collision guard" in e.get("reason", "") for e in events if e["kind"] == "stream")
+    lowest = min(range(len(states)), key=lambda i: states[i].ee_p[2])
+    assert states[lowest].ee_p[2] > 0.0  # above the table
+    assert states[-1].ee_p[2] > states[lowest].ee_p[2] + 0.02  # and it went back up

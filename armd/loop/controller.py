@@ -192,6 +192,10 @@ class _GoalRecord:
         self.reached_at: float | None = None  # loop time the motion ended [s]
 
 
+#: How many times over the estimated stopping distance the stream guard keeps [-].
+STOP_SAFETY = 1.5
+#: And what it keeps besides, for the stops that start again from rest near the margin [m].
+GUARD_ALLOWANCE = 0.002
 #: Requests (goals, stream messages) waiting for the next tick beyond which new ones
 #: are refused (goals) or dropped and counted (stream messages).
 MAX_PENDING_GOALS = 64
@@ -239,6 +243,7 @@ class ControlLoop:
         #: the collision model whose nearest pair state reports (None: not checked); the
         #: API swaps in another when the scene changes (one reference: no lock)
         self.collision: CollisionModel | None = None
+        self._stream_distance: float | None = None  # the nearest pair's, last streamed tick [m]
         self._clock: PeriodicClock | None = None
         self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
         self._applied_epoch = 0  # stops the ticks have applied
@@ -480,6 +485,8 @@ class ControlLoop:
             self._protect(t)
             self._check_following(t)  # the reading answers the setpoint written last tick
             setpoint = self._current(t)
+            if self.mode is Mode.STREAMING:
+                setpoint = self._guard_stream(t, setpoint)
             if self._check(setpoint):
                 self._setpoint = setpoint
                 await self._write(setpoint)
@@ -1006,6 +1013,7 @@ class ControlLoop:
         if command.type != "twist":  # it names every joint: the gripper's too
             self._release_gripper(reason)
         self._stream = StreamSession(command, t)
+        self._stream_distance = None  # measured again from the stream's first tick
         self._protector.arm_moves()
         self.sink.event({"kind": "stream", "t": t, "status": "started",
                          "session": command.session, "type": command.type})
@@ -1224,6 +1232,40 @@ class ControlLoop:
             stops=self._applied_epoch, protection=self._protector.report(),
             collision=self._nearest(setpoint.q),
         ))
+
+    def _guard_stream(self, t: float, setpoint: Setpoint) -> Setpoint:
+        """Stop a stream before it brings two bodies within the collision margin.
+
+        The nearest pair's distance at this tick's setpoint, against the last
+        tick's, is the speed at which they close.  Once the distance left to the
+        margin is no more than the stop needs at that speed (with the tool's
+        Cartesian deceleration and jerk limits, 1.5 times over), the stream is
+        ended as the watchdog ends it (its sender may go on) and the arm stops,
+        jerk-limited.  Targets that move the pair apart are followed; ones that
+        close it again start the arm only as far as it can still stop.
+        """
+        model = self.collision
+        nearest = None if model is None else model.nearest(setpoint.q)
+        before, self._stream_distance = self._stream_distance, (
+            None if nearest is None else nearest.distance)
+        if model is None or nearest is None or before is None:
+            return setpoint
+        closing = (before - nearest.distance) * self.config.rate  # [m/s]
+        if closing <= 0:
+            return setpoint
+        limits = self.robot.cartesian
+        stopping = STOP_SAFETY * (closing**2 / (2 * limits.acceleration)
+                                  + closing * limits.acceleration / limits.jerk) \
+            + closing / self.config.rate
+        left = nearest.distance - model.margin
+        if left > stopping + GUARD_ALLOWANCE:
+            return setpoint
+        a, b = nearest.bodies
+        reason = (f"collision guard: {a} and {b} {1e3 * nearest.distance:.0f} mm apart, "
+                  f"closing at {1e3 * closing:.0f} mm/s, margin {1e3 * model.margin:g} mm")
+        self._end_stream(t, reason, close=False)  # the sender may go on, away from it
+        self._begin_stop(t, None, reason, close_stream=False)
+        return self._current(t)
 
     def _nearest(self, q: FloatArray) -> dict[str, Any] | None:
         """State's ``collision``: the closest pair of bodies at the commanded joints ``q``."""
