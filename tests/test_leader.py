@@ -339,7 +339,7 @@ def follow_a_sine(arm: Arm, follower: Daemon, tools: list[Tool], *extra: str,
         reasons = {str(s.raw["stream"].get("reason", "")) for s in states if s.raw.get("stream")}
         if any(r.startswith("watchdog") for r in reasons):  # the sender stalled, not armd
             raise SenderStalled(f"the stream paused: {sorted(reasons)}")
-        raise AssertionError({s.mode for s in states})
+        raise AssertionError(f"{ {s.mode for s in states} }: {sorted(reasons)}")
     settled = [s for s in states if s.t - offset > motion.times[0] + 0.5]  # past the start
     lag, p50, p99 = end_to_end(motion, settled, offset, np.flatnonzero(amplitude))
     first, last = states[0].raw["stream"], states[-1].raw["stream"]

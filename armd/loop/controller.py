@@ -192,9 +192,9 @@ class _GoalRecord:
         self.reached_at: float | None = None  # loop time the motion ended [s]
 
 
-#: How many times over the estimated stopping distance the stream guard keeps [-].
-STOP_SAFETY = 1.5
-#: And what it keeps besides, for the stops that start again from rest near the margin [m].
+#: The stream guard plans a stop once the arm is this close to the margin [m] ...
+GUARD_ZONE = 0.1
+#: ... and stops if that stop would end less than this beyond the margin [m].
 GUARD_ALLOWANCE = 0.002
 #: Requests (goals, stream messages) waiting for the next tick beyond which new ones
 #: are refused (goals) or dropped and counted (stream messages).
@@ -1234,33 +1234,34 @@ class ControlLoop:
         ))
 
     def _guard_stream(self, t: float, setpoint: Setpoint) -> Setpoint:
-        """Stop a stream before it brings two bodies within the collision margin.
+        """Stop a stream before it brings the arm within the margin of the floor or an object.
 
-        The nearest pair's distance at this tick's setpoint, against the last
-        tick's, is the speed at which they close.  Once the distance left to the
-        margin is no more than the stop needs at that speed (with the tool's
-        Cartesian deceleration and jerk limits, 1.5 times over), the stream is
-        ended as the watchdog ends it (its sender may go on) and the arm stops,
-        jerk-limited.  Targets that move the pair apart are followed; ones that
-        close it again start the arm only as far as it can still stop.
+        Only the surroundings (the floor, the scene) are guarded here: a stream's
+        self-collisions are not yet (folded teleop poses come within a few
+        centimetres, and a stop there would be a false alarm; goals are checked
+        for them before they start).  When the nearest such pair closes in and
+        is within :data:`GUARD_ZONE` of the margin, the stop this tick would
+        make (jerk-limited, at full limits) is planned: if the arm would end it
+        closer than the margin (plus :data:`GUARD_ALLOWANCE`), the stream is
+        ended as the watchdog ends it (its sender may go on) and the arm stops
+        now.  Targets that move the pair apart are followed.
         """
         model = self.collision
-        nearest = None if model is None else model.nearest(setpoint.q)
+        nearest = None if model is None else model.nearest_to_surroundings(setpoint.q)
         before, self._stream_distance = self._stream_distance, (
             None if nearest is None else nearest.distance)
-        if model is None or nearest is None or before is None:
+        if model is None or nearest is None or before is None or nearest.distance >= before \
+                or nearest.distance - model.margin > GUARD_ZONE:
             return setpoint
-        closing = (before - nearest.distance) * self.config.rate  # [m/s]
-        if closing <= 0:
-            return setpoint
-        limits = self.robot.cartesian
-        stopping = STOP_SAFETY * (closing**2 / (2 * limits.acceleration)
-                                  + closing * limits.acceleration / limits.jerk) \
-            + closing / self.config.rate
-        left = nearest.distance - model.margin
-        if left > stopping + GUARD_ALLOWANCE:
+        try:
+            end = self.planner.to_rest(setpoint, t).target
+        except PlanningError:
+            end = setpoint.q
+        stopped = model.nearest_to_surroundings(end)
+        if stopped is None or stopped.distance - model.margin > GUARD_ALLOWANCE:
             return setpoint
         a, b = nearest.bodies
+        closing = (before - nearest.distance) * self.config.rate  # [m/s]
         reason = (f"collision guard: {a} and {b} {1e3 * nearest.distance:.0f} mm apart, "
                   f"closing at {1e3 * closing:.0f} mm/s, margin {1e3 * model.margin:g} mm")
         self._end_stream(t, reason, close=False)  # the sender may go on, away from it
