@@ -10,6 +10,7 @@ from armd.client import Arm
 from armd.kinematics import Kinematics
 from armd.kinematics import ik as ik_module
 from armd.kinematics.ik import IkOptions, IkSolver, IkTarget
+from armd.kinematics.seeds import SeedTable
 from armd.robot import load_robot
 
 ROBOT = load_robot("desk6")
@@ -98,6 +99,39 @@ def test_budget_and_restarts_are_bounded() -> None:
     result = solver.solve(IkTarget(np.array([2.0, 0.0, 0.3]), None, "position"),
                           np.array(ROBOT.home))
     assert result.attempts == 4 and not result.success
+
+
+def test_the_seed_table_answers_the_configurations_nearest_a_pose_first() -> None:
+    table = SeedTable(KIN, KIN.tool_id, reach=0.5, samples=512)
+    rng = np.random.default_rng(31)
+    for mode in ("pose", "axis", "position"):
+        for i in rng.integers(0, 512, size=10):
+            p, rotation = KIN.placement(table.q[i], KIN.tool_id)
+            seeds = table.nearest(mode, p, rotation, 4)
+            assert seeds.shape == (4, ROBOT.dof)
+            np.testing.assert_array_equal(seeds[0], table.q[i])  # its own pose first
+            if mode == "position":  # then by distance
+                gaps = [np.linalg.norm(KIN.placement(q, KIN.tool_id)[0] - p) for q in seeds]
+                assert gaps == sorted(gaps)
+
+
+def test_restarts_start_from_the_table_s_nearest_configurations() -> None:
+    tried: list[np.ndarray] = []
+    solver = IkSolver(Kinematics(ROBOT), options=IkOptions(max_restarts=3))
+    assert solver._table is not None
+    solver._wrist = None  # plain LM restarts, each seed seen by _attempt
+    original = solver._attempt
+
+    def spy(task: object, q: np.ndarray, **kwargs: object) -> object:
+        tried.append(q.copy())
+        return original(task, q, **kwargs)  # type: ignore[arg-type]
+
+    solver._attempt = spy  # type: ignore[method-assign]
+    far = np.array([2.0, 0.0, 0.3])  # unreachable: every restart is made
+    solver.solve(IkTarget(far, None, "position"), np.array(ROBOT.home))
+    expected = solver._table.nearest("position", far, None, ik_module.NEAR_SEEDS)[:3]
+    np.testing.assert_array_equal(np.array(tried[1:]), expected)
+    assert IkSolver(KIN, options=IkOptions(max_restarts=0))._table is None  # never restarts
 
 
 def test_a_smooth_attempt_never_leaves_the_limits_and_reaches_what_it_reports() -> None:

@@ -2,7 +2,9 @@
 
 One solve runs LM from the seed (the current pose, so the answer is the
 nearest continuation of the arm), then, if that fails, from other seeds
-inside the joint limits until a time budget runs out.  Each step solves
+inside the joint limits until a time budget runs out: first the sampled
+configurations whose tool poses lie nearest the target
+(:mod:`armd.kinematics.seeds`), then random ones.  Each step solves
 
     (Jᵀ W J + λ I) Δq = Jᵀ W e,     λ = λ0 · ‖W e‖² + λ_min
 
@@ -41,6 +43,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from armd.kinematics.model import Kinematics
+from armd.kinematics.seeds import SeedTable
 from armd.kinematics.wrist import SphericalWrist, within_limits
 from armd.robot import FloatArray
 
@@ -172,22 +175,20 @@ class _Task:
         """
         if self.row_weights is None:
             ep = self.p - p
-            position_error = math.sqrt(ep @ ep)
+            position_error = math.hypot(*ep.tolist())
             if self.mode == "pose":
                 assert self.rotation is not None
-                eo = pin.log3(self.rotation @ rotation.T)
-                ex, ey, ez = eo
-                return (np.concatenate((ep, eo)), jac, position_error,
-                        math.sqrt(ex * ex + ey * ey + ez * ez))
+                eo = pin.log3(self.rotation.dot(rotation.T))
+                return np.concatenate((ep, eo)), jac, position_error, math.hypot(*eo.tolist())
             if self.mode == "position":
                 return ep, jac[:3], position_error, 0.0
             assert self.wanted_axis is not None
             axis = rotation[:, 2]
             eo = _rotation_between(axis, self.wanted_axis)
             angular = jac[3:]
-            angular = angular - axis[:, None] * (axis @ angular)  # turning about the axis is free
+            angular = angular - axis[:, None] * axis.dot(angular)  # turning about the axis is free
             return (np.concatenate((ep, eo)), np.concatenate((jac[:3], angular)), position_error,
-                    math.sqrt(eo @ eo))
+                    math.hypot(*eo.tolist()))
         e, jac = self.full_rows(p, rotation, jac)
         seen = e * self.counted
         position_error = math.sqrt(seen[:3] @ seen[:3])
@@ -284,6 +285,9 @@ class IkSolver:
         self._redundant = int(np.count_nonzero(~self._idle)) > 6
         self._wrist = SphericalWrist.detect(kinematics, self.frame_id, ~self._idle)
         self._diagonal = slice(None, None, len(self.lower) + 1)  # of a flattened dof x dof
+        #: Restart seeds near the target (none for a solver that never restarts).
+        self._table = (SeedTable(kinematics, self.frame_id, self._reach[1])
+                       if self.options.max_restarts > 0 else None)
 
     def solve(self, target: IkTarget, seed_q: FloatArray,
               options: IkOptions | None = None) -> IkResult:
@@ -297,10 +301,12 @@ class IkSolver:
         attempt went down the wrong branch.  With a spherical wrist and a full
         pose to reach, the first attempt is therefore the closed form (or the
         wrist-centre search from the seed's arm), then if need be LM from the
-        seed; restarts place the wrist centre from random arms, with every
+        seed; restarts place the wrist centre from other arms, with every
         third a plain LM restart, so that a pose out of reach still gets its nearest.
-        Otherwise every other restart keeps the last attempt's joints and
-        re-draws only those at a limit; the others draw every joint afresh.
+        The first :data:`NEAR_SEEDS` restarts start from the seed table's
+        configurations nearest the target.  After them, without a wrist, every
+        other restart keeps the last attempt's joints and re-draws only those at
+        a limit; the others draw every joint afresh.
         Joints that do not move the frame keep their seed values throughout.
         """
         opts = self._opts = options or self.options
@@ -321,12 +327,19 @@ class IkSolver:
         else:
             best = last = self._attempt(task, start)
         iterations, attempts = best[3], 1
+        near: FloatArray | None = None  # the table's seeds, looked up at the first restart
         while (not self._converged(last) and attempts <= opts.max_restarts
                and time.perf_counter() < deadline):
+            if near is None and self._table is not None:
+                near = self._table.nearest(task.mode, task.p, task.rotation, NEAR_SEEDS)
+            seed = near[attempts - 1].copy() if near is not None and attempts <= len(near) else None
             if wrist is not None and attempts % 3 != 0:
-                last = self._wrist_attempt(task, self._fresh(start), start, arms)
+                arm = self._fresh(start) if seed is None else seed
+                arm[self._idle] = start[self._idle]
+                last = self._wrist_attempt(task, arm, start, arms)
             else:  # also with a wrist, now and then: a pose out of reach still gets its nearest
-                seed = self._restart_seed(last[0], attempts)
+                if seed is None:
+                    seed = self._restart_seed(last[0], attempts)
                 seed[self._idle] = start[self._idle]  # e.g. a gripper stays as it is
                 last = self._attempt(task, seed, smooth=self._redundant and task.full_pose)
             iterations += last[3]
@@ -479,15 +492,15 @@ class IkSolver:
                 if since_best >= STALL_WINDOW:  # a local minimum or a limit: restart sooner
                     return q, position_error, orientation_error, iteration
             squared = (position_error * position_error + orientation_error * orientation_error
-                       if unweighted else float(e @ e))
+                       if unweighted else float(e.dot(e)))
             lam = damping * squared + min_damping
             if smooth:
                 jac = jac * (half * np.cos(theta))  # d q / d θ
             jt = jac.T
-            normal = jt @ jac
-            normal.flat[diagonal] += lam
-            step = _solve(normal, jt @ e)
-            norm = math.sqrt(step @ step)
+            normal = jt.dot(jac)
+            normal.ravel()[diagonal] += lam  # a view: normal is contiguous
+            step = _solve(normal, jt.dot(e))
+            norm = math.hypot(*step.tolist())
             if norm > max_step:  # a trust region: linearisation holds only so far
                 step *= max_step / norm
             if not math.isfinite(norm):
@@ -523,10 +536,10 @@ class IkSolver:
         base = np.where(out, moved.clip(lower, upper), q)
         free = jac * ~out
         jt = free.T
-        normal = jt @ free
-        normal.flat[self._diagonal] += lam
-        step = _solve(normal, jt @ (e - jac @ (base - q)))
-        norm = math.sqrt(step @ step)
+        normal = jt.dot(free)
+        normal.ravel()[self._diagonal] += lam
+        step = _solve(normal, jt.dot(e - jac.dot(base - q)))
+        norm = math.hypot(*step.tolist())
         max_step = self._opts.max_step
         if norm > max_step:
             step *= max_step / norm
@@ -629,6 +642,8 @@ def _weights(target: IkTarget) -> FloatArray:
     return np.ones(6)
 
 
+#: Restarts from the seed table's configurations nearest the target, before random ones.
+NEAR_SEEDS = 8
 #: One full turn [rad].
 TURN = 2 * math.pi
 #: A restart places the wrist centre this much closer than the position tolerance [-].
