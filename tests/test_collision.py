@@ -278,7 +278,8 @@ def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_resta
         daemon.stop()
 
 
-def test_a_twist_into_the_table_stops_at_the_margin_and_one_away_from_it_is_followed() -> None:
+def test_a_twist_into_the_table_is_held_at_the_margin_and_one_away_from_it_is_followed(
+) -> None:
     daemon = start_daemon("--backend", "sim", "--name", "desk6-guard", name="desk6-guard")
     try:
         with daemon.arm() as arm:
@@ -301,7 +302,54 @@ def test_a_twist_into_the_table_stops_at_the_margin_and_one_away_from_it_is_foll
     distances = [s.collision["distance"] for s in states if s.collision is not None]
     margin = states[-1].collision["margin"] if states[-1].collision else 0.01
     assert min(distances) >= 0.8 * margin, min(distances)  # stopped at the margin, not in it
-    assert any("collision guard" in e.get("reason", "") for e in events if e["kind"] == "stream")
+    streamed = [e for e in events if e["kind"] == "stream"]
+    held = [e for e in streamed if e["status"] == "held"]
+    assert held and all(e["reason"].startswith("collision guard: ") for e in held), streamed
+    # held, not ended: the stream stays active while its sender pushes on, then turns
+    assert [e["status"] for e in streamed].count("ended") <= 1, streamed  # (its close)
+    assert len(held) <= 10, len(held)  # it comes to rest at the margin, not stop and go
+    assert streamed[-2]["status"] == "resumed" or streamed[-1]["status"] == "resumed", streamed
+    assert any(s.stream is not None and s.stream.get("held") for s in states)
     lowest = min(range(len(states)), key=lambda i: states[i].ee_p[2])
     assert states[lowest].ee_p[2] > 0.0  # above the table
     assert states[-1].ee_p[2] > states[lowest].ee_p[2] + 0.02  # and it went back up
+
+
+def test_a_joint_stream_folding_the_arm_into_itself_is_held_and_one_unfolding_it_resumes(
+) -> None:
+    # so101's wrist flexed toward its limit from home brings the gripper to the upper arm
+    robot = load_robot("so101")
+    wrist = robot.joint_names.index("wrist_flex")
+    daemon = start_daemon("--robot", "so101", "--backend", "sim", "--name", "so101-fold",
+                          name="so101-fold")
+    try:
+        with daemon.arm() as arm:
+            arm.home(timeout=20)
+            q = np.array(arm.state(timeout=5).q_cmd)
+            recorder = Recorder(arm)
+            with arm.stream(timeout=0.3) as stream:
+                for k in stream.ticks(50):  # 1 rad/s toward the limit, past the contact
+                    if k >= 100:
+                        break
+                    q[wrist] = min(q[wrist] + 0.02, robot.upper[wrist])
+                    stream.joints(q)
+                for k in stream.ticks(50):  # then back
+                    if k >= 50:
+                        break
+                    q[wrist] -= 0.02
+                    stream.joints(q)
+                time.sleep(0.3)
+            states, events = recorder.snapshot()
+            recorder.close()
+    finally:
+        daemon.stop()
+    margin = robot.collision.margin
+    nearest = min((s.collision for s in states if s.collision is not None),
+                  key=lambda c: c["distance"])
+    assert nearest["distance"] >= 0.8 * margin, nearest
+    assert set(nearest["bodies"]) == {"upper_arm_link", "gripper_link"}, nearest
+    streamed = [e["status"] for e in events if e["kind"] == "stream"]
+    held = [e for e in events if e["kind"] == "stream" and e["status"] == "held"]
+    assert held and "gripper_link" in held[0]["reason"], streamed
+    assert streamed.count("held") <= 3 and "resumed" in streamed, streamed
+    assert states[-1].q_cmd[wrist] < max(s.q_cmd[wrist] for s in states) - 0.2  # it came back

@@ -21,7 +21,14 @@ import numpy as np
 import pytest
 
 from armd.client import Arm, ArmState
-from armd.teleop.keyboard import Key, KeyDecoder, Teleop, quat_to_rpy, terminal_size
+from armd.teleop.keyboard import (
+    Key,
+    KeyDecoder,
+    Teleop,
+    quat_to_rpy,
+    stream_text,
+    terminal_size,
+)
 from tests.conftest import REPO, Daemon
 
 ANSI = re.compile(rb"\x1b\[[0-9;?]*[ -/]*[@-~]|\x1b[()][0-9A-B]")
@@ -425,3 +432,10 @@ def test_a_dead_connection_is_reported_never_raised(sim_daemon: Daemon) -> None:
     assert controller.notes[-1].startswith("H:"), controller.notes
     controller.readout()
     controller.close()
+
+
+def test_the_status_line_says_when_the_collision_guard_holds_the_stream() -> None:
+    stream = {"type": "twist", "active": True, "seq": 9, "received": 9, "ignored": 0,
+              "age": 0.01, "reason": "", "held": "collision guard: a stop ... link6 and floor"}
+    assert "held: collision guard: a stop ... link6 and floor" in stream_text(stream)
+    assert "held" not in stream_text({**stream, "held": None})

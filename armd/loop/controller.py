@@ -43,7 +43,7 @@ import numpy.typing as npt
 
 from armd.backends.base import Backend, JointState
 from armd.clock import PeriodicClock, make_clock
-from armd.collision.model import CollisionModel
+from armd.collision.model import CollisionModel, Nearest
 from armd.errors import BackendError, RequestError
 from armd.kinematics import Kinematics, Pose
 from armd.loop.commands import (
@@ -194,8 +194,12 @@ class _GoalRecord:
 
 #: The stream guard plans a stop once the arm is this close to the margin [m] ...
 GUARD_ZONE = 0.1
-#: ... and stops if that stop would end less than this beyond the margin [m].
+#: ... and holds the stream if that stop would end less than this beyond the margin [m].
 GUARD_ALLOWANCE = 0.002
+#: A held stream resumes when its heading, followed until no point of the robot moves
+#: more than RESUME_LOOKAHEAD [m], takes the nearest pair RESUME_GAIN [m] farther apart.
+RESUME_LOOKAHEAD = 0.002
+RESUME_GAIN = 0.0002
 #: Requests (goals, stream messages) waiting for the next tick beyond which new ones
 #: are refused (goals) or dropped and counted (stream messages).
 MAX_PENDING_GOALS = 64
@@ -244,6 +248,10 @@ class ControlLoop:
         #: API swaps in another when the scene changes (one reference: no lock)
         self.collision: CollisionModel | None = None
         self._stream_distance: float | None = None  # the nearest pair's, last streamed tick [m]
+        #: the stop from the stream's last setpoint, known to end clear (see _guard_stream)
+        self._kept_stop: Motion | None = None
+        #: (model, q, its nearest pair): the guard's query, reused by state in the same tick
+        self._nearest_memo: tuple[CollisionModel, FloatArray, Nearest | None] | None = None
         self._clock: PeriodicClock | None = None
         self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
         self._applied_epoch = 0  # stops the ticks have applied
@@ -1014,6 +1022,7 @@ class ControlLoop:
             self._release_gripper(reason)
         self._stream = StreamSession(command, t)
         self._stream_distance = None  # measured again from the stream's first tick
+        self._kept_stop = None
         self._protector.arm_moves()
         self.sink.event({"kind": "stream", "t": t, "status": "started",
                          "session": command.session, "type": command.type})
@@ -1027,7 +1036,8 @@ class ControlLoop:
         limits = self.planner.limits.scaled(command.speed)
         if command.type == "joint":
             try:
-                self._motion = self.planner.to_position(current, command.values, t, command.speed)
+                self._set_follower(
+                    t, self.planner.to_position(current, command.values, t, command.speed))
             except PlanningError as exc:
                 self._end_stream(t, f"cannot follow the stream: {exc}")
                 self._begin_stop(t, None, f"cannot follow the stream: {exc}")
@@ -1039,20 +1049,21 @@ class ControlLoop:
         else:
             def wanted(state: Setpoint) -> FloatArray:
                 return self._twist(values, frame, state.q)
-        tracker = self._motion
+        tracker = self._follower()
         if isinstance(tracker, VelocityTracker):
             tracker.wanted, tracker.limits = wanted, limits
         else:
-            self._motion = VelocityTracker(limits, current, t, wanted, self.planner.limits)
+            self._set_follower(t, VelocityTracker(limits, current, t, wanted,
+                                                  self.planner.limits))
 
     def _track(self, t: float, command: StreamCommand) -> None:
         """Put a joint or chunk message on its stream's timeline (a new tracker if need be)."""
-        motion = self._motion
+        motion = self._follower()
         if not (isinstance(motion, TrackingMotion) and motion.key == command.key):
             motion = TrackingMotion(command.key, self.planner.limits, 1.0 / self.config.rate,
                                     self._current(t), t, command.track.delay,
                                     command.track.max_step, command.speed)
-            self._motion = motion
+            self._set_follower(t, motion)
         refused = motion.add(command, t)
         stream = self._stream
         if stream is not None:
@@ -1068,6 +1079,20 @@ class ControlLoop:
                                  "dropped_targets": stream.dropped_targets,
                                  "reason": "beyond max_step from the reference, late or "
                                            "repeated"})
+
+    def _follower(self) -> Motion | PathMotion | VelocityTracker | TrackingMotion | None:
+        """What the stream's messages feed: a held stream's trial, else the arm's motion."""
+        stream = self._stream
+        return stream.trial if stream is not None and stream.held else self._motion
+
+    def _set_follower(self, t: float,
+                      motion: Motion | VelocityTracker | TrackingMotion) -> None:
+        """Follow the stream with ``motion``, or, while the stream is held, try it."""
+        stream = self._stream
+        if stream is None or not stream.held:
+            self._motion = motion
+        elif stream.trial is not motion:
+            stream.trial, stream.trial_at = motion, t
 
     def _watch_stream(self, t: float) -> None:
         """The watchdog: no message within the sender's timeout brings the arm to rest."""
@@ -1234,49 +1259,158 @@ class ControlLoop:
         ))
 
     def _guard_stream(self, t: float, setpoint: Setpoint) -> Setpoint:
-        """Stop a stream before it brings the arm within the margin of the floor or an object.
+        """Hold a stream before it brings the arm within the collision margin; resume on turning.
 
-        Only the surroundings (the floor, the scene) are guarded here: a stream's
-        self-collisions are not yet (folded teleop poses come within a few
-        centimetres, and a stop there would be a false alarm; goals are checked
-        for them before they start).  When the nearest such pair closes in and
-        is within :data:`GUARD_ZONE` of the margin, the stop this tick would
-        make (jerk-limited, at full limits) is planned: if the arm would end it
-        closer than the margin (plus :data:`GUARD_ALLOWANCE`), the stream is
-        ended as the watchdog ends it (its sender may go on) and the arm stops
-        now.  Targets that move the pair apart are followed.
+        Every checked pair counts: the arm's own bodies, the floor and the scene.
+        Within :data:`GUARD_ZONE` of the margin, each tick plans the stop the
+        arm would make from the stream's setpoint (jerk-limited, at full
+        limits).  A setpoint is followed when that stop ends no closer than
+        the margin plus :data:`GUARD_ALLOWANCE`, or no closer than the arm is
+        now; its stop is then kept.  Otherwise the arm brakes along the stop
+        kept from the last tick (so the stop it makes is one already known to
+        end clear) and the stream is held: it stays active (its watchdog runs
+        on), and its messages feed a trial follower instead of the arm.  A
+        trial heading away from the nearest pair (see :meth:`_heads_away`)
+        whose own stop ends clear is followed from its first tick: the stream
+        resumes.  So a sender that keeps pushing leaves the arm at rest at the
+        margin, one held event, and one that turns away resumes at once.
         """
-        model = self.collision
-        nearest = None if model is None else model.nearest_to_surroundings(setpoint.q)
-        before, self._stream_distance = self._stream_distance, (
-            None if nearest is None else nearest.distance)
-        if model is None or nearest is None or before is None or nearest.distance >= before \
-                or nearest.distance - model.margin > GUARD_ZONE:
+        model, stream = self.collision, self._stream
+        if model is None or stream is None:
             return setpoint
+        if stream.held:
+            setpoint = self._try_resume(t, stream, setpoint)
+        else:
+            setpoint = self._follow_or_hold(t, stream, setpoint)
+        nearest = self._nearest_at(setpoint.q)
+        self._stream_distance = None if nearest is None else nearest.distance
+        return setpoint
+
+    def _stop_from(self, t: float, setpoint: Setpoint) -> tuple[Motion, Nearest] | None:
+        """The stop from ``setpoint`` and the nearest pair where it ends; None when not needed.
+
+        Not needed: the arm is more than :data:`GUARD_ZONE` from the margin.
+
+        Raises:
+            PlanningError: ``setpoint`` is not finite (never one from a follower).
+        """
+        model, nearest = self.collision, self._nearest_at(setpoint.q)
+        if model is None or nearest is None or nearest.distance - model.margin > GUARD_ZONE:
+            return None
+        stop = self.planner.to_rest(setpoint, t)
+        end = model.nearest(stop.target)
+        return None if end is None else (stop, end)
+
+    def _ends_clear(self, end: Nearest) -> bool:
+        """Whether a stop ending with ``end`` the nearest pair may be made (see _guard_stream)."""
+        model, now = self.collision, self._stream_distance
+        assert model is not None
+        return now is None or end.distance >= min(model.margin + GUARD_ALLOWANCE, now)
+
+    def _follow_or_hold(self, t: float, stream: StreamSession, setpoint: Setpoint) -> Setpoint:
+        """The stream's setpoint if its stop ends clear, else the kept stop's (the stream held)."""
+        kept = self._kept_stop
         try:
-            end = self.planner.to_rest(setpoint, t).target
-        except PlanningError:
-            end = setpoint.q
-        stopped = model.nearest_to_surroundings(end)
-        if stopped is None or stopped.distance - model.margin > GUARD_ALLOWANCE:
+            judged = self._stop_from(t, setpoint)
+        except PlanningError as exc:
+            return self._hold(t, stream, kept, f"collision guard: no stop can be planned: {exc}")
+        if judged is None:  # far from anything
+            self._kept_stop = None
             return setpoint
-        a, b = nearest.bodies
-        closing = (before - nearest.distance) * self.config.rate  # [m/s]
-        reason = (f"collision guard: {a} and {b} {1e3 * nearest.distance:.0f} mm apart, "
-                  f"closing at {1e3 * closing:.0f} mm/s, margin {1e3 * model.margin:g} mm")
-        self._end_stream(t, reason, close=False)  # the sender may go on, away from it
-        self._begin_stop(t, None, reason, close_stream=False)
-        return self._current(t)
+        stop, end = judged
+        if self._ends_clear(end):
+            self._kept_stop = stop
+            return setpoint
+        margin = self.collision.margin if self.collision is not None else 0.0
+        a, b = end.bodies
+        reason = (f"collision guard: a stop from the stream's next setpoint would end with {a} "
+                  f"and {b} {1e3 * end.distance:.1f} mm apart; margin {1e3 * margin:g} mm")
+        return self._hold(t, stream, stop if kept is None else kept, reason)
+
+    def _hold(self, t: float, stream: StreamSession, stop: Motion | None,
+              reason: str) -> Setpoint:
+        """Brake along ``stop`` and hold the stream; without a stop, end it and stop."""
+        self._kept_stop = None
+        if stop is None:
+            self._end_stream(t, reason, close=False)  # the sender may go on, away from it
+            self._begin_stop(t, None, reason, close_stream=False)
+            return self._current(t)
+        self._motion = stop
+        stream.held, stream.trial = reason, None
+        self.sink.event({"kind": "stream", "t": t, "status": "held",
+                         "session": stream.session, "reason": reason})
+        return stop.sample(t)
+
+    def _try_resume(self, t: float, stream: StreamSession, braking: Setpoint) -> Setpoint:
+        """While held: the trial's first tick if it may be followed, else ``braking``.
+
+        ``braking`` is the held arm's own setpoint.  A trial followed resumes the stream.
+        """
+        trial = stream.trial
+        if trial is None or stream.trial_at >= t:  # a trial begun this tick moves next tick
+            return braking
+        stream.trial = None
+        if not self._heads_away(trial, braking):
+            return braking
+        candidate = trial.sample(t)
+        try:
+            judged = self._stop_from(t, candidate)
+        except PlanningError:
+            return braking
+        if judged is not None and not self._ends_clear(judged[1]):
+            return braking
+        self._kept_stop = None if judged is None else judged[0]
+        self._motion = trial
+        stream.held = ""
+        self.sink.event({"kind": "stream", "t": t, "status": "resumed",
+                         "session": stream.session})
+        return candidate
+
+    def _heads_away(self, trial: Motion | VelocityTracker | TrackingMotion,
+                    state: Setpoint) -> bool:
+        """Whether ``trial`` heads away from the nearest pair, seen from ``state``.
+
+        Its heading (toward its target, or its wanted velocity) is followed
+        from ``state`` until no point of the robot moves more than
+        :data:`RESUME_LOOKAHEAD`; the nearest pair must then be at least
+        :data:`RESUME_GAIN` farther apart than now.
+        """
+        model, now = self.collision, self._stream_distance
+        if isinstance(trial, TrackingMotion):
+            target = trial.timeline.last_target
+            heading = None if target is None else target - state.q
+        elif isinstance(trial, VelocityTracker):
+            heading = trial.wanted(state)
+        else:
+            heading = trial.target - state.q
+        if model is None or now is None or heading is None:
+            return False
+        size = float(np.abs(heading).sum())
+        if not math.isfinite(size) or size <= 0.0:
+            return False
+        ahead = model.nearest(state.q + heading * (RESUME_LOOKAHEAD / model.reach / size))
+        return ahead is not None and ahead.distance >= now + RESUME_GAIN
+
+    def _nearest_at(self, q: FloatArray) -> Nearest | None:
+        """The collision model's closest pair at joints ``q`` [rad], computed once per ``q``."""
+        model, memo = self.collision, self._nearest_memo
+        if model is None:
+            return None
+        if memo is not None and memo[0] is model and np.array_equal(memo[1], q):
+            return memo[2]
+        nearest = model.nearest(q)
+        self._nearest_memo = (model, q.copy(), nearest)
+        return nearest
 
     def _nearest(self, q: FloatArray) -> dict[str, Any] | None:
         """State's ``collision``: the closest pair of bodies at the commanded joints ``q``."""
         model = self.collision
-        nearest = None if model is None else model.nearest(q)
-        if nearest is None:
+        nearest = self._nearest_at(q)
+        if model is None or nearest is None:
             return None
         return {"bodies": list(nearest.bodies), "distance": round(nearest.distance, 6),
                 "points": [[round(float(x), 5) for x in point] for point in nearest.points],
-                "margin": model.margin if model is not None else 0.0}
+                "margin": model.margin}
 
 
 def _goal_ref(record: _GoalRecord | None) -> GoalRef | None:

@@ -26,13 +26,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import ruckig
 
 from armd.kinematics import Kinematics
 from armd.robot import FloatArray
-from armd.trajectory import KinematicLimits, PlanningError, Setpoint
+from armd.trajectory import KinematicLimits, Motion, PlanningError, Setpoint
+
+if TYPE_CHECKING:
+    from armd.loop.follow import TrackingMotion
 
 #: Default and largest watchdog timeout a sender may ask for [s].
 DEFAULT_TIMEOUT, MAX_TIMEOUT = 0.2, 2.0
@@ -315,11 +319,16 @@ class StreamSession:
         delay: the jitter buffer in use [s] (tracked streams), or None.
         covered_until: loop time the latest chunk's last row is meant for [s]: the
             watchdog counts from it when it is later than the latest message.
+        held: why the collision guard holds the stream ("" when it does not): the
+            arm brakes, and the stream's messages are tried, not followed.
+        trial: while held, the follower the latest messages feed, tried on its
+            first tick: followed if it moves the arm away, else dropped.
+        trial_at: loop time that follower starts at [s].
     """
 
-    __slots__ = ("active", "covered_until", "delay", "dropped_targets", "ignored", "key",
+    __slots__ = ("active", "covered_until", "delay", "dropped_targets", "held", "ignored", "key",
                  "last_at", "reason", "received", "reported_at", "seq", "session", "timeout",
-                 "type")
+                 "trial", "trial_at", "type")
 
     def __init__(self, command: StreamCommand, t: float) -> None:
         self.session = command.session
@@ -336,6 +345,9 @@ class StreamSession:
         self.reported_at = -math.inf  # loop time of the last target_dropped event [s]
         self.delay: float | None = None
         self.covered_until = -math.inf
+        self.held = ""
+        self.trial: Motion | VelocityTracker | TrackingMotion | None = None
+        self.trial_at = -math.inf
 
     def to_wire(self, t: float, dropped: FloatArray | None) -> dict[str, object]:
         """The ``stream`` map of state at loop time ``t`` [s]."""
@@ -346,6 +358,8 @@ class StreamSession:
             "age": round(t - self.last_at, 6), "timeout": self.timeout, "reason": self.reason}
         if self.delay is not None:
             wire["delay"] = round(self.delay, 6)
+        if self.held:
+            wire["held"] = self.held
         if dropped is not None and self.type == "twist":
             wire["dropped"] = [round(float(x), 6) for x in dropped]
         return wire

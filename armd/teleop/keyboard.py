@@ -592,7 +592,9 @@ def stream_text(stream: dict[str, Any] | None) -> str:
     if dropped:
         text += (f"  dropped {1000 * float(np.linalg.norm(dropped[:3])):.1f} mm/s "
                  f"{math.degrees(float(np.linalg.norm(dropped[3:]))):.1f} deg/s")
-    if stream.get("reason"):
+    if stream.get("held"):
+        text += f"  held: {stream['held']}"
+    elif stream.get("reason"):
         text += f"  ({stream['reason']})"
     return text
 

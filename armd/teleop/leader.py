@@ -596,6 +596,8 @@ def _mode(state: ArmState | None) -> str:
     stream = state.raw.get("stream") or {}
     if state.mode != "streaming" and stream.get("reason"):
         return f"{state.mode} (stream ended: {stream['reason']})"
+    if stream.get("held"):
+        return f"{state.mode} (held: {stream['held']})"
     return state.mode
 
 

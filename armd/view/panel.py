@@ -67,8 +67,9 @@ def _stream(stream: dict[str, Any] | None) -> str:
     if stream is None:
         return "stream: none"
     if stream.get("active"):
+        held = f" · **held**: {stream['held']}" if stream.get("held") else ""
         return (f"stream: **{stream['type']}** from {str(stream['session'])[:8]} · "
-                f"{stream['received']} received · last {1e3 * stream['age']:.0f} ms ago")
+                f"{stream['received']} received · last {1e3 * stream['age']:.0f} ms ago{held}")
     return f"stream: ended ({stream.get('reason') or 'idle'})"
 
 
