@@ -27,7 +27,6 @@ import coal
 import mujoco
 import numpy as np
 import pinocchio as pin
-import trimesh
 
 from armd.backends.model import compile_model
 from armd.errors import ConfigError
@@ -314,12 +313,9 @@ def _coal_shape(model: mujoco.MjModel, geom: int) -> coal.CollisionGeometry | No
 
 
 def convex_hull(points: FloatArray) -> coal.Convex:
-    """The convex hull of ``points`` (n, 3) [m] as a Coal shape."""
-    hull = trimesh.convex.convex_hull(np.asarray(points, dtype=float))
+    """The convex hull of ``points`` (n, 3) [m] as a Coal shape (Coal's own Qhull)."""
     vertices = coal.StdVec_Vec3s()
-    for vertex in np.asarray(hull.vertices, dtype=float):
+    for vertex in np.asarray(points, dtype=float):
         vertices.append(vertex)
-    triangles = coal.StdVec_Triangle()
-    for face in np.asarray(hull.faces):
-        triangles.append(coal.Triangle(int(face[0]), int(face[1]), int(face[2])))
-    return coal.Convex(vertices, triangles)
+    hull: coal.Convex = coal.Convex.convexHull(vertices, True, None)
+    return hull

@@ -24,7 +24,6 @@ from typing import Any
 import coal
 import numpy as np
 import pinocchio as pin
-import trimesh
 
 from armd.collision.model import SCENE, Shape, convex_hull
 from armd.errors import RequestError
@@ -231,6 +230,8 @@ def _geometry(found: SceneObject) -> coal.CollisionGeometry:
     if not file.is_file() or file.stat().st_size > MAX_MESH_BYTES:
         raise RequestError("invalid", f"path: {found.path!r} is not a mesh file of at most "
                            f"{MAX_MESH_BYTES >> 20} MiB on the daemon's machine")
+    import trimesh  # deferred: it brings SciPy (tens of MB) that only meshes need
+
     try:
         mesh = trimesh.load(found.path, force="mesh")
     except Exception as exc:  # trimesh raises many kinds
