@@ -146,10 +146,6 @@ class CollisionModel:
         self._data = pin.GeometryData(self.geometry)
         self._model_data = self.kinematics.model.createData()
         self.reach = self._reach()
-        self._surrounding_pairs = [  # a robot body against the floor or a scene object
-            k for k, pair in enumerate(self.geometry.collisionPairs)
-            if any(self.shapes[i].body == FLOOR or self.shapes[i].body.startswith(SCENE)
-                   for i in (pair.first, pair.second))]
         self.queries = 0  # nearest() calls so far
 
     def with_scene(self, scene: Sequence[Shape]) -> CollisionModel:
@@ -196,19 +192,10 @@ class CollisionModel:
                                      self._data, self.kinematics.configuration(q))
         return self._result(index)
 
-    def nearest_to_surroundings(self, q: FloatArray) -> Nearest | None:
-        """The closest pair of a robot body and the floor or a scene object at joints ``q``."""
-        if not self.pairs:
-            return None
-        self.queries += 1
-        pin.computeDistances(self.kinematics.model, self._model_data, self.geometry,
-                             self._data, self.kinematics.configuration(q))
-        best: int | None = None
-        for k in self._surrounding_pairs:
-            if best is None or (self._data.distanceResults[k].min_distance
-                                < self._data.distanceResults[best].min_distance):
-                best = k
-        return None if best is None else self._result(best)
+    def last_distances(self) -> FloatArray:
+        """Every checked shape pair's distance [m] at the joints of the last :meth:`nearest`."""
+        return np.fromiter((result.min_distance for result in self._data.distanceResults),
+                           dtype=float, count=len(self._data.distanceResults))
 
     def distances(self, q: FloatArray) -> dict[frozenset[str], float]:
         """Every checked body pair's distance at joints ``q`` [rad] (the least of its shapes')."""

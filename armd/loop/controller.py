@@ -200,6 +200,8 @@ GUARD_ALLOWANCE = 0.002
 #: more than RESUME_LOOKAHEAD [m], takes the nearest pair RESUME_GAIN [m] farther apart.
 RESUME_LOOKAHEAD = 0.002
 RESUME_GAIN = 0.0002
+#: A pair counts as closing in when it comes nearer than this since the last tick [m].
+CLOSING_TOLERANCE = 1e-9
 #: Requests (goals, stream messages) waiting for the next tick beyond which new ones
 #: are refused (goals) or dropped and counted (stream messages).
 MAX_PENDING_GOALS = 64
@@ -250,8 +252,12 @@ class ControlLoop:
         self._stream_distance: float | None = None  # the nearest pair's, last streamed tick [m]
         #: the stop from the stream's last setpoint, known to end clear (see _guard_stream)
         self._kept_stop: Motion | None = None
-        #: (model, q, its nearest pair): the guard's query, reused by state in the same tick
-        self._nearest_memo: tuple[CollisionModel, FloatArray, Nearest | None] | None = None
+        #: every pair's distance at the last streamed tick [m] (which pairs close in)
+        self._stream_distances: FloatArray | None = None
+        #: (model, q, its nearest pair, every pair's distance): the guard's query, reused
+        #: by state in the same tick
+        self._nearest_memo: tuple[CollisionModel, FloatArray, Nearest | None,
+                                  FloatArray] | None = None
         self._clock: PeriodicClock | None = None
         self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
         self._applied_epoch = 0  # stops the ticks have applied
@@ -1021,7 +1027,7 @@ class ControlLoop:
         if command.type != "twist":  # it names every joint: the gripper's too
             self._release_gripper(reason)
         self._stream = StreamSession(command, t)
-        self._stream_distance = None  # measured again from the stream's first tick
+        self._stream_distance = self._stream_distances = None  # measured from its first tick
         self._kept_stop = None
         self._protector.arm_moves()
         self.sink.event({"kind": "stream", "t": t, "status": "started",
@@ -1262,9 +1268,9 @@ class ControlLoop:
         """Hold a stream before it brings the arm within the collision margin; resume on turning.
 
         Every checked pair counts: the arm's own bodies, the floor and the scene.
-        Within :data:`GUARD_ZONE` of the margin, each tick plans the stop the
-        arm would make from the stream's setpoint (jerk-limited, at full
-        limits).  A setpoint is followed when that stop ends no closer than
+        Each tick in which a pair within :data:`GUARD_ZONE` of the margin closes
+        in plans the stop the arm would make from the stream's setpoint
+        (jerk-limited, at full limits).  A setpoint is followed when that stop ends no closer than
         the margin plus :data:`GUARD_ALLOWANCE`, or no closer than the arm is
         now; its stop is then kept.  Otherwise the arm brakes along the stop
         kept from the last tick (so the stop it makes is one already known to
@@ -1284,7 +1290,23 @@ class ControlLoop:
             setpoint = self._follow_or_hold(t, stream, setpoint)
         nearest = self._nearest_at(setpoint.q)
         self._stream_distance = None if nearest is None else nearest.distance
+        self._stream_distances = None if self._nearest_memo is None else self._nearest_memo[3]
         return setpoint
+
+    def _closing_in(self, q: FloatArray) -> bool:
+        """Whether a pair within :data:`GUARD_ZONE` of the margin is closer at ``q`` than last tick.
+
+        A pair whose distance does not change (two bodies turning about one
+        axis) or grows costs the tick no stop to plan.
+        """
+        model, before = self.collision, self._stream_distances
+        if model is None or self._nearest_at(q) is None or self._nearest_memo is None:
+            return False
+        now = self._nearest_memo[3]
+        if before is None or before.shape != now.shape:
+            return True  # the first tick, or a new scene: plan
+        return bool(np.any((now < before - CLOSING_TOLERANCE)
+                           & (now - model.margin <= GUARD_ZONE)))
 
     def _stop_from(self, t: float, setpoint: Setpoint) -> tuple[Motion, Nearest] | None:
         """The stop from ``setpoint`` and the nearest pair where it ends; None when not needed.
@@ -1310,6 +1332,9 @@ class ControlLoop:
     def _follow_or_hold(self, t: float, stream: StreamSession, setpoint: Setpoint) -> Setpoint:
         """The stream's setpoint if its stop ends clear, else the kept stop's (the stream held)."""
         kept = self._kept_stop
+        if not self._closing_in(setpoint.q):
+            self._kept_stop = None
+            return setpoint
         try:
             judged = self._stop_from(t, setpoint)
         except PlanningError as exc:
@@ -1399,7 +1424,7 @@ class ControlLoop:
         if memo is not None and memo[0] is model and np.array_equal(memo[1], q):
             return memo[2]
         nearest = model.nearest(q)
-        self._nearest_memo = (model, q.copy(), nearest)
+        self._nearest_memo = (model, q.copy(), nearest, model.last_distances())
         return nearest
 
     def _nearest(self, q: FloatArray) -> dict[str, Any] | None:
