@@ -285,7 +285,7 @@ def test_a_twist_into_the_table_is_held_at_the_margin_and_one_away_from_it_is_fo
         with daemon.arm() as arm:
             arm.home(timeout=20)
             recorder = Recorder(arm)
-            with arm.stream(timeout=0.3) as stream:
+            with arm.stream(timeout=1.0) as stream:  # a busy VM's gaps: no watchdog stop
                 for k in stream.ticks(50):
                     if k >= 200:  # 4 s down at 0.1 m/s: 0.4 m, far below the table
                         break
@@ -306,7 +306,8 @@ def test_a_twist_into_the_table_is_held_at_the_margin_and_one_away_from_it_is_fo
     held = [e for e in streamed if e["status"] == "held"]
     assert held and all(e["reason"].startswith("collision guard: ") for e in held), streamed
     # held, not ended: the stream stays active while its sender pushes on, then turns
-    assert [e["status"] for e in streamed].count("ended") <= 1, streamed  # (its close)
+    ended = [e["reason"] for e in streamed if e["status"] == "ended"]
+    assert len(ended) <= 1, ended  # (its close)
     assert len(held) <= 10, len(held)  # it comes to rest at the margin, not stop and go
     assert streamed[-2]["status"] == "resumed" or streamed[-1]["status"] == "resumed", streamed
     assert any(s.stream is not None and s.stream.get("held") for s in states)
@@ -327,7 +328,7 @@ def test_a_joint_stream_folding_the_arm_into_itself_is_held_and_one_unfolding_it
             arm.home(timeout=20)
             q = np.array(arm.state(timeout=5).q_cmd)
             recorder = Recorder(arm)
-            with arm.stream(timeout=0.3) as stream:
+            with arm.stream(timeout=1.0) as stream:  # a busy VM's gaps: no watchdog stop
                 for k in stream.ticks(50):  # 1 rad/s toward the limit, past the contact
                     if k >= 100:
                         break

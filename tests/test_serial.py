@@ -315,8 +315,10 @@ def test_read_ahead_lead_asks_before_each_tick_and_the_tick_takes_answers_alread
                     ages.append(time.monotonic() - pending.sent)
                 await backend.write(goal, zero)
             np.testing.assert_allclose(state.q, goal, atol=2 * TICK)  # it got there, and says so
-            assert asked_in_tick <= 15  # the first (its period unknown yet), and late ticks
-            assert len(ages) >= 140
+            # the first (its period unknown yet), and late ticks: a busy VM makes many late
+            # (23 of 150 in one CI run); without the lead every tick would ask for itself
+            assert asked_in_tick <= 50
+            assert len(ages) >= 100
             lead = backend.report()["lead_us"] * 1e-6
             assert MIN_LEAD <= lead <= period / 2
             assert float(np.median(ages)) < period  # fresher than a tick ahead

@@ -147,6 +147,10 @@ class Page:
             self.nodes[message["name"]] = {**message["props"], "visible": True}
 
 
+#: A screenshot's tries, and the time each may take [s] (within the tests' 120 s).
+SHOT_ATTEMPTS, SHOT_TIMEOUT = 2, 45.0
+
+
 def screenshot(url: str, path: Path, profile: Path, size: tuple[int, int] = (1000, 700),
                settle_ms: int = 6000) -> np.ndarray:
     """Load ``url`` in headless Chromium and return its rendering as RGB (height, width, 3).
@@ -160,9 +164,16 @@ def screenshot(url: str, path: Path, profile: Path, size: tuple[int, int] = (100
     """
     from PIL import Image
 
-    subprocess.run(["chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
-                    f"--window-size={size[0]},{size[1]}", f"--virtual-time-budget={settle_ms}",
-                    f"--screenshot={path}", url],
-                   check=True, capture_output=True, timeout=120)
+    for attempt in range(SHOT_ATTEMPTS):  # headless Chromium now and then hangs on a busy VM
+        try:
+            subprocess.run(["chromium", *CHROMIUM_FLAGS,
+                            f"--user-data-dir={profile / str(attempt)}",
+                            f"--window-size={size[0]},{size[1]}",
+                            f"--virtual-time-budget={settle_ms}", f"--screenshot={path}", url],
+                           check=True, capture_output=True, timeout=SHOT_TIMEOUT)
+            break
+        except subprocess.TimeoutExpired:
+            if attempt + 1 == SHOT_ATTEMPTS:
+                raise
     with Image.open(path) as image:
         return np.asarray(image.convert("RGB"))
