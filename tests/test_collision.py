@@ -278,7 +278,7 @@ def test_the_scene_takes_objects_refuses_goals_through_them_and_survives_a_resta
         daemon.stop()
 
 
-def test_a_twist_into_the_table_is_held_at_the_margin_and_one_away_from_it_is_followed(
+def test_a_twist_into_the_table_slows_is_held_at_the_margin_and_one_away_is_followed(
 ) -> None:
     daemon = start_daemon("--backend", "sim", "--name", "desk6-guard", name="desk6-guard")
     try:
@@ -311,6 +311,14 @@ def test_a_twist_into_the_table_is_held_at_the_margin_and_one_away_from_it_is_fo
     assert len(held) <= 10, len(held)  # it comes to rest at the margin, not stop and go
     assert streamed[-2]["status"] == "resumed" or streamed[-1]["status"] == "resumed", streamed
     assert any(s.stream is not None and s.stream.get("held") for s in states)
+    # slowed on the way in: full speed well above the table, a crawl just before the hold
+    def speed(until: float, span: float) -> float:
+        window = [s for s in states if until - span <= s.t <= until]
+        return abs(window[-1].ee_p[2] - window[0].ee_p[2]) / (window[-1].t - window[0].t)
+
+    moving = next(s.t for s in states if s.ee_p[2] < states[0].ee_p[2] - 0.01)
+    assert speed(moving + 0.5, 0.3) > 0.08  # [m/s] of the 0.1 asked
+    assert speed(held[0]["t"], 0.2) < 0.04
     lowest = min(range(len(states)), key=lambda i: states[i].ee_p[2])
     assert states[lowest].ee_p[2] > 0.0  # above the table
     assert states[-1].ee_p[2] > states[lowest].ee_p[2] + 0.02  # and it went back up

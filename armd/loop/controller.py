@@ -202,6 +202,10 @@ RESUME_LOOKAHEAD = 0.002
 RESUME_GAIN = 0.0002
 #: A pair counts as closing in when it comes nearer than this since the last tick [m].
 CLOSING_TOLERANCE = 1e-9
+#: A velocity or twist stream closing in is slowed over this distance before the
+#: margin plus GUARD_ALLOWANCE [m], down to SLOWDOWN_FLOOR of its velocity there.
+SLOWDOWN_DISTANCE = 0.05
+SLOWDOWN_FLOOR = 0.1
 #: Requests (goals, stream messages) waiting for the next tick beyond which new ones
 #: are refused (goals) or dropped and counted (stream messages).
 MAX_PENDING_GOALS = 64
@@ -1288,25 +1292,44 @@ class ControlLoop:
             setpoint = self._try_resume(t, stream, setpoint)
         else:
             setpoint = self._follow_or_hold(t, stream, setpoint)
+            self._slow_approach(setpoint)
         nearest = self._nearest_at(setpoint.q)
         self._stream_distance = None if nearest is None else nearest.distance
         self._stream_distances = None if self._nearest_memo is None else self._nearest_memo[3]
         return setpoint
 
-    def _closing_in(self, q: FloatArray) -> bool:
-        """Whether a pair within :data:`GUARD_ZONE` of the margin is closer at ``q`` than last tick.
+    def _closing_distance(self, q: FloatArray) -> float | None:
+        """The least distance [m] at ``q`` of the pairs closing in; None when none is.
 
-        A pair whose distance does not change (two bodies turning about one
-        axis) or grows costs the tick no stop to plan.
+        A pair closes in when it is within :data:`GUARD_ZONE` of the margin
+        and came closer since the last tick.  A pair whose distance does not
+        change (two bodies turning about one axis) or grows costs the tick no
+        stop to plan.  On a stream's first tick (or with a new scene) every
+        pair in the zone counts.
         """
         model, before = self.collision, self._stream_distances
         if model is None or self._nearest_at(q) is None or self._nearest_memo is None:
-            return False
+            return None
         now = self._nearest_memo[3]
-        if before is None or before.shape != now.shape:
-            return True  # the first tick, or a new scene: plan
-        return bool(np.any((now < before - CLOSING_TOLERANCE)
-                           & (now - model.margin <= GUARD_ZONE)))
+        closing = now - model.margin <= GUARD_ZONE
+        if before is not None and before.shape == now.shape:
+            closing &= now < before - CLOSING_TOLERANCE
+        return float(now[closing].min()) if np.any(closing) else None
+
+    def _slow_approach(self, setpoint: Setpoint) -> None:
+        """Scale a velocity or twist stream down as a pair closes in on the margin.
+
+        The share of the wanted velocity falls linearly from 1 at
+        :data:`SLOWDOWN_DISTANCE` beyond the margin plus :data:`GUARD_ALLOWANCE`
+        to :data:`SLOWDOWN_FLOOR` there, where the stop takes over; moving
+        away (no pair closing in) is followed at the full velocity.
+        """
+        motion, model = self._motion, self.collision
+        if not isinstance(motion, VelocityTracker) or model is None:
+            return
+        closing = self._closing_distance(setpoint.q)
+        room = math.inf if closing is None else closing - model.margin - GUARD_ALLOWANCE
+        motion.scale = min(1.0, max(SLOWDOWN_FLOOR, room / SLOWDOWN_DISTANCE))
 
     def _stop_from(self, t: float, setpoint: Setpoint) -> tuple[Motion, Nearest] | None:
         """The stop from ``setpoint`` and the nearest pair where it ends; None when not needed.
@@ -1332,7 +1355,7 @@ class ControlLoop:
     def _follow_or_hold(self, t: float, stream: StreamSession, setpoint: Setpoint) -> Setpoint:
         """The stream's setpoint if its stop ends clear, else the kept stop's (the stream held)."""
         kept = self._kept_stop
-        if not self._closing_in(setpoint.q):
+        if self._closing_distance(setpoint.q) is None:
             self._kept_stop = None
             return setpoint
         try:

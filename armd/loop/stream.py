@@ -140,6 +140,8 @@ class VelocityTracker:
         self.limits = limits
         self.full_limits = full_limits or limits
         self.wanted = wanted
+        #: share of the wanted velocity followed, in (0, 1]: the collision guard's slowdown
+        self.scale = 1.0
         self.target = start.q.copy()  # where it is; a stream has no end
         self._state = start
         self._t = t
@@ -168,7 +170,7 @@ class VelocityTracker:
         if step <= 0:
             return self._copy()
         state = self._state
-        velocity = self._capped(self.wanted(state), state)
+        velocity = self._capped(self.wanted(state) * self.scale, state)
         after = self._advance(state, velocity, step)
         end = self._brake_end(after) + after.dq * step
         lim = self.limits
