@@ -229,3 +229,10 @@ def wait_for_state(arm: Arm, check: Callable[[ArmState], bool], timeout: float =
         if time.monotonic() > deadline:
             raise AssertionError(f"no such state within {timeout} s; last: {state.mode} "
                                  f"{state.faults}")
+
+
+def intake_losses(arm: Arm) -> int:
+    """Stream messages the daemon replaced or dropped before its loop saw them, so far."""
+    while (intake := arm.state().raw["intake"]) is None:  # sent every few samples
+        pass
+    return int(intake["streams_replaced"] + intake["streams_dropped"])

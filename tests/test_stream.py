@@ -16,7 +16,7 @@ import pytest
 from armd.client import Arm
 from armd.kinematics import Kinematics
 from armd.robot import load_robot
-from tests.conftest import REPO, Daemon, assert_within_limits, wait_for_state
+from tests.conftest import REPO, Daemon, assert_within_limits, intake_losses, wait_for_state
 from tests.conftest import Recorder as SharedRecorder
 
 ROBOT = load_robot("desk6")
@@ -48,6 +48,7 @@ def recorder(arm: Arm) -> Iterator[Recorder]:
 def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
         arm: Arm, recorder: Recorder) -> None:
     targets = []
+    lost_before = intake_losses(arm)
     with arm.stream(timeout=1.0) as stream:
         for k in stream.ticks(30.0):
             if k >= 45:
@@ -65,8 +66,11 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
     assert_within_limits(recorder.states, ROBOT)
     assert recorder.stream_events()[0][0] == "started"
     recorder.wait_stream_event("ended", "stop requested")  # the block's exit stopped it
-    # most messages followed (a loaded machine may push a few out of ingestion, counted there)
-    assert 40 <= streamed[-1].raw["stream"]["received"] <= 45, streamed[-1].raw["stream"]
+    # every message followed, or replaced in ingestion by a newer one and counted there (a
+    # loaded machine takes several in at once); most of them followed
+    received = streamed[-1].raw["stream"]["received"]
+    lost = intake_losses(arm) - lost_before
+    assert received + lost >= 45 and 30 <= received <= 45, (received, lost)
 
 
 def test_the_watchdog_brings_the_arm_to_rest_when_the_client_dies(

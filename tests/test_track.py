@@ -28,7 +28,7 @@ from armd import client as client_module
 from armd.bench.tracking_metrics import lag_by_xcorr
 from armd.client import Arm, ArmState, Streamer
 from armd.robot import FloatArray, load_robot
-from tests.conftest import Recorder, assert_within_limits, wait_for_state
+from tests.conftest import Recorder, assert_within_limits, intake_losses, wait_for_state
 
 ROBOT = load_robot("desk6")
 HOME = np.array(ROBOT.home)
@@ -272,13 +272,6 @@ def tracked_sine(arm: Arm, recorder: Recorder, rate: float, duration: float,
              f"{final['received']} followed, {final['dropped_targets']} refused; states up "
              f"to {1000 * largest_gap(states):.0f} ms apart; loop {states[-1].loop}")
     return lag, error, states, notes
-
-
-def intake_losses(arm: Arm) -> int:
-    """Stream messages the daemon replaced or dropped before its loop saw them, so far."""
-    while (intake := arm.state().raw["intake"]) is None:  # sent every few samples
-        pass
-    return int(intake["streams_replaced"] + intake["streams_dropped"])
 
 
 @pytest.mark.parametrize(("rate", "delay", "max_lag"), [
