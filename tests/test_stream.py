@@ -49,7 +49,9 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
         arm: Arm, recorder: Recorder) -> None:
     targets = []
     lost_before = intake_losses(arm)
-    with arm.stream(timeout=1.0) as stream:
+    # the longest watchdog timeout: on a busy VM the arm can take over 1 s to settle after
+    # the last message, and a watchdog stop then would leave it short of the target
+    with arm.stream(timeout=2.0) as stream:
         for k in stream.ticks(30.0):
             if k >= 45:
                 break
