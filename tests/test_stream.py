@@ -60,19 +60,27 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
             stream.joints(target)
         # tracked: the stream ends at 1.7 rad/s, so the arm brakes past the last target
         # (about 0.27 rad at the limits) and comes back to rest on it
-        state = wait_for_state(arm, lambda s: float(np.max(np.abs(s.q_cmd - targets[-1])))
-                               < 1e-6 and float(np.max(np.abs(s.dq_cmd))) < 1e-6, timeout=3)
+        try:
+            state = wait_for_state(arm, lambda s: float(np.max(np.abs(s.q_cmd - targets[-1])))
+                                   < 1e-6 and float(np.max(np.abs(s.dq_cmd))) < 1e-6, timeout=3)
+        except AssertionError as error:
+            last = arm.state()
+            raise AssertionError(f"{error}; stream events {recorder.stream_events()}; "
+                                 f"stream {last.raw['stream']}; off target "
+                                 f"{last.q_cmd - targets[-1]}") from None
         assert state.mode == "streaming"
     streamed = [s for s in recorder.states if s.mode == "streaming"]
-    assert len(streamed) > 500  # ~1.5 s at 500 Hz
+    assert streamed[-1].t - streamed[0].t > 1.4  # 45 messages at 30 Hz, then at rest
     assert_within_limits(recorder.states, ROBOT)
     assert recorder.stream_events()[0][0] == "started"
     recorder.wait_stream_event("ended", "stop requested")  # the block's exit stopped it
-    # every message followed, or replaced in ingestion by a newer one and counted there (a
-    # loaded machine takes several in at once); most of them followed
+    # every message sent (a late sender skips ticks) followed, or replaced in ingestion by a
+    # newer one and counted there (a loaded machine takes several in at once); most followed
     received = streamed[-1].raw["stream"]["received"]
     lost = intake_losses(arm) - lost_before
-    assert received + lost >= 45 and 30 <= received <= 45, (received, lost)
+    sent = len(targets)
+    assert received + lost >= sent and 2 * sent <= 3 * received <= 3 * sent, (sent, received,
+                                                                                lost)
 
 
 def test_the_watchdog_brings_the_arm_to_rest_when_the_client_dies(
