@@ -55,7 +55,11 @@ def test_a_30_hz_joint_stream_is_followed_smoothly_within_limits(
         for k in stream.ticks(30.0):
             if k >= 45:
                 break
-            target = HOME + 0.4 * math.sin(2 * math.pi * k / 45) * np.array([1, -1, 1, 1, 1, 1])
+            # shoulder and elbow together: the arm stays 38 mm or more from the floor even
+            # 1 rad past the sine (a stalled start can still carry the tracker that far
+            # on a loaded machine); folding them against each other came within the
+            # collision guard's 12 mm, and the guard held the stream there
+            target = HOME + 0.4 * math.sin(2 * math.pi * k / 45) * np.array([1, 1, -1, 1, 1, 1])
             targets.append(target)
             stream.joints(target)
         # tracked: the stream ends at 1.7 rad/s, so the arm brakes past the last target
