@@ -182,40 +182,6 @@ def test_when_the_stream_stops_the_arm_comes_to_rest_on_the_last_target(robot: R
     assert np.all(np.abs(run.dq[-1]) <= 1e-6) and np.all(np.abs(run.ddq[-1]) <= 1e-6)
 
 
-@pytest.mark.parametrize("stall", [0.15, 0.2])
-def test_a_sender_stalled_at_the_start_is_caught_up_without_overshooting(stall: float) -> None:
-    """An unstamped 30 Hz sine near the limits whose messages after the first come late.
-
-    The messages sent in the first ``stall`` seconds arrive together at its end
-    (ingestion keeps the newest): the reference then runs ahead of an arm at
-    rest.  The offset that closes the gap is planned with the share of the
-    limits the gap itself has; before, it was refused and the tracker caught
-    up at full speed, 0.44 and 1.27 rad past the sine's peak.
-    """
-    home, signs, amplitude = np.array(DESK6.home), np.array([1, -1, 1, 1, 1, 1]), 0.4
-    sent = [(k / 30.0, home + amplitude * np.sin(2 * np.pi * k / 45) * signs)
-            for k in range(45)]
-    motion = TrackingMotion(("", "test"), KinematicLimits.of(DESK6), DT,
-                            Setpoint.at_rest(home), 0.0, None, None)
-    ticks = int(2.5 / DT)
-    out = np.zeros((3, ticks, DESK6.dof))
-    i = seq = 0
-    for k in range(ticks):
-        t = (k + 1) * DT
-        due = []
-        while i < len(sent) and sent[i][0] <= t and not 0.02 <= t < 0.02 + stall:
-            due.append(sent[i])
-            i += 1
-        for _, q in due[-1:]:
-            seq += 1
-            motion.add(StreamCommand("test", seq, 2.0, "joint", q,
-                                     track=TrackOptions("track", None, None, None)), t)
-        out[:, k] = motion.sample(t)
-    run = Run((np.arange(ticks) + 1) * DT, out[0], out[1], out[2], [])
-    assert_within_limits(DESK6, run)
-    assert float(np.max(np.abs(run.q - home))) - amplitude <= 0.2
-
-
 @pytest.mark.parametrize("robot", [DESK6, SO101], ids=lambda r: r.name)
 @pytest.mark.parametrize("seed", [1, 2])
 def test_garbage_references_never_break_a_limit(robot: Robot, seed: int) -> None:

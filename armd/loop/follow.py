@@ -232,13 +232,12 @@ class TrackingMotion:
         left to the tracker's saturated correction, which closes it slowly: it
         becomes an offset added to the reference, taken to zero by a
         time-optimal jerk-limited plan within the share of the limits the
-        reference has left recently (:data:`OFFSET_SHARE`; more when the gap's own
-        rates need it), planned again only
+        reference has left recently (:data:`OFFSET_SHARE`), planned again only
         when the tracker falls behind it (a plan from a state on it is its own
         remainder) or when the reference leaves much more room.  The tracker
         then follows a reference that starts where the arm is.  Only once the
         reference has kept within the limits for :data:`CALM`, and for a gap
-        whose rates are within the limits: a step is first followed by
+        whose rates are within the plan's limits: a step is first followed by
         the tracker, then closed by an offset once it has settled; a path
         faster than the limits, or a gap opening faster than an offset could
         brake it, is left to the tracker.
@@ -286,22 +285,15 @@ class TrackingMotion:
     def _plan_offset(self, gap: Setpoint, share: FloatArray, t: float) -> Motion | None:
         """The offset from ``gap`` to zero within ``share`` of the limits, or None.
 
-        A gap whose velocity or acceleration is beyond that share (the arm left
-        behind by a reference that sped away, after a stall) widens it to what
-        the gap has: its plan then closes position and velocity together,
-        instead of the tracker's correction catching up at full speed and
-        overshooting where the reference turns.  None when the gap is beyond
-        the limits themselves (the plan would brake first, far off) or Ruckig
-        fails.
+        None when the gap's velocity or acceleration is beyond those limits
+        (the plan would brake first, far off) or Ruckig fails.
         """
         lim = self.tracker.limits
-        if np.any(np.abs(gap.dq) > lim.velocity) or np.any(np.abs(gap.ddq) > lim.acceleration):
-            return None
         anywhere = np.full_like(share, np.inf)  # an offset has no position limits
-        share = np.maximum(share, np.maximum(np.abs(gap.dq) / lim.velocity,
-                                             np.abs(gap.ddq) / lim.acceleration))
         room = KinematicLimits(-anywhere, anywhere, lim.velocity * share,
                                lim.acceleration * share, lim.jerk * share)
+        if np.any(np.abs(gap.dq) > room.velocity) or np.any(np.abs(gap.ddq) > room.acceleration):
+            return None
         try:
             return TrajectoryPlanner(room).to_position(gap, np.zeros_like(share), t)
         except PlanningError:
