@@ -258,10 +258,10 @@ class ControlLoop:
         self._kept_stop: Motion | None = None
         #: every pair's distance at the last streamed tick [m] (which pairs close in)
         self._stream_distances: FloatArray | None = None
-        #: (model, q, its nearest pair, every pair's distance): the guard's query, reused
-        #: by state in the same tick
-        self._nearest_memo: tuple[CollisionModel, FloatArray, Nearest | None,
-                                  FloatArray] | None = None
+        #: (model, q's bytes, its nearest pair, every pair's distance or None when no pair is
+        #: within the guard's zone): the guard's query, reused by state in the same tick
+        self._nearest_memo: tuple[CollisionModel, bytes, Nearest | None,
+                                  FloatArray | None] | None = None
         self._clock: PeriodicClock | None = None
         self._inbox: Inbox[_GoalRecord | StreamCommand] = Inbox(MAX_PENDING_GOALS)
         self._applied_epoch = 0  # stops the ticks have applied
@@ -1291,8 +1291,9 @@ class ControlLoop:
         if stream.held:
             setpoint = self._try_resume(t, stream, setpoint)
         else:
-            setpoint = self._follow_or_hold(t, stream, setpoint)
-            self._slow_approach(setpoint)
+            closing = self._closing_distance(setpoint.q)
+            setpoint = self._follow_or_hold(t, stream, setpoint, closing)
+            self._slow_approach(closing)
         nearest = self._nearest_at(setpoint.q)
         self._stream_distance = None if nearest is None else nearest.distance
         self._stream_distances = None if self._nearest_memo is None else self._nearest_memo[3]
@@ -1304,30 +1305,35 @@ class ControlLoop:
         A pair closes in when it is within :data:`GUARD_ZONE` of the margin
         and came closer since the last tick.  A pair whose distance does not
         change (two bodies turning about one axis) or grows costs the tick no
-        stop to plan.  On a stream's first tick (or with a new scene) every
-        pair in the zone counts.
+        stop to plan.  On a stream's first tick, on the first in the zone (or
+        with a new scene) every pair in the zone counts.
         """
         model, before = self.collision, self._stream_distances
         if model is None or self._nearest_at(q) is None or self._nearest_memo is None:
             return None
         now = self._nearest_memo[3]
+        if now is None:  # no pair within the zone: their distances are not even read
+            return None
         closing = now - model.margin <= GUARD_ZONE
         if before is not None and before.shape == now.shape:
             closing &= now < before - CLOSING_TOLERANCE
-        return float(now[closing].min()) if np.any(closing) else None
+        return float(now[closing].min()) if closing.any() else None
 
-    def _slow_approach(self, setpoint: Setpoint) -> None:
+    def _slow_approach(self, closing: float | None) -> None:
         """Scale a velocity or twist stream down as a pair closes in on the margin.
 
         The share of the wanted velocity falls linearly from 1 at
         :data:`SLOWDOWN_DISTANCE` beyond the margin plus :data:`GUARD_ALLOWANCE`
         to :data:`SLOWDOWN_FLOOR` there, where the stop takes over; moving
         away (no pair closing in) is followed at the full velocity.
+
+        Args:
+            closing: the least distance [m] of the pairs closing in, or None
+                (see :meth:`_closing_distance`).
         """
         motion, model = self._motion, self.collision
         if not isinstance(motion, VelocityTracker) or model is None:
             return
-        closing = self._closing_distance(setpoint.q)
         room = math.inf if closing is None else closing - model.margin - GUARD_ALLOWANCE
         motion.scale = min(1.0, max(SLOWDOWN_FLOOR, room / SLOWDOWN_DISTANCE))
 
@@ -1352,10 +1358,15 @@ class ControlLoop:
         assert model is not None
         return now is None or end.distance >= min(model.margin + GUARD_ALLOWANCE, now)
 
-    def _follow_or_hold(self, t: float, stream: StreamSession, setpoint: Setpoint) -> Setpoint:
-        """The stream's setpoint if its stop ends clear, else the kept stop's (the stream held)."""
+    def _follow_or_hold(self, t: float, stream: StreamSession, setpoint: Setpoint,
+                        closing: float | None) -> Setpoint:
+        """The stream's setpoint if its stop ends clear, else the kept stop's (the stream held).
+
+        ``closing`` is the least distance [m] of the pairs closing in at the
+        setpoint, or None (see :meth:`_closing_distance`).
+        """
         kept = self._kept_stop
-        if self._closing_distance(setpoint.q) is None:
+        if closing is None:
             self._kept_stop = None
             return setpoint
         try:
@@ -1444,10 +1455,12 @@ class ControlLoop:
         model, memo = self.collision, self._nearest_memo
         if model is None:
             return None
-        if memo is not None and memo[0] is model and np.array_equal(memo[1], q):
+        key = q.tobytes()  # compared in a fraction of np.array_equal's time
+        if memo is not None and memo[0] is model and memo[1] == key:
             return memo[2]
         nearest = model.nearest(q)
-        self._nearest_memo = (model, q.copy(), nearest, model.last_distances())
+        near = nearest is not None and nearest.distance - model.margin <= GUARD_ZONE
+        self._nearest_memo = (model, key, nearest, model.last_distances() if near else None)
         return nearest
 
     def _nearest(self, q: FloatArray) -> dict[str, Any] | None:
