@@ -312,7 +312,11 @@ def follow_a_sine_again_if_stalled(arm: Arm, follower: Daemon, tools: list[Tool]
 def follow_a_sine(arm: Arm, follower: Daemon, tools: list[Tool], *extra: str,
                   seconds: float = 4.0, frequency: float = 0.5) -> Followed:
     """Run the tool while the leader's shafts move along a sine; measure the follower."""
-    amplitude = np.array([0.3, -0.25, 0.3, 0.2, 0.3, 0.0])
+    # the wrist opens as the elbow folds: the upper arm and the wrist stay 27 mm or more
+    # apart (12.9 mm at 1.5 times the swing); with the wrist folding too they came within
+    # 23 mm at the peak, where a stop at full limits would end inside the collision
+    # guard's 12 mm, and the guard held the stream in one run of five
+    amplitude = np.array([0.3, -0.25, 0.3, -0.2, 0.3, 0.0])
     assert np.all(HOME + np.abs(amplitude) < ROBOT.upper)
     assert np.all(HOME - np.abs(amplitude) > ROBOT.lower)
     offset = arm.clock_offset()

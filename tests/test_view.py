@@ -133,11 +133,18 @@ def test_the_page_shows_the_arm_and_moving_the_arm_changes_it(sim_daemon: Daemon
             assert len(tool) > 50, "desk6's orange tool is not on the page"
             page.set(_joint(page, "j1"), 70.0)  # the base turns: the whole arm swings
             _at(arm, np.array([70 * DEG, *arm.info()["home"][1:]]), page=page)
-            moved = screenshot(view.url, tmp_path / "moved.png", tmp_path / "profile-b")
-            moved_tool = _tool_pixels(moved)
-            assert len(moved_tool) > 20
-            shift = np.linalg.norm(moved_tool.mean(axis=0) - tool.mean(axis=0))
-            assert shift > 20, f"the tool moved {shift:.0f} px on the page"
+            # headless Chromium's virtual time can shoot a page before the view's last
+            # messages (the arm's new pose) are applied: the arm then shows at home, as
+            # in two CI runs; a later shot of a view that never moved shows it home again
+            shifts = []
+            for shot in range(3):
+                moved = screenshot(view.url, tmp_path / "moved.png", tmp_path / f"moved-{shot}")
+                moved_tool = _tool_pixels(moved)
+                assert len(moved_tool) > 20
+                shifts.append(float(np.linalg.norm(moved_tool.mean(axis=0) - tool.mean(axis=0))))
+                if shifts[-1] > 20:
+                    break
+            assert shifts[-1] > 20, f"the tool moved {shifts} px on the page in each shot"
             page.close()
     finally:
         view.stop()
