@@ -100,6 +100,20 @@ def _joint(page: Page, name: str) -> str:
     return next(label for label in page.gui if label.startswith(f"{name} ("))
 
 
+def _sliders_at(page: Page, arm: Arm, q: np.ndarray) -> None:
+    """Wait until the page's joint sliders show ``q`` [rad]: the view has the arm's state.
+
+    A slider's goal sends the joints not touched as the view last saw them
+    commanded; touched before the view has seen a move end (a loaded
+    machine), it would send them from before it.
+    """
+    names = [j["name"] for j in arm.info()["joints"]]
+    sliders = {label: q[names.index(label.split(" (")[0])] / DEG for label in page.gui
+               if label.split(" (")[0] in names}
+    page.wait_for(lambda p: all(abs(float(p.gui[label]["value"]) - value) < 0.5
+                                for label, value in sliders.items()), what=f"sliders at {q}")
+
+
 def _at(arm: Arm, q: np.ndarray, tolerance: float = 0.02, timeout: float = 20.0,
         page: Page | None = None) -> ArmState:
     try:
@@ -131,6 +145,7 @@ def test_the_page_shows_the_arm_and_moving_the_arm_changes_it(sim_daemon: Daemon
             assert drawn.mean() > 0.02, "the canvas is blank"
             tool = _tool_pixels(home)
             assert len(tool) > 50, "desk6's orange tool is not on the page"
+            _sliders_at(page, arm, np.array(arm.info()["home"]))
             page.set(_joint(page, "j1"), 70.0)  # the base turns: the whole arm swings
             _at(arm, np.array([70 * DEG, *arm.info()["home"][1:]]), page=page)
             # headless Chromium's virtual time can shoot a page before the view's last
@@ -171,6 +186,7 @@ def test_a_slider_sends_a_joint_goal_and_its_target_is_marked(so101_view: View,
         events: list[dict[str, Any]] = []
         arm.on_event(events.append)
         target = np.array(arm.info()["home"])
+        _sliders_at(page, arm, target)
         target[0] = 30 * DEG
         page.set(_joint(page, "shoulder_pan"), 30.0)
         reached = _at(arm, target, page=page)
