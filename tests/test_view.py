@@ -108,8 +108,8 @@ def _sliders_at(page: Page, arm: Arm, q: np.ndarray) -> None:
     machine), it would send them from before it.
     """
     names = [j["name"] for j in arm.info()["joints"]]
-    sliders = {label: q[names.index(label.split(" (")[0])] / DEG for label in page.gui
-               if label.split(" (")[0] in names}
+    sliders = {_joint(page, name): value / DEG for name, value in zip(names, q, strict=True)
+               if any(label.startswith(f"{name} (") for label in page.gui)}
     page.wait_for(lambda p: all(abs(float(p.gui[label]["value"]) - value) < 0.5
                                 for label, value in sliders.items()), what=f"sliders at {q}")
 

@@ -208,10 +208,9 @@ class CollisionModel:
             return out
         pin.computeDistances(self.kinematics.model, self._model_data, self.geometry,
                              self._data, self.kinematics.configuration(q))
-        for k, pair in enumerate(self.geometry.collisionPairs):
-            bodies = self._bodies_of(pair)
-            distance = self._data.distanceResults[k].min_distance
-            out[bodies] = min(distance, out.get(bodies, np.inf))
+        for names, result in zip(self._pair_bodies, self._results, strict=True):
+            bodies = frozenset(names)
+            out[bodies] = min(result.min_distance, out.get(bodies, np.inf))
         return out
 
     # -- internals ---------------------------------------------------------------------
@@ -259,9 +258,6 @@ class CollisionModel:
             farthest = max(farthest, float(np.linalg.norm(placed.placement.translation))
                            + float(placed.geometry.aabb_radius))
         return max(chain + farthest, 1e-3)
-
-    def _bodies_of(self, pair: pin.CollisionPair) -> frozenset[str]:
-        return frozenset((self.shapes[pair.first].body, self.shapes[pair.second].body))
 
     def _result(self, index: int) -> Nearest:
         result = self._results[index]
